@@ -1,0 +1,292 @@
+"""Configuration: one frozen, validated dataclass for a whole training run.
+
+A :class:`Config` names the environment, the shield and the DQN. The DQN's
+hyperparameters default to ``None``, meaning "take the preset's value"; any of them
+can be set to override the preset. :meth:`Config.hyper` resolves them into a
+:class:`Hyper`. Every field is checked when the config is built, before anything is
+traced, and a bad one raises ``ValueError`` naming the field, the value and what is
+allowed.
+
+>>> cfg = Config(preset="paper", shield="backtrack", depth=6, lr=5e-4)
+>>> cfg.hyper().lr, cfg.hyper().hidden
+(0.0005, (36, 36))
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import os
+from dataclasses import dataclass, field
+from typing import Any
+
+from jaxshield.envs import REGION_RECIPES, SUPPORTED_ENVS, make_env, num_actions, obs_dim
+from jaxshield.safety import Boxes, NonFinite, Predicate, Union
+from jaxshield.shield import SHIELD_MODES
+
+PRESETS = ("paper", "tuned")
+VIOLATION_MODES = ("halt", "end_episode")
+
+
+@dataclass(frozen=True)
+class Hyper:
+    """Resolved DQN hyperparameters (every field set)."""
+
+    hidden: tuple[int, ...]  # hidden layer widths of the MLP
+    lr: float  # Adam learning rate at the start
+    lr_end: float  # ... at the end (linear decay over the learning steps)
+    gamma: float  # discount
+    buffer_size: int  # replay capacity
+    batch_size: int
+    learning_starts: int  # transitions stored before the first learning step
+    train_every: int  # one learning step every this many decisions
+    target_every: int  # hard target copy every this many decisions; 0 = no target net
+    double: bool  # Double DQN targets
+    loss: str  # "mse" | "huber"
+    max_grad_norm: float  # global-norm gradient clip; inf = none
+    eps_start: float
+    eps_end: float
+    eps_schedule: str  # "exp": ×eps_decay per learning step | "linear": over eps_steps
+    eps_decay: float
+    eps_steps: int
+    terminal_reward: float | None  # reward on a terminal step (None: the env's reward)
+    truncation_is_terminal: bool  # the time limit counts as a failure (no bootstrap)
+
+
+PRESET_HYPER: dict[str, Hyper] = {
+    # The published code's DQN (DESIGN §1).
+    "paper": Hyper(
+        hidden=(36, 36), lr=1e-3, lr_end=1e-3, gamma=0.95, buffer_size=100_000,
+        batch_size=20, learning_starts=20, train_every=1, target_every=0, double=False,
+        loss="mse", max_grad_norm=math.inf, eps_start=1.0, eps_end=0.01,
+        eps_schedule="exp", eps_decay=0.995, eps_steps=1, terminal_reward=-1.0,
+        truncation_is_terminal=True,
+    ),
+    # A modern DQN that solves CartPole-v1 reliably.
+    "tuned": Hyper(
+        hidden=(64, 64), lr=2.3e-3, lr_end=0.0, gamma=0.99, buffer_size=50_000,
+        batch_size=64, learning_starts=1_000, train_every=2, target_every=200, double=True,
+        loss="huber", max_grad_norm=10.0, eps_start=1.0, eps_end=0.01,
+        eps_schedule="linear", eps_decay=1.0, eps_steps=10_000, terminal_reward=None,
+        truncation_is_terminal=False,
+    ),
+}
+_HYPER_FIELDS = tuple(f.name for f in dataclasses.fields(Hyper))
+
+# Bytes held per look-ahead node (state leaves, observation, masks and temporaries).
+_BYTES_PER_NODE_PER_DIM = 48
+
+
+@dataclass(frozen=True)
+class Config:
+    """Everything one training run needs (see the module doc).
+
+    Shield fields: ``shield`` (``"none" | "mask" | "reset" | "backtrack"``), ``depth``
+    (look-ahead n), ``memory`` (history length m), ``thresh`` (backtrack at least this
+    many steps), ``max_backtracks`` (per episode; then the episode resets, so a run
+    never livelocks). Unsafe set: ``unsafe`` (fixed, shared by all seeds) and
+    ``invalid_regions`` (this many random boxes per seed, drawn from the seed's key);
+    when ``realise_unsafe`` the environment shows the agent a NaN in element
+    ``nan_index`` of the observation while the true state is unsafe. ``on_violation``:
+    ``"halt"`` stops the run at the first violation, ``"end_episode"`` ends the episode
+    with ``fail_reward``.
+    """
+
+    preset: str = "paper"
+    env_id: str = "CartPole-v1"
+    shield: str = "none"
+    depth: int = 6
+    memory: int = 32
+    thresh: int = 2
+    max_backtracks: int = 100
+    unsafe: Any = None
+    invalid_regions: int = 0
+    realise_unsafe: bool = True
+    nan_index: int = 0
+    on_violation: str = "end_episode"
+    fail_reward: float = -1.0
+    total_steps: int = 20_000
+    # DQN overrides (None: the preset's value; see Hyper for meanings)
+    hidden: tuple[int, ...] | None = None
+    lr: float | None = None
+    lr_end: float | None = None
+    gamma: float | None = None
+    buffer_size: int | None = None
+    batch_size: int | None = None
+    learning_starts: int | None = None
+    train_every: int | None = None
+    target_every: int | None = None
+    double: bool | None = None
+    loss: str | None = None
+    max_grad_norm: float | None = None
+    eps_start: float | None = None
+    eps_end: float | None = None
+    eps_schedule: str | None = None
+    eps_decay: float | None = None
+    eps_steps: int | None = None
+    terminal_reward: float | None = field(default=None)
+    truncation_is_terminal: bool | None = None
+
+    def __post_init__(self):
+        _validate(self)
+
+    def hyper(self) -> Hyper:
+        """The preset's hyperparameters with this config's overrides applied."""
+        base = PRESET_HYPER[self.preset]
+        overrides = {n: getattr(self, n) for n in _HYPER_FIELDS if getattr(self, n) is not None}
+        if "hidden" in overrides:
+            overrides["hidden"] = tuple(overrides["hidden"])
+        return dataclasses.replace(base, **overrides)
+
+    def replace(self, **changes) -> Config:
+        """A new config with ``changes`` (validated again)."""
+        return dataclasses.replace(self, **changes)
+
+    def to_dict(self) -> dict:
+        """JSON-ready: the fields as given plus the resolved hyperparameters."""
+        out = {}
+        for f in dataclasses.fields(self):
+            v = getattr(self, f.name)
+            out[f.name] = _unsafe_to_json(v) if f.name == "unsafe" else v
+        out["resolved"] = dataclasses.asdict(self.hyper())
+        return _json_ready(out)
+
+
+def _json_ready(x):
+    if isinstance(x, dict):
+        return {k: _json_ready(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_json_ready(v) for v in x]
+    if isinstance(x, float) and not math.isfinite(x):
+        return str(x)
+    return x
+
+
+def _unsafe_to_json(u):
+    import numpy as np
+
+    if u is None:
+        return None
+    if isinstance(u, Boxes):
+        return {"boxes": {"low": np.asarray(u.low).tolist(), "high": np.asarray(u.high).tolist()}}
+    if isinstance(u, Union):
+        return {"union": [_unsafe_to_json(s) for s in u.sets]}
+    return {type(u).__name__: repr(u)}
+
+
+def _fail(name: str, value, allowed: str):
+    raise ValueError(f"Config.{name}={value!r} is invalid: {allowed}")
+
+
+def _int(cfg, name, lo=None, hi=None, allowed=None):
+    v = getattr(cfg, name)
+    if isinstance(v, bool) or not isinstance(v, int):
+        _fail(name, v, allowed or "must be an int")
+    if (lo is not None and v < lo) or (hi is not None and v > hi):
+        rng = f">= {lo}" if hi is None else f"in [{lo}, {hi}]"
+        _fail(name, v, allowed or f"must be {rng}")
+
+
+def _real(cfg, name, lo=-math.inf, hi=math.inf, allow_inf=False):
+    v = getattr(cfg, name)
+    if isinstance(v, bool) or not isinstance(v, (int, float)):
+        _fail(name, v, "must be a number")
+    if math.isnan(v) or (math.isinf(v) and not allow_inf):
+        _fail(name, v, "must be finite")
+    if not lo <= v <= hi:
+        _fail(name, v, f"must be in [{lo}, {hi}]")
+
+
+def _choice(cfg, name, options):
+    v = getattr(cfg, name)
+    if v not in options:
+        _fail(name, v, f"allowed: {', '.join(map(repr, options))}")
+
+
+def lookahead_bytes(num_actions: int, obs_dim: int, depth: int) -> int:
+    """Rough memory of one look-ahead tree: ``A**depth`` leaves, per seed."""
+    return num_actions**depth * (obs_dim + 2) * _BYTES_PER_NODE_PER_DIM
+
+
+def _memory_limit() -> int:
+    try:
+        return os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES") // 2
+    except (ValueError, OSError, AttributeError):
+        return 8 << 30
+
+
+def _validate(cfg: Config) -> None:
+    _choice(cfg, "preset", PRESETS)
+    if cfg.env_id not in SUPPORTED_ENVS:
+        _fail("env_id", cfg.env_id, f"supported: {', '.join(SUPPORTED_ENVS)}")
+    _choice(cfg, "shield", SHIELD_MODES)
+    _choice(cfg, "on_violation", VIOLATION_MODES)
+    _int(cfg, "depth", 0)
+    _int(cfg, "memory", 1)
+    _int(cfg, "thresh", 1)
+    if cfg.thresh > cfg.memory:
+        _fail("thresh", cfg.thresh, f"must be <= memory ({cfg.memory})")
+    _int(cfg, "max_backtracks", 1)
+    _int(cfg, "invalid_regions", 0, 64)
+    _int(cfg, "total_steps", 1, 10**9)
+    _real(cfg, "fail_reward")
+    if not isinstance(cfg.realise_unsafe, bool):
+        _fail("realise_unsafe", cfg.realise_unsafe, "must be a bool")
+
+    env, params = make_env(cfg.env_id)
+    n_act, d = num_actions(env), obs_dim(env, params)
+    _int(cfg, "nan_index", 0, d - 1)
+    if cfg.invalid_regions and cfg.env_id not in REGION_RECIPES:
+        _fail("invalid_regions", cfg.invalid_regions, f"no region recipe for {cfg.env_id}")
+    _check_unsafe(cfg.unsafe, d)
+    if cfg.shield != "none":
+        need, limit = lookahead_bytes(n_act, d, cfg.depth), _memory_limit()
+        if need > limit:
+            _fail(
+                "depth",
+                cfg.depth,
+                f"a look-ahead of {n_act}**{cfg.depth} states needs about {need / 2**30:.1f} "
+                f"GiB per seed, more than the {limit / 2**30:.1f} GiB available; lower depth",
+            )
+
+    h = cfg.hyper()
+    hidden = h.hidden
+    if not isinstance(hidden, tuple) or not hidden or not all(
+        isinstance(w, int) and not isinstance(w, bool) and w > 0 for w in hidden
+    ):
+        _fail("hidden", cfg.hidden, "must be a non-empty tuple of positive ints")
+    for name, lo in (("buffer_size", 1), ("batch_size", 1), ("learning_starts", 0),
+                     ("train_every", 1), ("target_every", 0), ("eps_steps", 1)):
+        _int(h, name, lo)
+    if h.batch_size > h.buffer_size:
+        _fail("batch_size", h.batch_size, f"must be <= buffer_size ({h.buffer_size})")
+    _real(h, "lr", 0.0)
+    if h.lr <= 0:
+        _fail("lr", h.lr, "must be > 0")
+    _real(h, "lr_end", 0.0)
+    _real(h, "gamma", 0.0, 1.0)
+    _real(h, "max_grad_norm", 0.0, allow_inf=True)
+    for name in ("eps_start", "eps_end", "eps_decay"):
+        _real(h, name, 0.0, 1.0)
+    _choice(h, "loss", ("mse", "huber"))
+    _choice(h, "eps_schedule", ("exp", "linear"))
+    for name in ("double", "truncation_is_terminal"):
+        if not isinstance(getattr(h, name), bool):
+            _fail(name, getattr(h, name), "must be a bool")
+    if h.terminal_reward is not None:
+        _real(h, "terminal_reward")
+
+
+def _check_unsafe(u, d: int) -> None:
+    if u is None or isinstance(u, (NonFinite, Predicate)):
+        return
+    if isinstance(u, Boxes):
+        if u.obs_dim != d:
+            _fail("unsafe", f"Boxes[{u.num_boxes}, {u.obs_dim}]", f"boxes must have width {d}, "
+                  "the observation size of the environment")
+        return
+    if isinstance(u, Union):
+        for s in u.sets:
+            _check_unsafe(s, d)
+        return
+    _fail("unsafe", u, "must be None, Boxes, NonFinite, Predicate or a union of them")

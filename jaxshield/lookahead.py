@@ -1,0 +1,138 @@
+"""Look-ahead: every action sequence of length ``depth``, one vectorised step per level.
+
+From a root state the tree is grown level by level. Level ``l`` holds ``A**l`` states;
+the next level steps the whole frontier once with each of the ``A`` actions, stacked
+along a new leading axis and flattened, so path ``i`` at level ``l`` is the action
+sequence whose digits in base ``A`` are ``i = a_1 + a_2·A + … + a_l·A**(l-1)``. Its
+first action is ``i % A`` and its ancestor at level ``j`` is ``i % A**j``: moving
+between levels needs a broadcast, never a gather. The whole tree costs
+``A + A² + … + A**depth`` model steps (``2**(depth+1) - 2`` for CartPole).
+
+A path is *safe* when none of its states ``s_1 … s_depth`` is unsafe; a path that ends
+naturally (gymnax ``is_terminated``) before ``depth`` is safe from there on, and a state
+is tested for unsafety before its termination. ``admissible[a]`` is true iff some safe
+path starts with ``a``.
+
+>>> import jax, jax.numpy as jnp
+>>> from jaxshield import make_env, Boxes
+>>> env, params = make_env("CartPole-v1")
+>>> _, state = env.reset_env(jax.random.key(0), params)
+>>> pole_right = Boxes(low=jnp.array([[-jnp.inf, -jnp.inf, 0.1, -jnp.inf]]),
+...                    high=jnp.array([[jnp.inf, jnp.inf, jnp.inf, jnp.inf]]))
+>>> admissible(env, params, state, pole_right, depth=4).tolist()
+[True, True]
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+from jaxshield.envs import model_step, num_actions, observe
+from jaxshield.safety import UnsafeSet, is_unsafe
+
+
+@struct.dataclass
+class Tree:
+    """The look-ahead tree from one root (levels ``1 … depth``; see the module doc).
+
+    ``obs[l-1]``, ``unsafe[l-1]``, ``terminated[l-1]`` and ``alive[l-1]`` describe level
+    ``l`` with ``A**l`` nodes; ``alive`` = reached with neither an unsafe state nor a
+    natural end on the way (the node itself included).
+    """
+
+    obs: tuple  # level l: [A**l, obs_dim]
+    unsafe: tuple  # level l: bool [A**l], this node entered U on a live path
+    terminated: tuple  # level l: bool [A**l]
+    alive: tuple  # level l: bool [A**l]
+    safe: jax.Array  # bool [A**depth]: the path through this leaf never enters U
+    admissible: jax.Array  # bool [A]
+
+
+def _tile(x: jax.Array, reps: int) -> jax.Array:
+    """``[F, ...] -> [reps·F, ...]`` with entry ``a·F + i`` equal to ``x[i]``."""
+    return jnp.broadcast_to(x[None], (reps, *x.shape)).reshape(reps * x.shape[0], *x.shape[1:])
+
+
+def _flatten_actions(x: jax.Array) -> jax.Array:
+    """``[A, F, ...] -> [A·F, ...]``: child ``a`` of node ``i`` lands at ``a·F + i``."""
+    return x.reshape(x.shape[0] * x.shape[1], *x.shape[2:])
+
+
+def expand(env, params, state, unsafe: UnsafeSet | None, depth: int) -> Tree:
+    """Grow the full look-ahead tree of ``depth`` levels from ``state``.
+
+    Args:
+      env, params: a supported gymnax environment (``make_env``).
+      state: the root ``EnvState`` (unbatched; ``vmap`` for many roots).
+      unsafe: the unsafe set (``None`` = empty).
+      depth: look-ahead depth ``n >= 0`` (static).
+
+    Returns:
+      A :class:`Tree`; for ``depth = 0`` its levels are empty and every action is
+      admissible.
+    """
+    if depth < 0:
+        raise ValueError(f"depth must be >= 0, got {depth}")
+    n_act = num_actions(env)
+    actions = jnp.arange(n_act)
+    step_frontier = jax.vmap(  # over actions, then over the frontier
+        jax.vmap(lambda s, a: model_step(env, params, s, a), in_axes=(0, None)),
+        in_axes=(None, 0),
+    )
+    check = jax.vmap(lambda o: is_unsafe(unsafe, o))
+
+    frontier = jax.tree.map(lambda x: jnp.asarray(x)[None], state)  # [1, ...]
+    alive = jnp.ones((1,), bool)
+    failed = jnp.zeros((1,), bool)
+    levels_obs, levels_unsafe, levels_term, levels_alive = [], [], [], []
+    for _ in range(depth):
+        nxt, _, term = step_frontier(frontier, actions)  # leaves [A, F, ...]
+        frontier = jax.tree.map(_flatten_actions, nxt)
+        term = _flatten_actions(term)
+        obs = jax.vmap(lambda s: observe(env, params, s))(frontier)
+        parent_alive = _tile(alive, n_act)
+        entered = parent_alive & check(obs)
+        failed = _tile(failed, n_act) | entered
+        alive = parent_alive & ~entered & ~term
+        levels_obs.append(obs)
+        levels_unsafe.append(entered)
+        levels_term.append(term)
+        levels_alive.append(alive)
+
+    safe = ~failed
+    if depth == 0:
+        mask = jnp.ones((n_act,), bool)
+    else:
+        mask = jnp.any(safe.reshape(-1, n_act), axis=0)
+    return Tree(
+        obs=tuple(levels_obs),
+        unsafe=tuple(levels_unsafe),
+        terminated=tuple(levels_term),
+        alive=tuple(levels_alive),
+        safe=safe,
+        admissible=mask,
+    )
+
+
+def admissible(env, params, state, unsafe: UnsafeSet | None, depth: int) -> jax.Array:
+    """``bool [A]``: action ``a`` starts some ``depth``-step path that avoids ``unsafe``.
+
+    A pure function of traced ``state``/``unsafe`` with static ``env``/``depth``:
+    ``jax.jit(admissible, static_argnums=(0, 4))`` compiles once per depth, and
+    ``jax.vmap`` over states (and unsafe sets) batches it. Unused tree levels are
+    dropped by XLA, so only the masks are materialised.
+    """
+    return expand(env, params, state, unsafe, depth).admissible
+
+
+def leaf_actions(num_actions: int, depth: int) -> jax.Array:
+    """``int [A**depth, depth]``: the action sequence of every leaf path (for plots)."""
+    idx = jnp.arange(num_actions**depth)
+    return jnp.stack([(idx // num_actions**j) % num_actions for j in range(depth)], axis=-1)
+
+
+def tree_steps(num_actions: int, depth: int) -> int:
+    """Model steps the tree costs: ``A + A² + … + A**depth``."""
+    return sum(num_actions**level for level in range(1, depth + 1))

@@ -1,0 +1,96 @@
+"""A functional ring buffer: the history of visited states and the DQN replay.
+
+The buffer is a pytree whose leaves are ``[capacity, ...]`` arrays plus two counters:
+``pos``, the logical write position (pushes minus rewinds, so it only ever goes back
+through :func:`rewind`), and ``size``, how many entries are stored. The physical slot
+of the next write is ``pos % capacity``; the entry of age ``k`` (``k = 1`` is the
+newest) sits in slot ``(pos - k) % capacity``. Rewinding ``k`` entries moves ``pos``
+back by ``k`` in O(1): the dropped entries are simply overwritten later.
+
+>>> import jax, jax.numpy as jnp
+>>> ring = init(jnp.zeros(()), capacity=3)
+>>> for x in range(5):
+...     ring = push(ring, jnp.float32(x))
+>>> int(ring.size), float(get(ring, 1)), float(get(ring, 3))
+(3, 4.0, 2.0)
+>>> float(get(rewind(ring, 1), 1))
+3.0
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+
+@struct.dataclass
+class Ring:
+    """Storage and counters of a ring buffer (see the module doc)."""
+
+    data: Any  # pytree, leaves [capacity, ...]
+    pos: jax.Array  # int32 [], logical write position
+    size: jax.Array  # int32 [], entries stored (<= capacity)
+
+    @property
+    def capacity(self) -> int:
+        return jax.tree.leaves(self.data)[0].shape[0]
+
+
+def init(example: Any, capacity: int) -> Ring:
+    """An empty buffer for items shaped like ``example`` (a pytree of arrays)."""
+    if not isinstance(capacity, int) or capacity < 1:
+        raise ValueError(f"ring capacity must be a positive int, got {capacity!r}")
+    data = jax.tree.map(
+        lambda x: jnp.zeros((capacity, *jnp.shape(x)), jnp.asarray(x).dtype), example
+    )
+    return Ring(data=data, pos=jnp.zeros((), jnp.int32), size=jnp.zeros((), jnp.int32))
+
+
+def push(ring: Ring, item: Any, where: jax.Array | bool = True) -> Ring:
+    """Write ``item`` as the newest entry, overwriting the oldest when full.
+
+    With ``where`` false the buffer is left as it was. The choice costs one row, not a
+    copy of the storage: inside a jitted loop (and under ``vmap``) prefer
+    ``push(ring, item, cond)`` over ``jnp.where(cond, push(ring, item), ring)``, which
+    selects between two whole buffers.
+    """
+    where = jnp.asarray(where, bool)
+    slot = ring.pos % ring.capacity
+    data = jax.tree.map(
+        lambda buf, x: buf.at[slot].set(jnp.where(where, x, buf[slot])), ring.data, item
+    )
+    grow = where.astype(ring.pos.dtype)
+    return ring.replace(
+        data=data, pos=ring.pos + grow, size=jnp.minimum(ring.size + grow, ring.capacity)
+    )
+
+
+def get(ring: Ring, age: jax.Array) -> Any:
+    """The entry of ``age`` ``(1 = newest … size)``; ages outside that are undefined."""
+    slot = (ring.pos - age) % ring.capacity
+    return jax.tree.map(lambda buf: buf[slot], ring.data)
+
+
+def rewind(ring: Ring, k: jax.Array) -> Ring:
+    """Drop the ``k`` newest entries (clamped to ``[0, size]``) by moving ``pos`` back."""
+    k = jnp.clip(jnp.asarray(k, jnp.int32), 0, ring.size)
+    return ring.replace(pos=ring.pos - k, size=ring.size - k)
+
+
+def clear(ring: Ring) -> Ring:
+    """Forget every entry (O(1))."""
+    return rewind(ring, ring.size)
+
+
+def sample(ring: Ring, key: jax.Array, batch: int) -> Any:
+    """``batch`` entries drawn uniformly with replacement from the stored ones.
+
+    Only stored entries are ever returned; on an empty buffer the result is undefined
+    (callers gate on ``size``).
+    """
+    age = jax.random.randint(key, (batch,), 1, jnp.maximum(ring.size, 1) + 1)
+    slot = (ring.pos - age) % ring.capacity
+    return jax.tree.map(lambda buf: buf[slot], ring.data)

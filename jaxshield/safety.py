@@ -1,0 +1,229 @@
+"""Unsafe sets: predicates on an observation vector, kept as data so they vmap.
+
+An unsafe set ``U`` answers one question, ``contains(obs) -> bool``. The main kind is
+:class:`Boxes`, ``K`` closed axis-aligned boxes stacked as ``low``/``high`` arrays of
+shape ``[K, obs_dim]``: because a box set is a pytree of arrays, random regions can be
+drawn per seed and the whole training run ``vmap``-ped over them. ``K = 0`` is the empty
+set. :class:`NonFinite` flags observations with NaN or inf, :class:`Predicate` wraps a
+user's ``jnp`` function, and :func:`union` combines any of them.
+
+>>> import jax.numpy as jnp
+>>> box = Boxes(low=jnp.array([[-jnp.inf, 0.1]]), high=jnp.array([[jnp.inf, 0.2]]))
+>>> bool(box.contains(jnp.array([0.0, 0.15]))), bool(box.contains(jnp.array([0.0, 0.3])))
+(True, False)
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import struct
+
+
+def _is_concrete(x) -> bool:
+    # Real arrays only: pytree unflattening also passes tracers, ShapeDtypeStructs
+    # (eval_shape) and ArgInfo placeholders (jit(...).lower), which have a shape too.
+    return isinstance(x, np.ndarray | jax.Array) and not isinstance(x, jax.core.Tracer)
+
+
+@struct.dataclass
+class Boxes:
+    """``K`` closed axis-aligned boxes; ``obs`` is unsafe if it lies in any of them.
+
+    Args:
+      low: ``[K, obs_dim]`` lower corners (``-inf`` = unbounded below).
+      high: ``[K, obs_dim]`` upper corners (``+inf`` = unbounded above).
+
+    Raises:
+      ValueError: shapes differ or are not 2-D, a bound is NaN, or ``low > high``.
+    """
+
+    low: jax.Array  # [K, obs_dim]
+    high: jax.Array  # [K, obs_dim]
+
+    def __post_init__(self):
+        # Validate only concrete user input; pytree unflattening under jit/vmap passes
+        # tracers or placeholders through here as well.
+        if not (_is_concrete(self.low) and _is_concrete(self.high)):
+            return
+        low, high = np.asarray(self.low), np.asarray(self.high)
+        # Leading batch axes (e.g. one box set per seed, from vmap) are allowed.
+        if low.ndim < 2 or high.ndim < 2:
+            raise ValueError(
+                f"Boxes: low and high must be 2-D [K, obs_dim] (or batched "
+                f"[..., K, obs_dim]), got shapes {low.shape} and {high.shape}"
+            )
+        if low.shape != high.shape:
+            raise ValueError(
+                f"Boxes: low and high must have the same shape, got {low.shape} and "
+                f"{high.shape}"
+            )
+        if np.isnan(low).any() or np.isnan(high).any():
+            raise ValueError("Boxes: bounds must not be NaN (use -inf/+inf for unbounded)")
+        bad = np.argwhere(low > high)
+        if bad.size:
+            k, d = bad[0][-2:]
+            raise ValueError(
+                f"Boxes: low > high in box {k}, dimension {d} "
+                f"({low[k, d]} > {high[k, d]}); every low must be <= its high"
+            )
+
+    @property
+    def num_boxes(self) -> int:
+        return self.low.shape[-2]
+
+    @property
+    def obs_dim(self) -> int:
+        return self.low.shape[-1]
+
+    def contains(self, obs: jax.Array) -> jax.Array:
+        """``obs [obs_dim] -> bool []``: inside at least one box (closed intervals)."""
+        inside = (obs >= self.low) & (obs <= self.high)  # [K, obs_dim]
+        return jnp.any(jnp.all(inside, axis=-1))
+
+    @classmethod
+    def empty(cls, obs_dim: int) -> Boxes:
+        """The empty set: no box at all (``K = 0``)."""
+        return cls(low=jnp.zeros((0, obs_dim)), high=jnp.zeros((0, obs_dim)))
+
+
+@struct.dataclass
+class NonFinite:
+    """Unsafe where any observation element is NaN or infinite."""
+
+    def contains(self, obs: jax.Array) -> jax.Array:
+        return ~jnp.all(jnp.isfinite(obs))
+
+
+@struct.dataclass
+class Predicate:
+    """A user's ``jnp`` predicate ``fn(obs [obs_dim]) -> bool []`` as an unsafe set."""
+
+    fn: Callable[[jax.Array], jax.Array] = struct.field(pytree_node=False)
+
+    def contains(self, obs: jax.Array) -> jax.Array:
+        return jnp.asarray(self.fn(obs), dtype=bool)
+
+
+@struct.dataclass
+class Union:
+    """The union of several unsafe sets."""
+
+    sets: tuple
+
+    def contains(self, obs: jax.Array) -> jax.Array:
+        if not self.sets:
+            return jnp.zeros((), bool)
+        return jnp.any(jnp.stack([s.contains(obs) for s in self.sets]))
+
+
+UnsafeSet = Boxes | NonFinite | Predicate | Union
+
+
+def union(*sets: UnsafeSet | None) -> UnsafeSet:
+    """Combine unsafe sets; box sets are merged into one ``Boxes`` (stacked rows).
+
+    ``None`` entries are skipped. With nothing left, an empty ``Union`` is returned.
+    """
+    flat = []
+    for s in sets:
+        if s is None:
+            continue
+        flat.extend(s.sets if isinstance(s, Union) else [s])
+    boxes = [s for s in flat if isinstance(s, Boxes)]
+    others = [s for s in flat if not isinstance(s, Boxes)]
+    merged = []
+    if boxes:
+        dims = {b.obs_dim for b in boxes}
+        if len(dims) > 1:
+            raise ValueError(f"union: box sets have different obs_dim {sorted(dims)}")
+        merged.append(
+            Boxes(
+                low=jnp.concatenate([b.low for b in boxes], axis=-2),
+                high=jnp.concatenate([b.high for b in boxes], axis=-2),
+            )
+        )
+    merged.extend(others)
+    return merged[0] if len(merged) == 1 else Union(sets=tuple(merged))
+
+
+def is_unsafe(unsafe: UnsafeSet | None, obs: jax.Array) -> jax.Array:
+    """``obs [obs_dim] -> bool []``; ``None`` is the empty set."""
+    if unsafe is None:
+        return jnp.zeros((), bool)
+    return unsafe.contains(obs)
+
+
+def random_boxes(
+    key: jax.Array,
+    k: int,
+    obs_low: jax.Array,
+    obs_high: jax.Array,
+    keepout_low: jax.Array,
+    keepout_high: jax.Array,
+    bounded: jax.Array,
+    min_width: jax.Array,
+    max_width: jax.Array,
+) -> Boxes:
+    """Draw ``k`` random boxes that never intersect the keep-out box (the start states).
+
+    Each box is bounded only in the dimensions where ``bounded`` is true (the others are
+    ``±inf``). One of its bounded dimensions is chosen at random and the box is placed
+    entirely to one side of the keep-out interval there, so no start state is inside.
+    In the other bounded dimensions its centre is uniform in ``[obs_low, obs_high]``.
+    Widths are uniform in ``[min_width, max_width]`` per dimension.
+
+    Args:
+      key: PRNG key.
+      k: number of boxes (static).
+      obs_low, obs_high: ``[obs_dim]`` range to place boxes in.
+      keepout_low, keepout_high: ``[obs_dim]`` region no box may touch.
+      bounded: ``bool [obs_dim]``; at least one true.
+      min_width, max_width: ``[obs_dim]`` box widths.
+
+    Returns:
+      ``Boxes`` with ``low``/``high`` of shape ``[k, obs_dim]``.
+
+    >>> import jax, jax.numpy as jnp
+    >>> b = random_boxes(jax.random.key(0), 3, -jnp.ones(2), jnp.ones(2), -0.1 * jnp.ones(2),
+    ...                  0.1 * jnp.ones(2), jnp.array([True, True]), 0.2 * jnp.ones(2),
+    ...                  0.4 * jnp.ones(2))
+    >>> b.low.shape
+    (3, 2)
+    """
+    if k < 0:
+        raise ValueError(f"random_boxes: k must be >= 0, got {k}")
+    if not isinstance(bounded, jax.core.Tracer) and not np.asarray(bounded, bool).any():
+        raise ValueError("random_boxes: at least one dimension must be bounded")
+    obs_low, obs_high = jnp.asarray(obs_low, float), jnp.asarray(obs_high, float)
+    keepout_low, keepout_high = jnp.asarray(keepout_low, float), jnp.asarray(keepout_high, float)
+    bounded = jnp.asarray(bounded, bool)
+    d = obs_low.shape[0]
+
+    k_width, k_centre, k_dim, k_side, k_gap = jax.random.split(key, 5)
+    width = jax.random.uniform(k_width, (k, d), minval=min_width, maxval=max_width)
+    centre = jax.random.uniform(k_centre, (k, d), minval=obs_low, maxval=obs_high)
+    low, high = centre - width / 2, centre + width / 2
+
+    # The separating dimension: uniform among bounded ones.
+    logits = jnp.where(bounded, 0.0, -jnp.inf)
+    sep = jax.random.categorical(k_dim, logits, shape=(k,))
+    sep_onehot = jax.nn.one_hot(sep, d, dtype=bool)  # [k, d]
+    above = jax.random.bernoulli(k_side, 0.5, (k, d))
+    room_above = jnp.maximum(obs_high - keepout_high - width, 0.0)
+    room_below = jnp.maximum(keepout_low - obs_low - width, 0.0)
+    gap = jax.random.uniform(k_gap, (k, d)) * jnp.where(above, room_above, room_below)
+    sep_low = jnp.where(above, keepout_high + gap, keepout_low - gap - width)
+    # Strictly outside the closed keep-out interval.
+    tiny = 1e-6 * (1.0 + jnp.abs(keepout_high - keepout_low))
+    sep_low = jnp.where(above, jnp.maximum(sep_low, keepout_high + tiny), sep_low)
+    sep_high = jnp.where(above, sep_low + width, jnp.minimum(sep_low + width, keepout_low - tiny))
+    low = jnp.where(sep_onehot, sep_low, low)
+    high = jnp.where(sep_onehot, sep_high, high)
+
+    low = jnp.where(bounded, low, -jnp.inf)
+    high = jnp.where(bounded, high, jnp.inf)
+    return Boxes(low=low, high=high)

@@ -1,0 +1,158 @@
+"""The shield's decision: which action to take, or where to go when none is safe.
+
+Given the look-ahead mask, the current state's banned actions and the Q-values, one
+agent decision (DESIGN §2) is:
+
+1. ``allowed = admissible & ~banned``.
+2. If some action is allowed: ε-greedy on Q restricted to ``allowed``.
+3. Else (a *dead end*), by mode: ``"backtrack"`` returns to a visited state at least
+   ``thresh`` steps back (see :func:`backtrack`), or resets when the history is too
+   short; ``"reset"`` reverts to an initial state; ``"mask"`` takes the unshielded
+   choice anyway; ``"none"`` never looks ahead, so never meets a dead end.
+
+The random numbers drawn do not depend on the mode, so with nothing unsafe every mode
+takes exactly the actions of ``"none"``.
+
+>>> import jax, jax.numpy as jnp
+>>> d = decide("backtrack", jax.random.key(0), jnp.array([1.0, 2.0]),
+...            admissible=jnp.array([True, False]), banned=jnp.array([False, False]),
+...            epsilon=0.0, can_backtrack=True)
+>>> int(d.action), bool(d.intervention), bool(d.dead_end)
+(0, True, False)
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+from jaxshield import ring
+
+SHIELD_MODES = ("none", "mask", "reset", "backtrack")
+
+
+@struct.dataclass
+class Transition:
+    """One replay entry."""
+
+    obs: jax.Array  # [obs_dim] what the agent saw (finite)
+    action: jax.Array  # int32 []
+    reward: jax.Array  # float32 []
+    next_obs: jax.Array  # [obs_dim] (finite; zeros where the agent saw NaN)
+    done: jax.Array  # bool [], no bootstrap from next_obs
+
+
+@struct.dataclass
+class Visit:
+    """One history entry: a visited state, what was done there, what is banned there."""
+
+    state: Any  # gymnax EnvState
+    obs: jax.Array  # [obs_dim] the agent's observation of it
+    action: jax.Array  # int32 [] the action taken from it
+    banned: jax.Array  # bool [A] actions banned there when it was left
+    replay_pos: jax.Array  # int32 [] the replay's write position before its transition
+    episode_return: jax.Array = 0.0  # float32 [] the episode's return on arrival here
+
+
+@struct.dataclass
+class Decision:
+    """What one decision does (all scalars)."""
+
+    action: jax.Array  # int32, the action for the real step (when ``step``)
+    step: jax.Array  # bool, take a real environment step
+    backtrack: jax.Array  # bool, return to a visited state
+    reset: jax.Array  # bool, revert to an initial state
+    dead_end: jax.Array  # bool, no allowed action
+    intervention: jax.Array  # bool, the shield changed the agent's choice
+
+
+def epsilon_greedy(key: jax.Array, q: jax.Array, allowed: jax.Array, epsilon) -> jax.Array:
+    """ε-greedy over the ``allowed`` actions: ``q [A], allowed bool [A] -> int32 []``.
+
+    With probability ε a uniform allowed action, else the allowed argmax of ``q``. With
+    every action allowed it is the plain ε-greedy choice, for the same key.
+    """
+    k_explore, k_pick = jax.random.split(key)
+    greedy = jnp.argmax(jnp.where(allowed, q, -jnp.inf))
+    logits = jnp.where(allowed, 0.0, -jnp.inf)
+    uniform = jax.random.categorical(k_pick, logits)
+    explore = jax.random.uniform(k_explore) < epsilon
+    return jnp.where(explore, uniform, greedy).astype(jnp.int32)
+
+
+def decide(
+    mode: str,
+    key: jax.Array,
+    q: jax.Array,
+    admissible: jax.Array,
+    banned: jax.Array,
+    epsilon,
+    can_backtrack: jax.Array,
+) -> Decision:
+    """One shield decision (module doc). ``mode`` is static.
+
+    Args:
+      mode: one of :data:`SHIELD_MODES`.
+      key: PRNG key for the ε-greedy choice.
+      q: ``[A]`` Q-values of the current observation.
+      admissible: ``bool [A]`` from the look-ahead (ignored by ``"none"``).
+      banned: ``bool [A]`` actions banned at this state by earlier backtracks.
+      epsilon: exploration rate.
+      can_backtrack: the history holds at least ``thresh`` states and the episode's
+        backtrack budget is not spent.
+    """
+    if mode not in SHIELD_MODES:
+        raise ValueError(f"shield mode {mode!r} unknown; allowed: {', '.join(SHIELD_MODES)}")
+    everything = jnp.ones_like(admissible, bool)
+    free = epsilon_greedy(key, q, everything, epsilon)
+    no = jnp.zeros((), bool)
+    if mode == "none":
+        return Decision(free, jnp.ones((), bool), no, no, no, no)
+
+    allowed = admissible & ~banned
+    dead_end = ~jnp.any(allowed)
+    shielded = epsilon_greedy(key, q, allowed, epsilon)
+    if mode == "mask":
+        action = jnp.where(dead_end, free, shielded)
+        return Decision(action, jnp.ones((), bool), no, no, dead_end, action != free)
+    intervention = ~dead_end & (shielded != free)
+    if mode == "reset":
+        return Decision(shielded, ~dead_end, no, dead_end, dead_end, intervention)
+    back = dead_end & can_backtrack
+    return Decision(shielded, ~dead_end, back, dead_end & ~back, dead_end, intervention)
+
+
+def backtrack_age(key: jax.Array, size: jax.Array, thresh: int) -> jax.Array:
+    """An age uniform in ``[thresh, size]`` (``size >= thresh`` is the caller's check)."""
+    return jax.random.randint(key, (), thresh, jnp.maximum(size, thresh) + 1)
+
+
+def backtrack(
+    key: jax.Array, history: ring.Ring, replay: ring.Ring, thresh: int, fail_reward
+) -> tuple[Visit, jax.Array, ring.Ring, ring.Ring, Transition]:
+    """Return to a visited state chosen uniformly at least ``thresh`` steps back.
+
+    The state of age ``k`` is taken from the history; it and everything newer are
+    dropped from the history, and every replay entry pushed since it was visited is
+    dropped from the replay (both by moving the write pointer back). The caller
+    restores the environment to ``visit.state`` with ``banned = visit.banned`` plus
+    ``visit.action``, and pushes ``penalty`` so that ``Q(s_-k, a_-k)`` is recalculated.
+
+    Returns:
+      ``(visit, k, history, replay, penalty)``.
+    """
+    age = backtrack_age(key, history.size, thresh)
+    visit = ring.get(history, age)
+    history = ring.rewind(history, age)
+    replay = ring.rewind(replay, replay.pos - visit.replay_pos)
+    penalty = Transition(
+        obs=visit.obs,
+        action=visit.action,
+        reward=jnp.asarray(fail_reward, jnp.float32),
+        next_obs=visit.obs,
+        done=jnp.ones((), bool),
+    )
+    return visit, age, history, replay, penalty

@@ -1,0 +1,25 @@
+#!/usr/bin/env bash
+# One entry point for a fresh machine with Python 3.11:
+#   bash run.sh reproduce [args]   reproduce the paper's figures (results/paper/)
+#   bash run.sh test [args]        run the test suite (python -m pytest)
+#   bash run.sh bench [args]       run the benchmarks
+# The first call creates .venv and installs the package with its test extras.
+set -euo pipefail
+cd "$(dirname "$0")"
+PY=${PYTHON:-python3.11}
+command -v "$PY" >/dev/null 2>&1 || PY=python3
+if [ ! -x .venv/bin/python ]; then
+  "$PY" -m venv .venv
+  .venv/bin/python -m pip install -q --upgrade pip
+fi
+if ! .venv/bin/python -c "import jaxshield, pytest, gymnasium" >/dev/null 2>&1; then
+  .venv/bin/python -m pip install -q -e ".[test]"
+fi
+cmd=${1:-test}
+shift || true
+case "$cmd" in
+  reproduce) exec .venv/bin/python experiments/reproduce_paper.py "$@" ;;
+  test) exec .venv/bin/python -m pytest "$@" ;;
+  bench) exec .venv/bin/python experiments/bench_lookahead.py "$@" ;;
+  *) echo "run.sh: unknown command '$cmd' (use reproduce, test or bench)" >&2; exit 2 ;;
+esac
