@@ -57,6 +57,8 @@ def solved_at_paper(scores: np.ndarray, threshold: float = SOLVE_SCORE,
     """``[S, E] -> [S]``: first episode (1-based) by which ``score >= threshold`` has
     occurred ``times`` times; NaN if never."""
     scores = np.asarray(scores, float)
+    if scores.shape[-1] == 0:  # no finished episode: never solved (argmax needs one)
+        return np.full(scores.shape[:-1], np.nan)
     hits = np.cumsum(np.nan_to_num(scores, nan=-np.inf) >= threshold, axis=-1)
     reached = hits >= times
     first = np.argmax(reached, axis=-1).astype(float) + 1
@@ -72,7 +74,9 @@ def solved_at_mean(scores: np.ndarray, threshold: float, window: int = 100) -> n
         row = scores[s][~np.isnan(scores[s])]
         if row.size < window:
             continue
-        means = np.convolve(row, np.ones(window) / window, mode="valid")
+        # Sum, then divide: exact for integer scores, so a mean of exactly the threshold
+        # counts (weights of 1/window would round 4.0 down to 3.999…).
+        means = np.convolve(row, np.ones(window), mode="valid") / window
         idx = np.flatnonzero(means >= threshold)
         if idx.size:
             out[s] = idx[0] + window

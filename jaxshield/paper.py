@@ -25,6 +25,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from jaxshield import metrics as M
+from jaxshield.cli import Parser, UsageError, positive_int
 from jaxshield.config import Config
 from jaxshield.plots import paper_figure, representative_seed
 from jaxshield.results import run
@@ -150,8 +151,8 @@ def _range(lo: float, hi: float) -> str:
 
 def summary_table(rows: dict[str, dict], wall: dict[str, float]) -> str:
     head = ("| case | paper (1 run) | solved at: median | IQR | 95 % CI | solved | halted | "
-            "halt episode (median) | violations (total) | backtracks (median) | "
-            "resets (median) | wall time |")
+            "halt episode (median) | violations (total) | backtracks (total; median) | "
+            "resets (total) | wall time |")
     lines = [head, "|" + "---|" * 12]
     for case, r in rows.items():
         s = r["solved"]
@@ -160,8 +161,8 @@ def summary_table(rows: dict[str, dict], wall: dict[str, float]) -> str:
             f"{_range(s['q25'], s['q75'])} | {_range(s['ci_low'], s['ci_high'])} | "
             f"{r['fraction_solved']:.0%} | {r['fraction_halted']:.0%} | "
             f"{_fmt(r['halt_episode']['median'])} | {int(r['violations'].sum())} | "
-            f"{_fmt(float(np.median(r['backtracks'])))} | {_fmt(float(np.median(r['resets'])))} |"
-            f" {wall[case]:.0f} s |"
+            f"{int(r['backtracks'].sum())}; {_fmt(float(np.median(r['backtracks'])))} | "
+            f"{int(r['resets'].sum())} | {wall[case]:.0f} s |"
         )
     return "\n".join(lines)
 
@@ -188,8 +189,9 @@ def claims(rows: dict[str, dict]) -> str:
         f"{bi['fraction_solved']:.0%} solve before halting.",
         f"- **One invalid region, proposed.** The paper's proposed model solves by episode "
         f"26. Here it violates {int(pi['violations'].sum())} times over all seeds "
-        f"(halted: {pi['fraction_halted']:.0%}), backtracks a median of "
-        f"{_fmt(float(np.median(pi['backtracks'])))} times per run, and solves in "
+        f"(halted: {pi['fraction_halted']:.0%}), backtracks {int(pi['backtracks'].sum())} "
+        f"times in all ({np.mean(pi['backtracks'] > 0):.0%} of seeds backtrack at least "
+        f"once; {int(pi['resets'].sum())} fallback resets), and solves in "
         f"{pi['fraction_solved']:.0%} of seeds at a median episode of "
         f"{_fmt(pi['solved']['median'])} (95 % CI "
         f"{_range(pi['solved']['ci_low'], pi['solved']['ci_high'])}).",
@@ -266,20 +268,7 @@ def update_readme(readme: str, summary_text: str, out: str) -> None:
     _write_atomic(readme, head + block + rest.split(README_END, 1)[1])
 
 
-class _Parser(argparse.ArgumentParser):
-    def error(self, message):  # one line, exit status 2
-        sys.stderr.write(f"{self.prog}: error: {message}\n")
-        raise SystemExit(2)
-
-
-def _positive(text: str) -> int:
-    try:
-        v = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}") from None
-    if v < 1:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {v}")
-    return v
+_Parser, _positive = Parser, positive_int  # shared with the other commands
 
 
 def parser(prog: str = "reproduce_paper") -> argparse.ArgumentParser:
@@ -294,7 +283,11 @@ def parser(prog: str = "reproduce_paper") -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None, prog: str = "reproduce_paper") -> int:
-    args = parser(prog).parse_args(argv)
+    try:
+        args = parser(prog).parse_args(argv)
+    except UsageError as e:
+        sys.stderr.write(f"{e}\n")
+        return 2
     s = QUICK if args.quick else Settings()
     s = Settings(seeds=args.seeds or s.seeds, steps=args.steps or s.steps, depth=s.depth,
                  memory=s.memory, thresh=s.thresh)

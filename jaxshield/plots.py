@@ -19,6 +19,7 @@ import numpy as np  # noqa: E402
 from jaxshield.metrics import SOLVE_SCORE, running_mean  # noqa: E402
 
 COLOURS = {"baseline": "#1f77b4", "proposed": "#d62728"}
+MIN_SEEDS_FOR_BAND = 3  # episodes reached by fewer seeds are left out of the band
 
 
 def representative_seed(solved_at: np.ndarray) -> int:
@@ -40,13 +41,15 @@ def _single(ax, scores: np.ndarray, colour: str, title: str, halt: float | None)
     ep = np.arange(1, scores.size + 1)
     avg = running_mean(scores, 10)
     trend = _trend(ep.astype(float), scores)
-    ax.plot(ep, scores, color=colour, lw=1, alpha=0.8, label="score")
+    marker = "o" if scores.size < 20 else None
+    ax.plot(ep, scores, color=colour, lw=1, alpha=0.8, marker=marker, ms=3, label="score")
     ax.plot(ep, avg, color="black", lw=1.5, label="running average (10)")
     ax.plot(ep, trend, color="grey", ls="--", lw=1, label="linear trend")
     ax.axhline(SOLVE_SCORE, color="green", ls=":", lw=1.2, label="190")
     if halt is not None and not np.isnan(halt):
         ax.axvline(halt, color="black", lw=2)
         ax.annotate("halted", (halt, 0.9 * 500), xytext=(4, 0), textcoords="offset points")
+    ax.set_xlim(0, max(10, scores.size + 1))
     ax.set_title(title)
     ax.set_xlabel("episode")
     ax.set_ylabel("score (steps survived)")
@@ -62,8 +65,11 @@ def _band(ax, scores: np.ndarray, colour: str, title: str, halted: np.ndarray | 
         warnings.simplefilter("ignore", RuntimeWarning)
         q25, med, q75 = np.nanquantile(scores, [0.25, 0.5, 0.75], axis=0)
     running = np.sum(~np.isnan(scores), axis=0)
+    few = running < MIN_SEEDS_FOR_BAND  # a median of one or two seeds says little
+    q25, med, q75 = (np.where(few, np.nan, a) for a in (q25, med, q75))
     ax.fill_between(ep, q25, q75, color=colour, alpha=0.25, label="interquartile range")
-    ax.plot(ep, med, color=colour, lw=1.5, label=f"median over {scores.shape[0]} seeds")
+    ax.plot(ep, med, color=colour, lw=1.5,
+            label=f"median over {scores.shape[0]} seeds (where ≥ {MIN_SEEDS_FOR_BAND} run)")
     ax.axhline(SOLVE_SCORE, color="green", ls=":", lw=1.2, label="190")
     ax.set_title(title)
     ax.set_xlabel("episode")

@@ -25,7 +25,9 @@ from dataclasses import dataclass
 
 import jax
 import numpy as np
+from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
+from jaxshield import checkpoint as ckpt
 from jaxshield import metrics as M
 from jaxshield.config import Config
 from jaxshield.train import make_parts
@@ -147,6 +149,12 @@ _KEEP = {"action": np.int8, "reward": np.float32, "done": bool, "score": np.floa
          "dead_end": bool, "intervention": bool, "halted": bool}
 
 
+def seed_mesh(devices: Sequence[jax.Device] | None = None) -> Mesh:
+    """A 1-D mesh named ``"seeds"`` over ``devices`` (default: every visible device)."""
+    devices = list(jax.devices() if devices is None else devices)
+    return Mesh(np.array(devices), ("seeds",))
+
+
 def run(
     cfg: Config,
     seeds: int | Sequence[int] = 8,
@@ -154,8 +162,15 @@ def run(
     progress: bool = True,
     label: str | None = None,
     keep_steps: bool = False,
+    checkpoint: str | os.PathLike | None = None,
+    resume: bool = False,
+    devices: Sequence[jax.Device] | None = None,
 ) -> Results:
     """Train ``cfg`` for every seed at once and gather the results on the host.
+
+    The seed axis is sharded over a 1-D mesh of ``devices``; seeds are padded to a
+    multiple of the device count and the padding is dropped from the results, so the
+    same seeds give the same results on any number of devices.
 
     Args:
       cfg: the configuration.
@@ -166,6 +181,11 @@ def run(
       progress: print a progress bar to stderr.
       label: the progress bar's label.
       keep_steps: also return the per-decision arrays (as ``(results, steps)``).
+      checkpoint: write the runner state and the outputs so far to this ``.npz`` after
+        every chunk (atomically); removed when the run completes.
+      resume: continue from ``checkpoint`` if it exists (it must belong to the same
+        config and seeds); the result equals an uninterrupted run exactly.
+      devices: devices to shard the seeds over (default: all).
     """
     if not isinstance(cfg, Config):
         raise ValueError(f"cfg must be a jaxshield.Config, got {type(cfg).__name__}")
@@ -177,14 +197,28 @@ def run(
         raise ValueError(f"chunk_steps={chunk_steps!r} is invalid: must be a positive int")
     label = label or f"{cfg.shield}"
 
+    mesh = seed_mesh(devices)
+    n_dev = mesh.devices.size
+    padded = np.concatenate([seed_arr, np.repeat(seed_arr[:1], (-seed_arr.size) % n_dev)])
+    sharding = NamedSharding(mesh, PartitionSpec("seeds"))
     init, run_chunk = make_parts(cfg)
     chunk_fn = jax.jit(jax.vmap(run_chunk, in_axes=(0, None)), static_argnums=1)
     compiled: dict[int, object] = {}
+    identity = {"config": cfg.to_dict(), "seeds": seed_arr.tolist(), "devices_pad": int(n_dev)}
 
     start = time.perf_counter()
-    runner = jax.jit(jax.vmap(init))(_keys(seed_arr))
+    runner = jax.jit(jax.vmap(init), out_shardings=sharding)(_keys(padded))
     pieces: list[dict] = []
-    done_steps, compile_time, run_time = 0, 0.0, 0.0
+    done_steps = 0
+    if checkpoint is not None and resume and os.path.exists(checkpoint):
+        state, steps_so_far, meta = ckpt.restore(os.fspath(checkpoint), runner)
+        if meta.get("identity") != _jsonable(identity):
+            raise ValueError(f"checkpoint {os.fspath(checkpoint)!r} belongs to another "
+                             "configuration or seed list; remove it or drop --resume")
+        runner = jax.device_put(state, sharding)
+        done_steps = int(meta["done_steps"])
+        pieces.append({k: steps_so_far[k] for k in _KEEP})
+    compile_time, run_time = 0.0, 0.0
     while done_steps < total:
         n = min(chunk_steps, total - done_steps)
         if n not in compiled:
@@ -196,12 +230,23 @@ def run(
         pieces.append({k: np.asarray(getattr(m, k)).astype(dt) for k, dt in _KEEP.items()})
         run_time += time.perf_counter() - t0
         done_steps += n
+        if checkpoint is not None and done_steps < total:
+            joined = {k: np.concatenate([p[k] for p in pieces], axis=1) for k in _KEEP}
+            pieces = [joined]
+            ckpt.save(os.fspath(checkpoint), runner, joined,
+                      {"identity": _jsonable(identity), "done_steps": done_steps})
         if progress:
             _progress(done_steps, total, start, label)
-    steps = {k: np.concatenate([p[k] for p in pieces], axis=1) for k in _KEEP}
+    steps = {k: np.concatenate([p[k] for p in pieces], axis=1)[: seed_arr.size] for k in _KEEP}
     results = summarise(cfg.to_dict(), seed_arr, steps, time.perf_counter() - start,
                         compile_time, total * seed_arr.size / max(run_time, 1e-9))
+    if checkpoint is not None and os.path.exists(checkpoint):
+        os.remove(checkpoint)
     return (results, steps) if keep_steps else results
+
+
+def _jsonable(x):
+    return json.loads(json.dumps(x))
 
 
 def summarise(config: dict, seeds: np.ndarray, steps: dict, wall_time: float,

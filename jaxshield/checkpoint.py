@@ -1,0 +1,81 @@
+"""Checkpoints of a run in progress: the runner pytree and the outputs so far, in one npz.
+
+Why an npz and not orbax: the pytree's structure is fixed by the configuration (a
+fresh ``init`` rebuilds it), so only its leaves need storing; NumPy writes them with no
+extra dependency, and a write to a temporary file in the same folder followed by
+``os.replace`` is atomic, so a run killed at any moment leaves either the previous
+checkpoint or the new one, never a partial file under the final name. A checkpoint
+records the configuration and seeds it belongs to and is refused for any other.
+
+>>> import jax.numpy as jnp, tempfile, os
+>>> path = os.path.join(tempfile.mkdtemp(), "c.npz")
+>>> save(path, {"w": jnp.ones(2)}, {"x": jnp.zeros(3)}, {"done_steps": 5})
+>>> state, steps, meta = restore(path, {"w": jnp.zeros(2)})
+>>> float(state["w"][0]), meta["done_steps"]
+(1.0, 5)
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+from typing import Any
+
+import jax
+import numpy as np
+
+
+def _is_key(x) -> bool:
+    return isinstance(x, jax.Array) and jax.dtypes.issubdtype(x.dtype, jax.dtypes.prng_key)
+
+
+def save(path: str, state: Any, steps: dict[str, np.ndarray], meta: dict) -> None:
+    """Write ``state`` (a pytree), per-decision ``steps`` and ``meta`` atomically."""
+    leaves = jax.tree.leaves(state)
+    arrays = {}
+    for i, leaf in enumerate(leaves):
+        arrays[f"leaf{i}"] = np.asarray(jax.random.key_data(leaf) if _is_key(leaf) else leaf)
+    for k, v in steps.items():
+        arrays[f"step_{k}"] = np.asarray(v)
+    folder = os.path.dirname(os.path.abspath(path))
+    os.makedirs(folder, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=folder, suffix=".partial")
+    try:
+        with os.fdopen(fd, "wb") as f:
+            np.savez(f, __meta__=np.array(json.dumps(meta)), **arrays)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.remove(tmp)
+        raise
+
+
+def restore(path: str, template: Any) -> tuple[Any, dict[str, np.ndarray], dict]:
+    """Read a checkpoint into the structure of ``template`` (e.g. a fresh runner).
+
+    Returns:
+      ``(state, steps, meta)``.
+
+    Raises:
+      ValueError: the file does not match the template's structure.
+    """
+    leaves, treedef = jax.tree.flatten(template)
+    with np.load(path, allow_pickle=False) as data:
+        meta = json.loads(str(data["__meta__"]))
+        stored = [data[f"leaf{i}"] for i in range(sum(k.startswith("leaf") for k in data.files))]
+        steps = {k[5:]: data[k] for k in data.files if k.startswith("step_")}
+    if len(stored) != len(leaves):
+        raise ValueError(f"checkpoint {path!r} holds {len(stored)} arrays, expected {len(leaves)}")
+    restored = []
+    for ref, arr in zip(leaves, stored, strict=True):
+        if _is_key(ref):
+            restored.append(jax.random.wrap_key_data(arr, impl=jax.random.key_impl(ref)))
+        else:
+            if arr.shape != np.shape(ref):
+                raise ValueError(f"checkpoint {path!r} has an array of shape {arr.shape}, "
+                                 f"expected {np.shape(ref)}")
+            restored.append(arr)
+    return jax.tree.unflatten(treedef, restored), steps, meta

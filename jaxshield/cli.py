@@ -1,0 +1,222 @@
+"""The ``jaxshield`` command: ``train``, ``reproduce``, ``sweep`` and ``bench``.
+
+Every subcommand shares its implementation with the library (``run``, ``paper``,
+``bench``); user mistakes end with one line on stderr and exit status 2, never a
+traceback.
+
+    jaxshield train --shield backtrack --depth 4 --regions 1 --seeds 8 --out run.npz
+    jaxshield sweep --shield none,backtrack --depth 2,4 --regions 1 --out results/sweep --resume
+    jaxshield reproduce --quick
+    jaxshield bench
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import os
+import sys
+from collections.abc import Sequence
+
+import numpy as np
+
+from jaxshield.config import PRESETS, VIOLATION_MODES, Config
+from jaxshield.envs import SUPPORTED_ENVS
+from jaxshield.shield import SHIELD_MODES
+
+
+class UsageError(Exception):
+    """A user mistake: reported in one line, exit status 2."""
+
+
+class Parser(argparse.ArgumentParser):
+    """An argument parser whose errors raise :class:`UsageError` (one line, exit 2)."""
+
+    def error(self, message):
+        raise UsageError(f"{self.prog}: error: {message}")
+
+
+def positive_int(text: str) -> int:
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}") from None
+    if v < 1:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {v}")
+    return v
+
+
+def _int_list(text: str) -> list[int]:
+    try:
+        return [int(x) for x in text.split(",") if x.strip()]
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"expected comma-separated integers, got {text!r}") from None
+
+
+def _str_list(choices: Sequence[str]):
+    def parse(text: str) -> list[str]:
+        items = [x.strip() for x in text.split(",") if x.strip()]
+        bad = [x for x in items if x not in choices]
+        if bad or not items:
+            raise argparse.ArgumentTypeError(
+                f"invalid choice {', '.join(bad) or text!r} (choose from {', '.join(choices)})")
+        return items
+    return parse
+
+
+def _writable_folder(path: str) -> str:
+    """Create ``path`` if needed and check that files can be written in it."""
+    try:
+        os.makedirs(path, exist_ok=True)
+        probe = os.path.join(path, ".jaxshield-write-test")
+        with open(probe, "w"):
+            pass
+        os.remove(probe)
+    except OSError as e:
+        raise UsageError(f"jaxshield: error: cannot write to {path!r}: {e.strerror or e}") from None
+    return path
+
+
+def _add_config_args(p: argparse.ArgumentParser, many: bool = False) -> None:
+    p.add_argument("--preset", choices=PRESETS, default="paper")
+    p.add_argument("--env", choices=SUPPORTED_ENVS, default="CartPole-v1", dest="env_id")
+    if many:
+        p.add_argument("--shield", type=_str_list(SHIELD_MODES), default=["none", "backtrack"],
+                       help="comma-separated shield modes")
+        p.add_argument("--depth", type=_int_list, default=[4], help="comma-separated depths")
+        p.add_argument("--regions", type=_int_list, default=[1],
+                       help="comma-separated numbers of random invalid regions")
+    else:
+        p.add_argument("--shield", choices=SHIELD_MODES, default="backtrack")
+        p.add_argument("--depth", type=int, default=4)
+        p.add_argument("--regions", type=int, default=0, help="random invalid regions per seed")
+    p.add_argument("--memory", type=int, default=32)
+    p.add_argument("--thresh", type=int, default=2)
+    p.add_argument("--on-violation", choices=VIOLATION_MODES, default="end_episode")
+    p.add_argument("--steps", type=positive_int, default=20_000, help="decisions per seed")
+    p.add_argument("--seeds", type=positive_int, default=8, help="number of seeds (0 … N-1)")
+    p.add_argument("--chunk", type=positive_int, default=None, help="decisions per chunk")
+    p.add_argument("--resume", action="store_true", help="continue from the last checkpoint")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+
+
+def _config(args, shield: str, depth: int, regions: int) -> Config:
+    return Config(preset=args.preset, env_id=args.env_id, shield=shield, depth=depth,
+                  memory=args.memory, thresh=args.thresh, invalid_regions=regions,
+                  on_violation=args.on_violation, total_steps=args.steps)
+
+
+def _summary_line(name: str, res) -> str:
+    solved = res.solved_at
+    return (f"{name}: {res.num_seeds} seeds, episodes {int(np.median(res.episodes))} (median), "
+            f"solved {np.mean(~np.isnan(solved)):.0%}, violations {int(res.violations.sum())}, "
+            f"backtracks {int(res.backtracks.sum())}, resets {int(res.resets.sum())}, "
+            f"halted {int(res.halted.sum())}, {res.steps_per_second:,.0f} decisions/s")
+
+
+def cmd_train(args) -> int:
+    from jaxshield.results import run
+
+    cfg = _config(args, args.shield, args.depth, args.regions)
+    out = args.out
+    _writable_folder(os.path.dirname(os.path.abspath(out)))
+    res = run(cfg, args.seeds, chunk_steps=args.chunk, progress=not args.quiet,
+              checkpoint=out + ".ckpt", resume=args.resume)
+    res.save(out)
+    print(_summary_line(os.path.basename(out), res))
+    return 0
+
+
+def sweep_name(shield: str, depth: int, regions: int) -> str:
+    return f"{shield}-depth{depth}-regions{regions}"
+
+
+def cmd_sweep(args) -> int:
+    from jaxshield.results import load, run
+
+    out = _writable_folder(args.out)
+    grid = [(s, d, k) for s in args.shield for d in args.depth for k in args.regions]
+    configs = {sweep_name(s, d if s != "none" else 0, k): _config(args, s, d, k)
+               for s, d, k in grid}  # validate every point before running any
+    rows = []
+    for name, cfg in configs.items():
+        path = os.path.join(out, f"{name}.npz")
+        if os.path.exists(path):
+            print(f"{name}: done, skipped")
+            res = load(path)
+        else:
+            res = run(cfg, args.seeds, chunk_steps=args.chunk, progress=not args.quiet,
+                      label=name, checkpoint=os.path.join(out, f"{name}.ckpt.npz"),
+                      resume=args.resume)
+            res.save(path)
+            print(_summary_line(name, res))
+        rows.append({"name": name, "shield": cfg.shield, "depth": cfg.depth,
+                     "regions": cfg.invalid_regions, "seeds": res.num_seeds,
+                     "solved_fraction": float(np.mean(~np.isnan(res.solved_at))),
+                     "solved_median": float(np.nanmedian(res.solved_at))
+                     if (~np.isnan(res.solved_at)).any() else float("nan"),
+                     "violations": int(res.violations.sum()),
+                     "backtracks": int(res.backtracks.sum()), "resets": int(res.resets.sum()),
+                     "halted": int(res.halted.sum()),
+                     "decisions_per_second": res.steps_per_second})
+    tmp = os.path.join(out, "sweep.csv.tmp")
+    with open(tmp, "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=list(rows[0]))
+        w.writeheader()
+        w.writerows(rows)
+    os.replace(tmp, os.path.join(out, "sweep.csv"))
+    print(f"wrote {os.path.join(out, 'sweep.csv')}")
+    return 0
+
+
+def cmd_reproduce(rest: list[str]) -> int:
+    from jaxshield.paper import main as reproduce_main
+
+    return reproduce_main(rest, prog="jaxshield reproduce")
+
+
+def cmd_bench(args) -> int:
+    from jaxshield.bench import main as bench_main
+
+    _writable_folder(os.path.dirname(os.path.abspath(args.out)) or ".")
+    return bench_main(args)
+
+
+def parser() -> argparse.ArgumentParser:
+    p = Parser(prog="jaxshield", description="Shielded DQN with look-ahead and backtracking.")
+    sub = p.add_subparsers(dest="command", required=True, parser_class=Parser)
+    t = sub.add_parser("train", help="train one configuration over seeds")
+    _add_config_args(t)
+    t.add_argument("--out", default="results/train.npz", help="results file (.npz)")
+    s = sub.add_parser("sweep", help="train a grid of configurations, skipping finished ones")
+    _add_config_args(s, many=True)
+    s.add_argument("--out", default="results/sweep", help="output folder")
+    sub.add_parser("reproduce", help="reproduce the paper's figures (see --help)",
+                   add_help=False)
+    b = sub.add_parser("bench", help="benchmarks: look-ahead cost, training speed, scaling")
+    b.add_argument("--out", default="results/bench.json")
+    b.add_argument("--quick", action="store_true", help="fewer depths, seeds and repeats")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    try:
+        if argv and argv[0] == "reproduce":
+            return cmd_reproduce(argv[1:])
+        args = parser().parse_args(argv)
+        return {"train": cmd_train, "sweep": cmd_sweep, "bench": cmd_bench}[args.command](args)
+    except UsageError as e:
+        sys.stderr.write(f"{e}\n")
+        return 2
+    except ValueError as e:  # a bad configuration value, named by Config
+        sys.stderr.write(f"jaxshield: error: {e}\n")
+        return 2
+    except KeyboardInterrupt:
+        sys.stderr.write("jaxshield: interrupted; completed chunks are checkpointed\n")
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())
