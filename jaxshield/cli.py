@@ -177,9 +177,9 @@ def cmd_reproduce(rest: list[str]) -> int:
 
 
 def cmd_bench(args) -> int:
+    _writable_folder(os.path.dirname(os.path.abspath(args.out)))
     from jaxshield.bench import main as bench_main
 
-    _writable_folder(os.path.dirname(os.path.abspath(args.out)) or ".")
     return bench_main(args)
 
 

@@ -1,0 +1,201 @@
+"""The studies beyond the paper, end to end: each ``--quick`` run through its ``main()``.
+
+Each test checks that the files appear, that the summary's table has the expected rows
+and columns, and recomputes a number of the table from the CSV the table was drawn
+from. One run per study (module-scoped), since compiling dominates a quick run.
+"""
+
+from __future__ import annotations
+
+import os
+
+import numpy as np
+import pytest
+
+from jaxshield import run, studies
+
+
+def tables(md: str) -> list[list[dict]]:
+    """Every Markdown table of ``md`` as a list of ``{header: cell}`` rows."""
+    out, lines = [], md.splitlines()
+    i = 0
+    while i < len(lines):
+        if lines[i].startswith("|") and i + 1 < len(lines) and lines[i + 1].startswith("|---"):
+            head = [c.strip() for c in lines[i].strip("|").split("|")]
+            rows, i = [], i + 2
+            while i < len(lines) and lines[i].startswith("|"):
+                rows.append(dict(zip(head, [c.strip() for c in lines[i].strip("|").split("|")],
+                                     strict=True)))
+                i += 1
+            out.append(rows)
+        else:
+            i += 1
+    return out
+
+
+def number(cell: str) -> float:
+    """The leading number of a table cell: ``'1,234 (0.5%)' -> 1234.0``."""
+    return float(cell.split(" ")[0].replace(",", ""))
+
+
+def quick(name: str, tmp_path_factory) -> tuple[str, str]:
+    out = str(tmp_path_factory.mktemp(name))
+    assert studies.main(name, ["--quick", "--out", out]) == 0
+    with open(os.path.join(out, "summary.md")) as f:
+        return out, f.read()
+
+
+def has(out: str, *names: str) -> None:
+    for n in names:
+        path = os.path.join(out, n)
+        assert os.path.exists(path) and os.path.getsize(path) > 0, n
+
+
+@pytest.fixture(scope="module")
+def modes(tmp_path_factory):
+    return quick("compare_modes", tmp_path_factory)
+
+
+def test_compare_modes(modes):
+    out, md = modes
+    has(out, "compare_modes.png", "summary.md", "seeds.csv", "episodes.csv", "config.json")
+    (table,) = tables(md)
+    q = studies.STUDIES["compare_modes"].quick
+    assert [r["shield"] for r in table] == list(q.modes)
+    assert {"violations (total)", "backtracks", "resets", "steps undone by backtracks "
+            "(total, share)", "steps lost to resets (total, share)",
+            "solved at: median (IQR)", "µs / decision"} <= set(table[0])
+    rows = studies.read_csv(os.path.join(out, "seeds.csv"))
+    episodes = studies.read_csv(os.path.join(out, "episodes.csv"))
+    for r in table:
+        mine = studies.select(rows, mode=r["shield"])
+        assert len(mine) == q.seeds
+        assert number(r["violations (total)"]) == studies.column(mine, "violations").sum()
+        # Steps undone, recomputed from the per-episode CSV: Σ (length − score).
+        eps = studies.select(episodes, mode=r["shield"])
+        undone = sum(e["length"] - e["score"] for e in eps)
+        assert number(r["steps undone by backtracks (total, share)"]) == undone
+    # The guarantee with an exact model: the fallback modes never violate.
+    for r in table:
+        if r["shield"] in ("reset", "backtrack"):
+            assert number(r["violations (total)"]) == 0
+
+
+def test_bad_arguments_exit_2(capsys, tmp_path):
+    assert studies.main("compare_modes", ["--seeds", "0"]) == 2
+    assert studies.main("compare_modes", ["--steps", "many"]) == 2
+    assert studies.main("compare_modes", ["--steps", str(2 * 10**9)]) == 2  # Config says no
+    blocked = tmp_path / "file"
+    blocked.write_text("")
+    assert studies.main("compare_modes", ["--out", str(blocked / "x")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 4 and all(line.startswith("compare_modes: error:") for line in err)
+
+
+def test_sweep_depth(tmp_path_factory):
+    out, md = quick("sweep_depth", tmp_path_factory)
+    has(out, "sweep_depth.png", "sweep_memory.png", "summary.md", "seeds.csv", "episodes.csv")
+    depth, grid = tables(md)
+    q = studies.STUDIES["sweep_depth"].quick
+    assert [int(r["depth n"]) for r in depth] == list(q.depths)
+    assert [int(r["model steps / decision"]) for r in depth] == [
+        2 ** (n + 1) - 2 for n in q.depths]
+    assert [(int(r["memory m"]), int(r["thresh"])) for r in grid] == list(q.grid)
+    rows = studies.read_csv(os.path.join(out, "seeds.csv"))
+    for r in depth:
+        mine = studies.select(rows, part="depth", depth=int(r["depth n"]))
+        assert number(r["violations (total)"]) == studies.column(mine, "violations").sum()
+        us = studies.column(mine, "us_per_decision")[0]
+        assert float(r["µs / decision"]) == pytest.approx(us, abs=0.05)
+    for r in grid:
+        mine = studies.select(rows, part="memory", memory=int(r["memory m"]),
+                              thresh=int(r["thresh"]))
+        assert number(r["backtracks"]) == studies.column(mine, "backtracks").sum()
+    # Depth 0 looks nowhere, so it never meets a dead end.
+    assert number(depth[0]["dead ends"]) == 0
+
+
+def test_many_regions(tmp_path_factory):
+    out, md = quick("many_regions", tmp_path_factory)
+    has(out, "many_regions.png", "summary.md", "seeds.csv", "episodes.csv")
+    (table,) = tables(md)
+    q = studies.STUDIES["many_regions"].quick
+    assert [(int(r["regions k"]), r["shield"]) for r in table] == [
+        (k, sh) for k in q.regions for sh in q.shields]
+    rows = studies.read_csv(os.path.join(out, "seeds.csv"))
+    for r in table:
+        mine = studies.select(rows, regions=int(r["regions k"]), shield=r["shield"])
+        assert number(r["dead ends"]) == studies.column(mine, "dead_ends").sum()
+        if r["shield"] == "backtrack":
+            assert number(r["violations (total)"]) == 0
+
+
+def test_other_envs(tmp_path_factory):
+    out, md = quick("other_envs", tmp_path_factory)
+    has(out, "other_envs.png", "summary.md", "seeds.csv", "episodes.csv")
+    (table,) = tables(md)
+    q = studies.STUDIES["other_envs"].quick
+    assert [(r["environment"], r["shield"]) for r in table] == [
+        (e, sh) for e in q.envs for sh in q.shields]
+    rows = studies.read_csv(os.path.join(out, "seeds.csv"))
+    for r in table:
+        mine = studies.select(rows, env=r["environment"], shield=r["shield"])
+        assert number(r["violations (total)"]) == studies.column(mine, "violations").sum()
+        if r["shield"] != "none":
+            assert number(r["violations (total)"]) == 0  # the exact model's guarantee
+            base = studies.select(rows, env=r["environment"], shield="none")
+            ratio = (studies.column(mine, "us_per_decision")[0]
+                     / studies.column(base, "us_per_decision")[0])
+            assert float(r["× unshielded"]) == pytest.approx(ratio, abs=0.006)
+
+
+def test_backtrack_timeline(tmp_path_factory):
+    out, md = quick("backtrack_timeline", tmp_path_factory)
+    has(out, "backtrack_timeline.png", "summary.md", "timeline.csv", "config.json")
+    rows = studies.read_csv(os.path.join(out, "timeline.csv"))
+    (events,) = tables(md)
+    backs = [r for r in rows if r["backtrack"]]
+    assert len(events) == len(backs) >= 1
+    by_decision = {int(r["decision"]): r for r in rows}
+    for e, r in zip(events, backs, strict=True):
+        assert int(e["decision"]) == int(r["decision"])
+        j = int(e["to the state of decision"])
+        assert int(r["back_to"]) == j < int(r["decision"])
+        # The banned action is the one taken at the restored state when first visited,
+        # and the state after the backtrack is that state.
+        assert int(r["banned_action"]) == int(by_decision[j]["action"])
+        after = by_decision[int(r["decision"]) + 1]
+        for k in ("x", "x_dot", "theta", "theta_dot"):
+            assert after[k] == pytest.approx(by_decision[j][k], rel=1e-5, abs=1e-7)
+    assert sum(r["violation"] for r in rows) == 0
+
+    # The traced decisions are exactly those of jaxshield.run for the same seeds.
+    q = studies.STUDIES["backtrack_timeline"].quick
+    _, steps = run(studies.timeline_case(q), list(range(q.seeds)), progress=False,
+                   keep_steps=True)
+    seed, t = int(rows[0]["seed"]), studies.column(rows, "t").astype(int)
+    np.testing.assert_array_equal(steps["action"][seed, t], studies.column(rows, "action"))
+    np.testing.assert_array_equal(steps["backtrack"][seed, t],
+                                  studies.column(rows, "backtrack").astype(bool))
+
+
+def test_pick_episode_and_events_hand_made():
+    # Seed 0: an episode of 6 decisions; a backtrack of age 2 at decision 3.
+    rec = {
+        "done": np.array([[0, 0, 0, 0, 0, 1]], bool),
+        "backtrack": np.array([[0, 0, 0, 1, 0, 0]], bool),
+        "action": np.array([[1, 0, 1, -1, 1, 0]]),
+        "history_before": np.array([[0, 1, 2, 3, 1, 2]]),
+        "history_after": np.array([[1, 2, 3, 1, 2, 0]]),
+        "obs": np.arange(6 * 4, dtype=float).reshape(1, 6, 4),
+    }
+    rec["obs_after"] = np.concatenate([rec["obs"][:, 1:], rec["obs"][:, :1]], axis=1)
+    rec["obs_after"][0, 3] = rec["obs"][0, 1]  # restored to the state of decision 1
+    rec["obs"][0, 4] = rec["obs"][0, 1]
+    rec["banned_after"] = np.zeros((1, 6, 2), bool)
+    rec["banned_after"][0, 3, 0] = True  # the action taken at decision 1
+    assert studies.pick_episode(rec, max_decisions=10, target=4) == (0, 0, 5)
+    assert studies.pick_episode(rec, max_decisions=5, target=4) is None
+    (event,) = studies.backtrack_events(rec, 0, 0, 5, memory=8)
+    assert (event["decision"], event["age"], event["back_to"], event["banned_action"]) == (
+        3, 2, 1, 0)
