@@ -1,4 +1,4 @@
-"""Look-ahead: every action sequence of length ``depth``, one vectorised step per level.
+"""Look-ahead: every action sequence of length ``depth``, grown level by level.
 
 From a root state the tree is grown level by level. Level ``l`` holds ``A**l`` states;
 the next level steps the whole frontier once with each of the ``A`` actions, stacked
@@ -7,6 +7,14 @@ sequence whose digits in base ``A`` are ``i = a_1 + a_2·A + … + a_l·A**(l-1)
 first action is ``i % A`` and its ancestor at level ``j`` is ``i % A**j``: moving
 between levels needs a broadcast, never a gather. The whole tree costs
 ``A + A² + … + A**depth`` model steps (``2**(depth+1) - 2`` for CartPole).
+
+The ``A`` children of a level come from a ``lax.map`` over the actions (each one
+vectorised step of the whole frontier), not from a ``vmap``: the loop makes XLA store
+every level before the next one reads it. With a ``vmap``, XLA's CPU fusion inlines the
+cheap part of each step (``x + τ·ẋ``) into the next level's kernels, so every leaf
+recomputes its ancestry, once per unsafe-set comparison: 5–20× the raw cost of the
+steps at depth 10–14. (``lax.optimization_barrier`` does not help: the CPU pipeline
+drops it before fusion.)
 
 A path is *safe* when none of its states ``s_1 … s_depth`` is unsafe; a path that ends
 naturally (gymnax ``is_terminated``) before ``depth`` is safe from there on, and a state
@@ -24,6 +32,8 @@ path starts with ``a``.
 """
 
 from __future__ import annotations
+
+import functools
 
 import jax
 import jax.numpy as jnp
@@ -50,11 +60,6 @@ class Tree:
     admissible: jax.Array  # bool [A]
 
 
-def _tile(x: jax.Array, reps: int) -> jax.Array:
-    """``[F, ...] -> [reps·F, ...]`` with entry ``a·F + i`` equal to ``x[i]``."""
-    return jnp.broadcast_to(x[None], (reps, *x.shape)).reshape(reps * x.shape[0], *x.shape[1:])
-
-
 def _flatten_actions(x: jax.Array) -> jax.Array:
     """``[A, F, ...] -> [A·F, ...]``: child ``a`` of node ``i`` lands at ``a·F + i``."""
     return x.reshape(x.shape[0] * x.shape[1], *x.shape[2:])
@@ -77,25 +82,22 @@ def expand(env, params, state, unsafe: UnsafeSet | None, depth: int) -> Tree:
         raise ValueError(f"depth must be >= 0, got {depth}")
     n_act = num_actions(env)
     actions = jnp.arange(n_act)
-    step_frontier = jax.vmap(  # over actions, then over the frontier
-        jax.vmap(lambda s, a: model_step(env, params, s, a), in_axes=(0, None)),
-        in_axes=(None, 0),
-    )
-    check = jax.vmap(lambda o: is_unsafe(unsafe, o))
+
+    def children(frontier, alive, failed, action):
+        """The children of every frontier node ``[F]`` under one ``action``."""
+        nxt, _, term = jax.vmap(lambda s: model_step(env, params, s, action))(frontier)
+        obs = jax.vmap(lambda s: observe(env, params, s))(nxt)
+        entered = alive & jax.vmap(lambda o: is_unsafe(unsafe, o))(obs)
+        return nxt, obs, term, entered, failed | entered, alive & ~entered & ~term
 
     frontier = jax.tree.map(lambda x: jnp.asarray(x)[None], state)  # [1, ...]
     alive = jnp.ones((1,), bool)
     failed = jnp.zeros((1,), bool)
     levels_obs, levels_unsafe, levels_term, levels_alive = [], [], [], []
     for _ in range(depth):
-        nxt, _, term = step_frontier(frontier, actions)  # leaves [A, F, ...]
-        frontier = jax.tree.map(_flatten_actions, nxt)
-        term = _flatten_actions(term)
-        obs = jax.vmap(lambda s: observe(env, params, s))(frontier)
-        parent_alive = _tile(alive, n_act)
-        entered = parent_alive & check(obs)
-        failed = _tile(failed, n_act) | entered
-        alive = parent_alive & ~entered & ~term
+        # One loop iteration per action (see the module doc); leaves [A, F, ...].
+        level = jax.lax.map(functools.partial(children, frontier, alive, failed), actions)
+        frontier, obs, term, entered, failed, alive = jax.tree.map(_flatten_actions, level)
         levels_obs.append(obs)
         levels_unsafe.append(entered)
         levels_term.append(term)
@@ -121,8 +123,9 @@ def admissible(env, params, state, unsafe: UnsafeSet | None, depth: int) -> jax.
 
     A pure function of traced ``state``/``unsafe`` with static ``env``/``depth``:
     ``jax.jit(admissible, static_argnums=(0, 4))`` compiles once per depth, and
-    ``jax.vmap`` over states (and unsafe sets) batches it. Unused tree levels are
-    dropped by XLA, so only the masks are materialised.
+    ``jax.vmap`` over states (and unsafe sets) batches it. The tree's unused outputs
+    (observations, per-node flags) are dropped by XLA: each level stores only its
+    states and two masks.
     """
     return expand(env, params, state, unsafe, depth).admissible
 

@@ -73,7 +73,8 @@ def file_stem(case: str) -> str:
     return case.replace(", ", "_").replace(" ", "_")
 
 
-def _write_atomic(path: str, text: str) -> None:
+def write_atomic(path: str, text: str) -> None:
+    """Write ``text`` to ``path`` through a temporary file and a rename."""
     tmp = f"{path}.tmp"
     with open(tmp, "w") as f:
         f.write(text)
@@ -206,7 +207,7 @@ def reproduce(out: str, settings: Settings, progress: bool = True) -> dict:
     os.makedirs(out, exist_ok=True)
     configs = case_configs(settings)
     seeds = list(range(settings.seeds))
-    _write_atomic(os.path.join(out, "config.json"), json.dumps({
+    write_atomic(os.path.join(out, "config.json"), json.dumps({
         "settings": settings.__dict__, "seeds": seeds,
         "cases": {c: cfg.to_dict() for c, cfg in configs.items()},
     }, indent=2))
@@ -241,14 +242,14 @@ def reproduce(out: str, settings: Settings, progress: bool = True) -> dict:
         figures[name] = paper_figure(os.path.join(out, f"{name}.png"), title,
                                      np.asarray(seeds), scores, representative_seed(solved),
                                      halted)
-        _write_atomic(os.path.join(out, f"{name}.json"), json.dumps(figures[name]))
+        write_atomic(os.path.join(out, f"{name}.json"), json.dumps(figures[name]))
 
     text = (f"# Reproducing the paper: {len(seeds)} seeds, {settings.steps} decisions each\n\n"
             f"Solved = the paper's rule, a score ≥ 190 reached twice (episode number). "
             f"Look-ahead depth {settings.depth}, memory {settings.memory}, thresh "
             f"{settings.thresh}; paper preset.\n\n"
             + summary_table(summary_rows, wall) + "\n\n" + claims(summary_rows) + "\n")
-    _write_atomic(os.path.join(out, "summary.md"), text)
+    write_atomic(os.path.join(out, "summary.md"), text)
     return {"results": results, "summary": summary_rows, "figures": figures, "text": text}
 
 
@@ -265,16 +266,13 @@ def update_readme(readme: str, summary_text: str, out: str) -> None:
     block = (f"{README_BEGIN}\n![Figure 6]({rel}/fig6.png)\n\n![Figure 7]({rel}/fig7.png)\n\n"
              f"{body.strip()}\n{README_END}")
     head, rest = doc.split(README_BEGIN, 1)
-    _write_atomic(readme, head + block + rest.split(README_END, 1)[1])
-
-
-_Parser, _positive = Parser, positive_int  # shared with the other commands
+    write_atomic(readme, head + block + rest.split(README_END, 1)[1])
 
 
 def parser(prog: str = "reproduce_paper") -> argparse.ArgumentParser:
-    p = _Parser(prog=prog, description="Reproduce the paper's Figures 6 and 7 over many seeds.")
-    p.add_argument("--seeds", type=_positive, default=None, help="number of seeds (default 32)")
-    p.add_argument("--steps", type=_positive, default=None,
+    p = Parser(prog=prog, description="Reproduce the paper's Figures 6 and 7 over many seeds.")
+    p.add_argument("--seeds", type=positive_int, default=None, help="number of seeds (default 32)")
+    p.add_argument("--steps", type=positive_int, default=None,
                    help="decisions per seed (default 20000)")
     p.add_argument("--out", default="results/paper", help="output folder")
     p.add_argument("--quick", action="store_true", help="3 seeds, short runs (under a minute)")

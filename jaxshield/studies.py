@@ -54,11 +54,11 @@ import matplotlib.pyplot as plt  # noqa: E402
 from matplotlib.ticker import PercentFormatter  # noqa: E402
 
 from jaxshield import metrics as M  # noqa: E402
-from jaxshield.cli import UsageError  # noqa: E402
+from jaxshield.cli import Parser, UsageError, positive_int  # noqa: E402
 from jaxshield.config import Config  # noqa: E402
 from jaxshield.envs import make_env, observe  # noqa: E402
 from jaxshield.lookahead import tree_steps  # noqa: E402
-from jaxshield.paper import _Parser, _positive, _write_atomic  # noqa: E402
+from jaxshield.paper import write_atomic  # noqa: E402
 from jaxshield.results import Results, run  # noqa: E402
 from jaxshield.train import make_parts  # noqa: E402
 
@@ -267,7 +267,7 @@ def _run_cases(out: str, cases: list[tuple[dict, Config]], seeds: list[int], pro
 
 
 def _write_config(out: str, settings, cases: list[tuple[dict, Config]]) -> None:
-    _write_atomic(os.path.join(out, "config.json"), json.dumps({
+    write_atomic(os.path.join(out, "config.json"), json.dumps({
         "settings": dataclasses.asdict(settings),
         "cases": [{"labels": labels, "config": cfg.to_dict()} for labels, cfg in cases],
     }, indent=2))
@@ -458,7 +458,7 @@ def compare_modes_report(out: str, s: CompareSettings) -> dict:
         + _markdown(head, body) + "\n\n" + "\n".join(said) + "\n\n"
         "![modes](compare_modes.png)\n"
     )
-    _write_atomic(os.path.join(out, "summary.md"), text)
+    write_atomic(os.path.join(out, "summary.md"), text)
     return {"rows": rows, "summary": agg, "text": text}
 
 
@@ -580,7 +580,7 @@ def sweep_depth_report(out: str, s: DepthSettings) -> dict:
         f"## Memory and threshold (depth {s.grid_depth})\n\n{grid_table}\n\n"
         f"![memory](sweep_memory.png)\n"
     )
-    _write_atomic(os.path.join(out, "summary.md"), text)
+    write_atomic(os.path.join(out, "summary.md"), text)
     return {"rows": rows, "depth": by_depth, "grid": by_cell, "text": text}
 
 
@@ -659,7 +659,7 @@ def many_regions_report(out: str, s: RegionSettings) -> dict:
         f"{table}\n\n"
         f"![regions](many_regions.png)\n"
     )
-    _write_atomic(os.path.join(out, "summary.md"), text)
+    write_atomic(os.path.join(out, "summary.md"), text)
     return {"rows": rows, "summary": agg, "text": text}
 
 
@@ -731,7 +731,7 @@ def other_envs_report(out: str, s: EnvSettings) -> dict:
         f"vmapped, compile excluded, on this machine). {EVENTS_NOTE}\n\n"
         + _markdown(head, body) + "\n\n" + "\n".join(said) + "\n\n![envs](other_envs.png)\n"
     )
-    _write_atomic(os.path.join(out, "summary.md"), text)
+    write_atomic(os.path.join(out, "summary.md"), text)
     return {"rows": rows, "summary": agg, "text": text}
 
 
@@ -975,7 +975,7 @@ def backtrack_timeline(out: str, s: TimelineSettings = TimelineSettings(),
         + (_markdown(head, body) if body else "No episode backtracked: raise --seeds or "
            "--steps.") + "\n\n![timeline](backtrack_timeline.png)\n"
     )
-    _write_atomic(os.path.join(out, "summary.md"), text)
+    write_atomic(os.path.join(out, "summary.md"), text)
     return {"rows": rows, "events": events, "seed": seed, "text": text}
 
 
@@ -1018,13 +1018,13 @@ STUDIES: dict[str, Study] = {
 }
 
 
-def parser(name: str) -> _Parser:
+def parser(name: str) -> Parser:
     study = STUDIES[name]
     d, q = study.default, study.quick
-    p = _Parser(prog=name, description=study.description)
-    p.add_argument("--seeds", type=_positive, default=None,
+    p = Parser(prog=name, description=study.description)
+    p.add_argument("--seeds", type=positive_int, default=None,
                    help=f"number of seeds (default {d.seeds})")
-    p.add_argument("--steps", type=_positive, default=None,
+    p.add_argument("--steps", type=positive_int, default=None,
                    help=f"decisions per seed (default {d.steps})")
     p.add_argument("--out", default=f"results/{name}", help="output folder")
     p.add_argument("--quick", action="store_true",

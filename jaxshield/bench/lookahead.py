@@ -1,0 +1,198 @@
+"""Benchmark: the look-ahead decision against the raw cost of its model steps (DESIGN §5).
+
+For each depth ``n`` it times one jitted ``jaxshield.admissible`` decision (CartPole-v1,
+random boxes from the CartPole region recipe), unbatched and ``vmap``-ped over 32 roots,
+beside the raw cost of the same work done flat: one jitted ``vmap`` of ``model_step`` over
+``2**(n+1) - 2`` distinct random states (times 32 for the batch) followed by the unsafe
+check of every resulting observation. The ratio ``look-ahead / raw`` is the overhead of
+the tree's layout; it is measured in one process, never asserted as a timed test.
+
+    python experiments/bench_lookahead.py [--depths 4 6 8 10 12 14] [--repeats 30]
+                                          [--out results/bench_lookahead.json]
+
+``jaxshield bench`` includes these rows (:func:`lookahead_rows`).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import statistics
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+
+import jaxshield
+from jaxshield.bench import machine
+from jaxshield.envs import REGION_RECIPES, model_step, observe
+from jaxshield.safety import is_unsafe
+
+ENV_ID = "CartPole-v1"
+BATCH = 32
+NUM_BOXES = 4
+
+
+def _calls_per_repeat(fn, args, min_repeat_s: float) -> int:
+    """Warm ``fn`` up (compile) and pick how many calls one timed repeat makes."""
+    jax.block_until_ready(fn(*args))
+    jax.block_until_ready(fn(*args))
+    t0 = time.perf_counter()
+    jax.block_until_ready(fn(*args))
+    once = max(time.perf_counter() - t0, 1e-7)
+    return max(1, int(min_repeat_s / once))
+
+
+def _time_pair(f, f_args, g, g_args, repeats: int, min_repeat_s: float = 2e-3):
+    """Median seconds per call of ``f`` and of ``g``, and the median of their ratio.
+
+    Repeats of ``f`` and ``g`` alternate, so load from other processes on the machine
+    lands on both alike; the paired ratio is the robust number.
+    """
+    nf = _calls_per_repeat(f, f_args, min_repeat_s)
+    ng = _calls_per_repeat(g, g_args, min_repeat_s)
+
+    def one(fn, args, number):
+        t0 = time.perf_counter()
+        for _ in range(number):
+            out = fn(*args)
+        jax.block_until_ready(out)
+        return (time.perf_counter() - t0) / number
+
+    tf, tg = [], []
+    for _ in range(repeats):
+        tf.append(one(f, f_args, nf))
+        tg.append(one(g, g_args, ng))
+    ratio = statistics.median(a / b for a, b in zip(tf, tg, strict=True))
+    return statistics.median(tf), statistics.median(tg), ratio
+
+
+def _boxes(key, k: int):
+    r = REGION_RECIPES[ENV_ID]
+    a = lambda t: jnp.asarray(t, jnp.float32)
+    return jaxshield.random_boxes(
+        key, k, a(r.obs_low), a(r.obs_high), a(r.keepout_low), a(r.keepout_high),
+        jnp.asarray(r.bounded), a(r.min_width), a(r.max_width),
+    )
+
+
+def _random_states(env, params, key, n: int):
+    """``n`` distinct CartPole states, uniform in a box around upright."""
+    _, template = env.reset_env(jax.random.key(0), params)
+    u = jax.random.uniform(key, (n, 4), minval=-1.0, maxval=1.0) * jnp.array(
+        [2.0, 2.0, 0.2, 2.0]
+    )
+    return template.replace(
+        x=u[:, 0], x_dot=u[:, 1], theta=u[:, 2], theta_dot=u[:, 3],
+        time=jnp.zeros((n,), jnp.asarray(template.time).dtype),
+    )
+
+
+def bench_depth(env, params, depth: int, repeats: int, key) -> dict:
+    k_root, k_box, k_raw, k_rawb, k_act = jax.random.split(key, 5)
+    boxes = _boxes(k_box, NUM_BOXES)
+    roots = jax.vmap(lambda k: env.reset_env(k, params)[1])(jax.random.split(k_root, BATCH))
+    root = jax.tree.map(lambda x: x[0], roots)
+
+    decide1 = jax.jit(lambda s, u: jaxshield.admissible(env, params, s, u, depth))
+    decideb = jax.jit(jax.vmap(lambda s, u: jaxshield.admissible(env, params, s, u, depth),
+                               in_axes=(0, None)))
+
+    def raw(states, actions, unsafe):
+        nxt, _, term = jax.vmap(lambda s, a: model_step(env, params, s, a))(states, actions)
+        obs = jax.vmap(lambda s: observe(env, params, s))(nxt)
+        bad = jax.vmap(lambda o: is_unsafe(unsafe, o))(obs)
+        return bad, term
+
+    raw = jax.jit(raw)
+    steps = jaxshield.tree_steps(env.num_actions, depth)
+    states1 = _random_states(env, params, k_raw, steps)
+    statesb = _random_states(env, params, k_rawb, steps * BATCH)
+    acts1 = jax.random.randint(k_act, (steps,), 0, env.num_actions)
+    actsb = jax.random.randint(k_act, (steps * BATCH,), 0, env.num_actions)
+
+    t1, r1, ratio1 = _time_pair(decide1, (root, boxes), raw, (states1, acts1, boxes), repeats)
+    tb, rb, ratiob = _time_pair(decideb, (roots, boxes), raw, (statesb, actsb, boxes), repeats)
+    return {
+        "depth": depth,
+        "steps": steps,
+        "us_per_decision": t1 * 1e6,
+        "raw_us": r1 * 1e6,
+        "ratio": ratio1,
+        "batch": BATCH,
+        "batch_us": tb * 1e6,
+        "batch_us_per_root": tb * 1e6 / BATCH,
+        "batch_raw_us": rb * 1e6,
+        "batch_ratio": ratiob,
+        "raw_steps_per_s": steps / r1,
+        "batch_raw_steps_per_s": steps * BATCH / rb,
+    }
+
+
+def _targets(rows) -> dict:
+    """The issue's targets: depth 10 within 1.2x of its raw cost, depth 14 under 1 ms."""
+    by_depth = {r["depth"]: r for r in rows}
+    out = {}
+    if 10 in by_depth:
+        out["depth10_ratio"] = {"max": 1.2, "got": by_depth[10]["ratio"],
+                                "met": by_depth[10]["ratio"] <= 1.2}
+    if 14 in by_depth:
+        out["depth14_us"] = {"max": 1000.0, "got": by_depth[14]["us_per_decision"],
+                             "met": by_depth[14]["us_per_decision"] < 1000.0}
+    return out
+
+
+def lookahead_rows(depths=(4, 6, 8, 10, 12, 14), repeats: int = 30) -> list[dict]:
+    """One row per depth (see :func:`bench_depth`)."""
+    env, params = jaxshield.make_env(ENV_ID)
+    key = jax.random.key(0)
+    rows = []
+    for depth in depths:
+        key, sub = jax.random.split(key)
+        rows.append(bench_depth(env, params, depth, repeats, sub))
+    return rows
+
+
+def main(argv=None) -> dict:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--depths", type=int, nargs="+", default=[4, 6, 8, 10, 12, 14])
+    ap.add_argument("--repeats", type=int, default=30)
+    ap.add_argument("--out", type=Path, default=Path("results/bench_lookahead.json"))
+    args = ap.parse_args(argv)
+
+    rows = lookahead_rows(args.depths, args.repeats)
+    result = {
+        "env": ENV_ID,
+        "num_boxes": NUM_BOXES,
+        "repeats": args.repeats,
+        "machine": {**machine(), "load_average": list(os.getloadavg())},
+        "depths": {str(r["depth"]): r for r in rows},
+        "targets": _targets(rows),
+    }
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(json.dumps(result, indent=2) + "\n")
+
+    m = result["machine"]
+    print(f"look-ahead benchmark, {ENV_ID}, jax {m['jax']}, {m['device']}, "
+          f"{m['cpu_count']} CPUs (load {m['load_average'][0]:.1f}); median of "
+          f"{args.repeats} interleaved repeats; ratio = median of paired ratios")
+    print()
+    print("| depth | steps | µs/decision | raw µs | ratio | batch-32 µs | µs/root "
+          "| batch raw µs | batch ratio |")
+    print("|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
+    for r in rows:
+        print(
+            f"| {r['depth']} | {r['steps']} | {r['us_per_decision']:.1f} | {r['raw_us']:.1f} "
+            f"| {r['ratio']:.2f} | {r['batch_us']:.1f} | {r['batch_us_per_root']:.2f} "
+            f"| {r['batch_raw_us']:.1f} | {r['batch_ratio']:.2f} |"
+        )
+    for name, t in result["targets"].items():
+        print(f"target {name}: {t['got']:.2f} (limit {t['max']}) {'met' if t['met'] else 'MISSED'}")
+    print(f"\nwritten to {args.out}")
+    return result
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,152 @@
+"""The environment adapter: supported ids, CartPole against gymnasium, the NaN observation."""
+
+import gymnasium
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import jaxshield
+from jaxshield import Boxes, NonFinite, invalid_observation, make_env
+from jaxshield.envs import REGION_RECIPES, model_step, num_actions, obs_dim, observe
+
+
+@pytest.mark.parametrize("env_id", jaxshield.SUPPORTED_ENVS)
+def test_make_env_supported(env_id):
+    env, params = make_env(env_id)
+    assert num_actions(env) >= 2
+    _, state = env.reset_env(jax.random.key(0), params)
+    assert observe(env, params, state).shape == (obs_dim(env, params),)
+    assert observe(env, params, state).dtype == jnp.float32
+    assert env_id in REGION_RECIPES
+    assert len(REGION_RECIPES[env_id].obs_low) == obs_dim(env, params)
+
+
+def test_make_env_cartpole():
+    env, params = make_env("CartPole-v1")
+    assert env.num_actions == 2
+    assert obs_dim(env, params) == 4
+    assert params.max_steps_in_episode == 500
+
+
+@pytest.mark.parametrize("env_id", ["Nope-v0", "Pendulum-v1", "MountainCarContinuous-v0"])
+def test_make_env_rejects_unsupported_ids_naming_them(env_id):
+    with pytest.raises(ValueError) as err:
+        make_env(env_id)
+    msg = str(err.value)
+    assert env_id in msg
+    for supported in jaxshield.SUPPORTED_ENVS:
+        assert supported in msg
+
+
+def test_make_env_says_why_a_known_env_is_refused():
+    with pytest.raises(ValueError, match="continuous"):
+        make_env("Pendulum-v1")
+    with pytest.raises(ValueError, match="not a gymnax environment"):
+        make_env("Nope-v0")
+
+
+# --------------------------------------------------------------------------------------
+# CartPole's model step against gymnasium's reference implementation.
+
+
+def test_cartpole_model_step_matches_gymnasium():
+    env, params = make_env("CartPole-v1")
+    rng = np.random.default_rng(0)
+    n = 400
+    states = np.stack(
+        [
+            rng.uniform(-2.0, 2.0, n),
+            rng.uniform(-2.0, 2.0, n),
+            rng.uniform(-0.2, 0.2, n),
+            rng.uniform(-2.0, 2.0, n),
+        ],
+        axis=-1,
+    ).astype(np.float32)
+    # Some states right at the edges, so that both termination outcomes occur often.
+    states[:60, 0] = rng.choice([-1.0, 1.0], 60) * rng.uniform(2.35, 2.4, 60)
+    states[60:120, 2] = rng.choice([-1.0, 1.0], 60) * rng.uniform(0.2, 0.209, 60)
+    actions = rng.integers(0, 2, n)
+
+    _, template = env.reset_env(jax.random.key(0), params)
+
+    @jax.jit
+    def step(s, a):
+        state = template.replace(x=s[0], x_dot=s[1], theta=s[2], theta_dot=s[3])
+        nxt, reward, term = model_step(env, params, state, a)
+        return observe(env, params, nxt), reward, term, nxt.time
+
+    got_obs, got_rew, got_term, got_time = jax.vmap(step)(jnp.asarray(states), jnp.asarray(actions))
+
+    gym = gymnasium.make("CartPole-v1").unwrapped
+    want_obs, want_term = [], []
+    for s, a in zip(states, actions, strict=True):
+        gym.state = np.array(s, np.float64)
+        gym.steps_beyond_terminated = None
+        obs, _, terminated, truncated, _ = gym.step(int(a))
+        assert not truncated
+        want_obs.append(obs)
+        want_term.append(terminated)
+    want_obs, want_term = np.array(want_obs), np.array(want_term)
+
+    np.testing.assert_allclose(np.asarray(got_obs), want_obs, rtol=1e-5, atol=1e-5)
+    # Termination is a threshold on the next state: compare where float32 rounding
+    # cannot flip it.
+    thr = np.array([2.4, 12 * 2 * np.pi / 360])
+    margin = np.abs(np.abs(want_obs[:, [0, 2]]) - thr).min(axis=1)
+    clear = margin > 1e-5
+    assert clear.mean() > 0.95
+    np.testing.assert_array_equal(np.asarray(got_term)[clear], want_term[clear])
+    assert 0.1 < want_term[clear].mean() < 0.5  # both outcomes are exercised
+    np.testing.assert_array_equal(np.asarray(got_rew), 1.0)  # the root was never terminal
+    np.testing.assert_array_equal(np.asarray(got_time), 1)
+
+
+def test_model_step_is_deterministic_and_ignores_time_limit():
+    env, params = make_env("CartPole-v1")
+    _, state = env.reset_env(jax.random.key(3), params)
+    state = state.replace(time=params.max_steps_in_episode + 10)  # past the limit
+    a, _, term_a = model_step(env, params, state, 1)
+    b, _, term_b = model_step(env, params, state, 1)
+    np.testing.assert_array_equal(observe(env, params, a), observe(env, params, b))
+    assert not bool(term_a) and not bool(term_b)  # the time limit is not a termination
+    assert int(a.time) == params.max_steps_in_episode + 11  # no auto-reset happened
+
+
+# --------------------------------------------------------------------------------------
+# The invalid-state observation.
+
+
+def _pole_box():
+    # Unsafe: theta in [0.05, 0.1] (any x, x_dot, theta_dot).
+    return Boxes(
+        low=jnp.array([[-jnp.inf, -jnp.inf, 0.05, -jnp.inf]]),
+        high=jnp.array([[jnp.inf, jnp.inf, 0.1, jnp.inf]]),
+    )
+
+
+@pytest.mark.parametrize("index", [0, 2, 3])
+def test_invalid_observation_nan_exactly_at_index_iff_unsafe(index):
+    box = _pole_box()
+    rng = np.random.default_rng(index)
+    obs = rng.uniform(-0.2, 0.2, (500, 4)).astype(np.float32)
+    obs[:10, 2] = 0.05  # on the closed face: unsafe
+    obs[10:20, 2] = 0.1
+    seen = np.asarray(jax.vmap(lambda o: invalid_observation(o, box, index))(jnp.asarray(obs)))
+    unsafe = (obs[:, 2] >= 0.05) & (obs[:, 2] <= 0.1)
+    assert 0.1 < unsafe.mean() < 0.9
+    nan = np.isnan(seen)
+    np.testing.assert_array_equal(nan[:, index], unsafe)
+    assert not np.delete(nan, index, axis=1).any()  # no other element is touched
+    np.testing.assert_array_equal(seen[~nan], obs[~nan])  # the rest passes unchanged
+
+
+def test_invalid_observation_with_no_unsafe_set_is_identity():
+    obs = jnp.array([0.1, -0.2, 0.3, jnp.inf])
+    np.testing.assert_array_equal(invalid_observation(obs, None, 1), obs)
+
+
+def test_invalid_observation_with_nonfinite_set():
+    obs = jnp.array([0.1, -0.2, jnp.inf, 0.4])
+    seen = invalid_observation(obs, NonFinite(), 0)
+    assert np.isnan(seen[0]) and np.isinf(seen[2]) and seen[1] == obs[1]
