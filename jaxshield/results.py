@@ -126,11 +126,16 @@ def resolve_seeds(seeds: int | Sequence[int]) -> np.ndarray:
         if seeds < 1:
             raise ValueError(f"seeds={seeds!r} is invalid: need at least one seed")
         return np.arange(int(seeds))
-    arr = np.asarray(list(seeds))
+    try:
+        arr = np.asarray(list(seeds))
+    except TypeError:  # not iterable: a float, a bool, None
+        arr = np.asarray([], float)
     if arr.ndim != 1 or arr.size == 0 or not np.issubdtype(arr.dtype, np.integer):
         raise ValueError(f"seeds={seeds!r} is invalid: give a count or a list of ints")
-    if (arr < 0).any() or len(set(arr.tolist())) != arr.size:
-        raise ValueError(f"seeds={seeds!r} is invalid: seeds must be distinct and >= 0")
+    if (arr < 0).any() or (arr >= 2**32).any() or len(set(arr.tolist())) != arr.size:
+        raise ValueError(
+            f"seeds={seeds!r} is invalid: seeds must be distinct and in [0, 2**32)"
+        )
     return arr
 
 

@@ -87,44 +87,45 @@ def _table(rows: list[dict], columns: list[tuple[str, str, str]]) -> str:
 
 def main(args) -> int:
     """Run every benchmark and write ``args.out`` (JSON) and the Markdown beside it."""
-    from jaxshield.bench.lookahead import lookahead_rows
-    from jaxshield.bench.training import training_rows
+    from jaxshield.bench import lookahead, training
 
     quick = bool(getattr(args, "quick", False))
     start = time.perf_counter()
     report = {"machine": machine()}
     print("look-ahead cost …", flush=True)
-    report["lookahead"] = lookahead_rows(depths=(4, 8) if quick else (4, 6, 8, 10, 12, 14),
-                                         repeats=5 if quick else 30)
+    report["lookahead"] = lookahead.lookahead_rows(
+        depths=(4, 8) if quick else (4, 6, 8, 10, 12, 14), repeats=5 if quick else 30)
     print("training speed …", flush=True)
-    report["training"] = training_rows(quick=quick)
+    depths = (4, 8) if quick else (4, 8, 10)
+    report["training"], report["learn"] = training.training_report(
+        presets=("paper",) if quick else ("paper", "tuned"),
+        seeds=(1, 8) if quick else (1, 8, 32), steps=300 if quick else 1000,
+        depths=depths, repeats=1 if quick else 3)
     print("seeds per minute …", flush=True)
+    sweep_steps = 500 if quick else 2_000
     report["seeds_per_minute"] = seeds_per_minute((1, 8) if quick else (1, 8, 32, 128),
-                                                  steps=500 if quick else 2_000)
+                                                  steps=sweep_steps)
     print("device scaling …", flush=True)
     report["device_scaling"] = device_scaling((1, 2) if quick else (1, 2, 4),
                                               seeds=8 if quick else 32,
-                                              steps=500 if quick else 2_000)
+                                              steps=sweep_steps)
     report["wall_s"] = time.perf_counter() - start
 
-    md = [f"Benchmarks on {report['machine']['cpu_count']} CPUs, jax "
-          f"{report['machine']['jax']} ({report['machine']['device']}).", "",
-          "Look-ahead decision vs the raw cost of its model steps:", "",
-          _table(report["lookahead"], [
-              ("depth", "depth", "d"), ("steps", "model steps", "d"),
-              ("us_per_decision", "µs / decision", ".1f"), ("raw_us", "raw µs", ".1f"),
-              ("ratio", "ratio", ".2f"), ("batch_us_per_root", "µs / root (×32)", ".2f"),
-              ("batch_ratio", "ratio (×32)", ".2f")]),
-          "", "Training, decisions per second:", "",
-          _table(report["training"], [
-              ("preset", "preset", "s"), ("seeds", "seeds", "d"), ("depth", "depth", "s"),
-              ("decisions_per_second", "decisions / s", ",.0f"),
-              ("ratio_to_unshielded", "cost vs unshielded", ".2f")]),
-          "", "Seeds per minute (backtrack, depth 4, one region):", "",
+    m = report["machine"]
+    md = [f"Benchmarks on {m['cpu_count']} CPUs, jax {m['jax']} ({m['device']}); ratios are "
+          "paired, measured in one process, compile excluded.", "",
+          "Look-ahead decision (µs) against the raw cost of its 2^(n+1) − 2 model steps:", "",
+          lookahead.markdown(report["lookahead"]),
+          "", "Training, decisions per second (shield `backtrack`, one region per seed; in "
+          "brackets the cost against the unshielded run):", "",
+          training.markdown(report["training"], report["learn"], depths),
+          "", f"Seeds per minute of a sweep (backtrack, depth 4, one region, {sweep_steps} "
+          "decisions per seed):", "",
           _table(report["seeds_per_minute"], [
               ("seeds", "seeds", "d"), ("decisions_per_second", "decisions / s", ",.0f"),
               ("seeds_per_minute", "seeds / minute", ",.1f")]),
-          "", "Scaling over forced host devices (same CPU cores):", "",
+          "", f"Scaling over forced host devices (XLA_FLAGS device count; they share this "
+          f"machine's {m['cpu_count']} cores):", "",
           _table(report["device_scaling"], [
               ("devices", "devices", "d"), ("decisions_per_second", "decisions / s", ",.0f"),
               ("speedup", "speed-up", ".2f")])]

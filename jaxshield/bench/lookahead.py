@@ -155,6 +155,18 @@ def lookahead_rows(depths=(4, 6, 8, 10, 12, 14), repeats: int = 30) -> list[dict
     return rows
 
 
+def markdown(rows: list[dict]) -> str:
+    lines = ["| depth | steps | µs/decision | raw µs | ratio | batch-32 µs | µs/root "
+             "| batch raw µs | batch ratio |", "|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
+    for r in rows:
+        lines.append(
+            f"| {r['depth']} | {r['steps']} | {r['us_per_decision']:.1f} | {r['raw_us']:.1f} "
+            f"| {r['ratio']:.2f} | {r['batch_us']:.1f} | {r['batch_us_per_root']:.2f} "
+            f"| {r['batch_raw_us']:.1f} | {r['batch_ratio']:.2f} |"
+        )
+    return "\n".join(lines)
+
+
 def main(argv=None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--depths", type=int, nargs="+", default=[4, 6, 8, 10, 12, 14])
@@ -179,15 +191,7 @@ def main(argv=None) -> dict:
           f"{m['cpu_count']} CPUs (load {m['load_average'][0]:.1f}); median of "
           f"{args.repeats} interleaved repeats; ratio = median of paired ratios")
     print()
-    print("| depth | steps | µs/decision | raw µs | ratio | batch-32 µs | µs/root "
-          "| batch raw µs | batch ratio |")
-    print("|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
-    for r in rows:
-        print(
-            f"| {r['depth']} | {r['steps']} | {r['us_per_decision']:.1f} | {r['raw_us']:.1f} "
-            f"| {r['ratio']:.2f} | {r['batch_us']:.1f} | {r['batch_us_per_root']:.2f} "
-            f"| {r['batch_raw_us']:.1f} | {r['batch_ratio']:.2f} |"
-        )
+    print(markdown(rows))
     for name, t in result["targets"].items():
         print(f"target {name}: {t['got']:.2f} (limit {t['max']}) {'met' if t['met'] else 'MISSED'}")
     print(f"\nwritten to {args.out}")

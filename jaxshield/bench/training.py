@@ -1,0 +1,254 @@
+"""Benchmark: shielded against unshielded training, per environment step (DESIGN §5).
+
+For each preset and seed count it compiles one chunk of training decisions
+(``jaxshield.train.make_parts``: ``jit(vmap(run))`` over seeds, as ``jaxshield.run`` does)
+for the unshielded DQN and for the backtracking shield at each look-ahead depth, all with
+one random invalid region per seed, and times the compiled chunks (compile excluded).
+Each call continues from the runner the previous one returned (donated: no call copies
+the replay). Runs of the variants alternate within each repeat, so load from other
+processes lands on all of them alike; the shield's cost is the median over repeats of
+the paired ratio ``shielded time / unshielded time`` (target: <= 1.3x at depth 8).
+
+It also times one DQN learning step (the computation of ``make_parts``'s ``learn``:
+``ring.sample`` -> ``td_loss`` with its gradient -> the preset's optimiser) beside the
+floor: a bare jitted ``optax.adam`` update of the same ``QNetwork`` on a fixed batch with
+fixed targets (and, between the two, ``learn`` on a fixed batch: the TD step without the
+replay sample). All run as a ``lax.scan`` of many steps so that dispatch is not timed.
+
+    python experiments/bench_train.py [--seeds 1 8 32] [--steps 1000] [--depths 4 8 10]
+                                      [--presets paper tuned] [--repeats 3]
+                                      [--out results/bench_train.json]
+
+``jaxshield bench`` includes these rows (:func:`training_report`).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import statistics
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import optax
+
+from jaxshield import Config, ring
+from jaxshield.dqn import QNetwork, make_optimizer, td_loss
+from jaxshield.lookahead import tree_steps
+from jaxshield.shield import Transition
+from jaxshield.train import make_parts
+
+LEARN_STEPS = 2000  # learning steps per timed scan
+
+
+def _keys(n: int) -> jax.Array:
+    return jax.vmap(jax.random.key)(jnp.arange(n, dtype=jnp.uint32))
+
+
+class _Chunk:
+    """One compiled chunk of ``steps`` decisions for ``n_seeds`` seeds; each call goes on
+    from the runner the last call returned (donated, so no call copies the replay)."""
+
+    def __init__(self, cfg: Config, n_seeds: int, steps: int):
+        init, run = make_parts(cfg)
+        self.runner = jax.jit(jax.vmap(init))(_keys(n_seeds))
+        chunk = jax.jit(jax.vmap(run, in_axes=(0, None)), static_argnums=1, donate_argnums=0)
+        t0 = time.perf_counter()
+        self.fn = chunk.lower(self.runner, steps).compile()
+        self.compile_s = time.perf_counter() - t0
+        self()  # warm-up (first-call allocations)
+
+    def __call__(self):
+        self.runner, metrics = self.fn(self.runner)
+        return self.runner, metrics
+
+
+def _timed(fn, *args) -> float:
+    t0 = time.perf_counter()
+    jax.block_until_ready(fn(*args))
+    return time.perf_counter() - t0
+
+
+def bench_throughput(preset: str, n_seeds: int, steps: int, depths, repeats: int) -> list[dict]:
+    """Decisions per second of the unshielded run and of each shielded depth."""
+    base_cfg = Config(preset=preset, shield="none", invalid_regions=1, total_steps=steps)
+    variants = [("none", 0, base_cfg)] + [
+        ("backtrack", d, base_cfg.replace(shield="backtrack", depth=d)) for d in depths
+    ]
+    built = [(name, d, _Chunk(cfg, n_seeds, steps)) for name, d, cfg in variants]
+    times = {i: [] for i in range(len(built))}
+    for _ in range(repeats):
+        for i, (_, _, chunk) in enumerate(built):
+            times[i].append(_timed(chunk))
+    rows = []
+    for i, (name, d, chunk) in enumerate(built):
+        t = statistics.median(times[i])
+        ratio = statistics.median(a / b for a, b in zip(times[i], times[0], strict=True))
+        rows.append({
+            "preset": preset, "seeds": n_seeds, "shield": name, "depth": d,
+            "tree_steps": tree_steps(2, d) if d else 0,
+            "steps_per_second": n_seeds * steps / t,
+            "us_per_decision": 1e6 * t / (n_seeds * steps),
+            "ratio_vs_unshielded": ratio,
+            "compile_s": chunk.compile_s,
+            "times_s": times[i],
+        })
+    return rows
+
+
+def bench_learn(preset: str, repeats: int) -> dict:
+    """One learning step of ``make_parts``'s ``learn`` against a bare adam update."""
+    cfg = Config(preset=preset)
+    h = cfg.hyper()
+    net = QNetwork(hidden=h.hidden, num_actions=2)
+    tx = make_optimizer(h, max(cfg.total_steps // h.train_every, 1))
+    has_target = h.target_every > 0
+    key = jax.random.key(0)
+    k_net, k_data, k_learn = jax.random.split(key, 3)
+    params = net.init(k_net, jnp.zeros(4))
+
+    # A replay ring holding 1000 random transitions (capacity as in the preset).
+    n = 1000
+    kd = jax.random.split(k_data, 4)
+    data = Transition(
+        obs=jax.random.normal(kd[0], (n, 4)), action=jax.random.randint(kd[1], (n,), 0, 2),
+        reward=jnp.ones((n,)), next_obs=jax.random.normal(kd[2], (n, 4)),
+        done=jax.random.bernoulli(kd[3], 0.05, (n,)),
+    )
+    example = jax.tree.map(lambda x: x[0], data)
+    replay = ring.init(example, h.buffer_size)
+    replay = jax.lax.fori_loop(
+        0, n, lambda i, r: ring.push(r, jax.tree.map(lambda x: x[i], data)), replay
+    )
+
+    def learn(carry, k):  # train.make_parts' learn, step for step
+        p, target_p, opt_state = carry
+        batch = ring.sample(replay, k, h.batch_size)
+        target = target_p if has_target else jax.lax.stop_gradient(p)
+        loss, grads = jax.value_and_grad(lambda q: td_loss(net.apply, h, q, target, batch))(p)
+        updates, opt_state = tx.update(grads, opt_state, p)
+        return (optax.apply_updates(p, updates), target_p, opt_state), loss
+
+    fixed = jax.tree.map(lambda x: x[: h.batch_size], data)
+
+    def learn_fixed(carry, _):  # learn without the replay sample: the TD step alone
+        p, target_p, opt_state = carry
+        target = target_p if has_target else jax.lax.stop_gradient(p)
+        loss, grads = jax.value_and_grad(lambda q: td_loss(net.apply, h, q, target, fixed))(p)
+        updates, opt_state = tx.update(grads, opt_state, p)
+        return (optax.apply_updates(p, updates), target_p, opt_state), loss
+
+    y = jnp.ones((h.batch_size,))
+    bare_tx = optax.adam(h.lr)
+
+    def bare(carry, _):  # the floor: one adam step on a fixed batch, fixed targets
+        p, opt_state = carry
+
+        def loss_fn(q):
+            qa = jnp.take_along_axis(net.apply(q, fixed.obs), fixed.action[:, None], -1)[:, 0]
+            return jnp.mean(jnp.square(qa - y))
+
+        loss, grads = jax.value_and_grad(loss_fn)(p)
+        updates, opt_state = bare_tx.update(grads, opt_state, p)
+        return (optax.apply_updates(p, updates), opt_state), loss
+
+    keys = jax.random.split(k_learn, LEARN_STEPS)
+    learn_fn = jax.jit(lambda c: jax.lax.scan(learn, c, keys))
+    fixed_fn = jax.jit(lambda c: jax.lax.scan(learn_fixed, c, None, length=LEARN_STEPS))
+    bare_fn = jax.jit(lambda c: jax.lax.scan(bare, c, None, length=LEARN_STEPS))
+    learn_in = (params, params, tx.init(params))
+    bare_in = (params, bare_tx.init(params))
+    for fn, x in ((learn_fn, learn_in), (fixed_fn, learn_in), (bare_fn, bare_in)):
+        jax.block_until_ready(fn(x))
+    t_learn, t_fixed, t_bare = [], [], []
+    for _ in range(max(repeats, 3)):
+        t_learn.append(_timed(learn_fn, learn_in))
+        t_fixed.append(_timed(fixed_fn, learn_in))
+        t_bare.append(_timed(bare_fn, bare_in))
+    us = lambda t: 1e6 * statistics.median(t) / LEARN_STEPS
+    return {
+        "preset": preset, "batch_size": h.batch_size, "hidden": list(h.hidden),
+        "double": h.double, "loss": h.loss,
+        "learn_us": us(t_learn), "learn_fixed_batch_us": us(t_fixed), "floor_us": us(t_bare),
+        "ratio": statistics.median(a / b for a, b in zip(t_learn, t_bare, strict=True)),
+    }
+
+
+def markdown(rows: list[dict], learn: list[dict], depths) -> str:
+    head = ["preset", "seeds", "unshielded steps/s"] + [f"depth {d} steps/s (×)" for d in depths]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    keys = sorted({(r["preset"], r["seeds"]) for r in rows}, key=lambda k: (k[0], k[1]))
+    for preset, n in keys:
+        mine = {r["depth"]: r for r in rows if r["preset"] == preset and r["seeds"] == n}
+        cells = [preset, str(n), f"{mine[0]['steps_per_second']:,.0f}"]
+        cells += [f"{mine[d]['steps_per_second']:,.0f} ({mine[d]['ratio_vs_unshielded']:.2f}×)"
+                  for d in depths]
+        lines.append("| " + " | ".join(cells) + " |")
+    lines += ["", "| preset | batch | learn step (µs) | … on a fixed batch (µs) "
+              "| bare adam update (µs) | learn / bare |", "|---|---|---|---|---|---|"]
+    for r in learn:
+        lines.append(f"| {r['preset']} | {r['batch_size']} | {r['learn_us']:.1f} | "
+                     f"{r['learn_fixed_batch_us']:.1f} | {r['floor_us']:.1f} | "
+                     f"{r['ratio']:.2f}× |")
+    return "\n".join(lines)
+
+
+def training_report(presets=("paper", "tuned"), seeds=(1, 8, 32), steps: int = 1000,
+                    depths=(4, 8, 10), repeats: int = 3) -> tuple[list[dict], list[dict]]:
+    """``(throughput rows, learn-step rows)`` for every preset and seed count."""
+    rows, learn = [], []
+    for preset in presets:
+        for n in seeds:
+            rows += bench_throughput(preset, n, steps, depths, repeats)
+            done = rows[-1 - len(depths):]
+            print(f"{preset:6s} {n:3d} seeds: "
+                  + ", ".join(f"{r['shield']}/{r['depth']} {r['steps_per_second']:,.0f}/s "
+                              f"({r['ratio_vs_unshielded']:.2f}×)" for r in done), flush=True)
+        learn.append(bench_learn(preset, repeats))
+    return rows, learn
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--seeds", type=int, nargs="+", default=[1, 8, 32])
+    p.add_argument("--steps", type=int, default=1000, help="decisions per timed chunk")
+    p.add_argument("--depths", type=int, nargs="+", default=[4, 8, 10])
+    p.add_argument("--presets", nargs="+", default=["paper", "tuned"])
+    p.add_argument("--repeats", type=int, default=3)
+    p.add_argument("--out", default="results/bench_train.json")
+    args = p.parse_args(argv)
+
+    start = time.perf_counter()
+    rows, learn = training_report(args.presets, args.seeds, args.steps, args.depths,
+                                  args.repeats)
+    table = markdown(rows, learn, args.depths)
+    out = {
+        "meta": {
+            "jax": jax.__version__, "device": str(jax.devices()[0]),
+            "platform": platform.platform(), "cpu_count": os.cpu_count(),
+            "steps": args.steps, "repeats": args.repeats, "env_id": "CartPole-v1",
+            "invalid_regions": 1, "wall_s": time.perf_counter() - start,
+            "ratio": "median over repeats of shielded/unshielded chunk time, runs alternating",
+        },
+        "throughput": rows,
+        "depth8_target": {
+            "ratio_at_most": 1.3,
+            "met": {f"{r['preset']}/{r['seeds']}": r["ratio_vs_unshielded"] <= 1.3
+                    for r in rows if r["depth"] == 8},
+        },
+        "learn": learn,
+        "markdown": table,
+    }
+    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+    Path(args.out).write_text(json.dumps(out, indent=2, allow_nan=False))
+    print(table)
+    print(f"\nwrote {args.out} in {time.perf_counter() - start:.0f} s")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,160 @@
+"""Config: eager validation with messages that say what to change, presets, overrides."""
+
+import dataclasses
+import json
+import math
+import re
+
+import jax.numpy as jnp
+import pytest
+
+from jaxshield import Boxes, Config, Hyper
+from jaxshield.config import PRESET_HYPER, lookahead_bytes
+
+
+def _raises(field: str, value: str, allowed: str, **kwargs):
+    """``Config(**kwargs)`` raises a ValueError naming the field, the value and the rule."""
+    with pytest.raises(ValueError, match=re.escape(f"Config.{field}={value}")) as info:
+        Config(**kwargs)
+    assert allowed in str(info.value), str(info.value)
+    return str(info.value)
+
+
+# (kwargs, field, repr of the value, a fragment of what is allowed)
+BAD = [
+    ({"depth": -1}, "depth", "-1", ">= 0"),
+    ({"depth": True}, "depth", "True", "int"),
+    ({"depth": 3.0}, "depth", "3.0", "int"),
+    ({"memory": 0}, "memory", "0", ">= 1"),
+    ({"memory": True}, "memory", "True", "int"),
+    ({"memory": 4, "thresh": 5}, "thresh", "5", "<= memory (4)"),
+    ({"thresh": 0}, "thresh", "0", ">= 1"),
+    ({"max_backtracks": 0}, "max_backtracks", "0", ">= 1"),
+    ({"buffer_size": 10, "batch_size": 20}, "batch_size", "20", "<= buffer_size (10)"),
+    ({"batch_size": True}, "batch_size", "True", "int"),
+    ({"buffer_size": 0}, "buffer_size", "0", ">= 1"),
+    ({"train_every": 0}, "train_every", "0", ">= 1"),
+    ({"preset": "fancy"}, "preset", "'fancy'", "'paper', 'tuned'"),
+    ({"shield": "wall"}, "shield", "'wall'", "'none', 'mask', 'reset', 'backtrack'"),
+    ({"env_id": "Pong-v0"}, "env_id", "'Pong-v0'", "CartPole-v1"),
+    ({"on_violation": "ignore"}, "on_violation", "'ignore'", "'halt', 'end_episode'"),
+    ({"loss": "l1"}, "loss", "'l1'", "'mse', 'huber'"),
+    ({"eps_schedule": "cosine"}, "eps_schedule", "'cosine'", "'exp', 'linear'"),
+    ({"lr": math.nan}, "lr", "nan", "finite"),
+    ({"lr": math.inf}, "lr", "inf", "finite"),
+    ({"lr": 0.0}, "lr", "0.0", "> 0"),
+    ({"lr": -1e-3}, "lr", "-0.001", "[0.0, inf]"),
+    ({"gamma": 1.5}, "gamma", "1.5", "[0.0, 1.0]"),
+    ({"gamma": -0.1}, "gamma", "-0.1", "[0.0, 1.0]"),
+    ({"gamma": math.nan}, "gamma", "nan", "finite"),
+    ({"eps_start": 1.2}, "eps_start", "1.2", "[0.0, 1.0]"),
+    ({"total_steps": 0}, "total_steps", "0", "[1, "),
+    ({"total_steps": -5}, "total_steps", "-5", "[1, "),
+    ({"total_steps": True}, "total_steps", "True", "int"),
+    ({"hidden": (36, 0)}, "hidden", "(36, 0)", "positive ints"),
+    ({"hidden": ()}, "hidden", "()", "non-empty"),
+    ({"hidden": (36, 2.5)}, "hidden", "(36, 2.5)", "positive ints"),
+    ({"hidden": (True, 8)}, "hidden", "(True, 8)", "positive ints"),
+    ({"nan_index": 4}, "nan_index", "4", "[0, 3]"),
+    ({"invalid_regions": -1}, "invalid_regions", "-1", "[0, 64]"),
+    ({"fail_reward": math.nan}, "fail_reward", "nan", "finite"),
+    ({"realise_unsafe": 1}, "realise_unsafe", "1", "bool"),
+    ({"double": 1}, "double", "1", "bool"),
+]
+
+
+@pytest.mark.parametrize(("kwargs", "field", "value", "allowed"), BAD,
+                         ids=[f"{b[1]}={b[2]}" for b in BAD])
+def test_bad_field_raises_naming_field_value_and_rule(kwargs, field, value, allowed):
+    _raises(field, value, allowed, **kwargs)
+
+
+def test_huge_depth_says_how_much_memory_it_needs():
+    msg = _raises("depth", "40", "GiB", shield="backtrack", depth=40)
+    need = lookahead_bytes(2, 4, 40) / 2**30  # CartPole: 2 actions, 4 observations
+    assert f"{need:.1f} GiB" in msg
+    assert "lower depth" in msg
+
+
+def test_unsafe_boxes_of_the_wrong_width():
+    wrong = Boxes(low=jnp.zeros((1, 3)), high=jnp.ones((1, 3)))
+    msg = _raises("unsafe", "'Boxes[1, 3]'", "width 4", unsafe=wrong)
+    assert "observation" in msg
+    Config(unsafe=Boxes(low=jnp.zeros((1, 4)), high=jnp.ones((1, 4))))  # the right width
+
+
+def test_unsafe_of_an_unknown_kind():
+    _raises("unsafe", "'a box'", "must be None, Boxes", unsafe="a box")
+
+
+def test_replace_validates_again():
+    cfg = Config(shield="backtrack", depth=3)
+    with pytest.raises(ValueError, match=r"Config\.depth=-2"):
+        cfg.replace(depth=-2)
+    assert cfg.replace(depth=5).depth == 5
+
+
+def test_paper_preset_is_the_published_dqn():
+    h = Config(preset="paper").hyper()
+    assert h.hidden == (36, 36)
+    assert h.lr == 1e-3 and h.lr_end == 1e-3  # constant learning rate
+    assert h.gamma == 0.95
+    assert h.buffer_size == 100_000
+    assert h.batch_size == 20
+    assert h.target_every == 0  # no target network
+    assert h.double is False
+    assert h.loss == "mse"
+    assert math.isinf(h.max_grad_norm)  # no clipping
+    assert (h.eps_schedule, h.eps_decay, h.eps_start, h.eps_end) == ("exp", 0.995, 1.0, 0.01)
+    assert h.learning_starts == 20
+    assert h.train_every == 1
+    assert h.terminal_reward == -1.0
+    assert h.truncation_is_terminal is True
+
+
+def test_tuned_preset():
+    h = Config(preset="tuned").hyper()
+    assert h == Hyper(
+        hidden=(64, 64), lr=2.3e-3, lr_end=0.0, gamma=0.99, buffer_size=50_000,
+        batch_size=64, learning_starts=1_000, train_every=2, target_every=200, double=True,
+        loss="huber", max_grad_norm=10.0, eps_start=1.0, eps_end=0.01,
+        eps_schedule="linear", eps_decay=1.0, eps_steps=10_000, terminal_reward=None,
+        truncation_is_terminal=False,
+    )
+    assert h != PRESET_HYPER["paper"]
+
+
+@pytest.mark.parametrize("preset", ["paper", "tuned"])
+def test_overrides_apply_and_leave_the_rest(preset):
+    cfg = Config(preset=preset, lr=5e-4, hidden=[8, 8], gamma=0.9, terminal_reward=-5.0)
+    h, base = cfg.hyper(), PRESET_HYPER[preset]
+    assert (h.lr, h.hidden, h.gamma, h.terminal_reward) == (5e-4, (8, 8), 0.9, -5.0)
+    unchanged = {"lr", "hidden", "gamma", "terminal_reward"}
+    for f in dataclasses.fields(Hyper):
+        if f.name not in unchanged:
+            assert getattr(h, f.name) == getattr(base, f.name), f.name
+    assert PRESET_HYPER[preset] == base  # the preset itself is not mutated
+    assert Config(preset=preset).hyper() == base
+
+
+def test_config_is_frozen():
+    cfg = Config()
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        cfg.depth = 3
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        cfg.hyper().lr = 1.0
+
+
+def test_to_dict_is_strict_json():
+    boxes = Boxes(low=jnp.array([[-jnp.inf, -jnp.inf, 0.1, -1.0]]),
+                  high=jnp.array([[jnp.inf, jnp.inf, 0.2, 1.0]]))
+    cfg = Config(preset="paper", shield="backtrack", depth=4, unsafe=boxes, lr=5e-4)
+    d = cfg.to_dict()
+    text = json.dumps(d, allow_nan=False)  # no bare NaN/Infinity tokens
+    back = json.loads(text)
+    assert back == d
+    assert back["shield"] == "backtrack" and back["depth"] == 4
+    assert back["resolved"]["lr"] == 5e-4 and back["resolved"]["hidden"] == [36, 36]
+    assert back["resolved"]["max_grad_norm"] == "inf"
+    assert back["unsafe"]["boxes"]["low"][0][2] == pytest.approx(0.1)
+    assert back["unsafe"]["boxes"]["low"][0][0] == "-inf"

@@ -1,0 +1,138 @@
+"""run() -> Results: seeds as given, the episode table, and atomic save/load."""
+
+import dataclasses
+import os
+
+import numpy as np
+import pytest
+
+import jaxshield
+from jaxshield import Config, Results, load
+from jaxshield.results import EPISODE_FIELDS, resolve_seeds
+
+CFG = Config(preset="paper", shield="backtrack", depth=1, invalid_regions=1, total_steps=800)
+
+
+@pytest.fixture(scope="module")
+def two_seeds():
+    return jaxshield.run(CFG, seeds=[5, 7], progress=False, keep_steps=True)
+
+
+@pytest.fixture(scope="module")
+def seed_five():
+    return jaxshield.run(CFG, seeds=[5], progress=False, keep_steps=True)
+
+
+def _assert_results_equal(a: Results, b: Results):
+    for f in dataclasses.fields(Results):
+        x, y = getattr(a, f.name), getattr(b, f.name)
+        if isinstance(x, np.ndarray):
+            assert isinstance(y, np.ndarray) and x.dtype == y.dtype, f.name
+            np.testing.assert_array_equal(x, y, err_msg=f.name)  # NaN == NaN here
+        else:
+            assert x == y, f.name
+
+
+def test_seed_lists_are_taken_as_given(two_seeds, seed_five):
+    res, steps = two_seeds
+    alone, alone_steps = seed_five
+    np.testing.assert_array_equal(res.seeds, [5, 7])
+    np.testing.assert_array_equal(alone.seeds, [5])
+    # Seed 5 trains the same beside seed 7 as alone.
+    for k in steps:
+        np.testing.assert_array_equal(steps[k][0], alone_steps[k][0], err_msg=k)
+    n = int(alone.episodes[0])
+    assert res.episodes[0] == n
+    np.testing.assert_array_equal(res.episode_returns[0, :n], alone.episode_returns[0, :n])
+    for name in ("violations", "backtracks", "resets", "dead_ends", "solved_at", "env_steps"):
+        np.testing.assert_array_equal(getattr(res, name)[:1], getattr(alone, name), name)
+    assert not np.array_equal(steps["action"][0], steps["action"][1])  # 7 is another seed
+
+
+def test_totals_agree_with_the_steps(two_seeds):
+    res, steps = two_seeds
+    assert res.episode_returns.shape == (2, int(res.episodes.max()))
+    np.testing.assert_array_equal(res.episodes, steps["done"].sum(1))
+    np.testing.assert_array_equal(res.backtracks, steps["backtrack"].sum(1))
+    np.testing.assert_array_equal(res.env_steps, (steps["action"] >= 0).sum(1))
+    assert res.backtracks.sum() > 0
+    # Per-episode sums cover the finished episodes only; the totals count every decision.
+    assert (np.nansum(res.episode_backtracks, axis=1) <= res.backtracks).all()
+    assert res.steps_per_second > 0 and res.wall_time >= res.compile_time > 0
+
+
+def test_save_load_round_trip(two_seeds, tmp_path):
+    res, _ = two_seeds
+    assert res.episodes[0] != res.episodes[1]  # so one row is NaN-padded
+    assert np.isnan(res.episode_returns).any()
+    path = tmp_path / "sub" / "run.npz"  # the folder is created
+    res.save(path)
+    back = load(path)
+    _assert_results_equal(back, res)
+    assert back.config == res.config == CFG.to_dict()
+    assert os.listdir(path.parent) == ["run.npz"]  # no temporary file left behind
+
+
+def test_a_failed_save_leaves_no_partial_file(two_seeds, tmp_path, monkeypatch):
+    res, _ = two_seeds
+    good, fresh = tmp_path / "good.npz", tmp_path / "fresh.npz"
+    res.save(good)
+    before = good.read_bytes()
+
+    def savez_then_fail(file, *args, **kwargs):
+        file.write(b"PK\x03\x04 half an archive")
+        raise OSError("disk full")
+
+    monkeypatch.setattr(np, "savez", savez_then_fail)
+    with pytest.raises(OSError, match="disk full"):
+        res.save(good)
+    with pytest.raises(OSError, match="disk full"):
+        res.save(fresh)
+    monkeypatch.undo()
+    assert good.read_bytes() == before  # the earlier file is intact
+    _assert_results_equal(load(good), res)
+    assert not fresh.exists()
+    assert sorted(os.listdir(tmp_path)) == ["good.npz"]  # temporaries removed
+
+
+def test_episodes_table_rows_agree_with_the_arrays(two_seeds):
+    res, _ = two_seeds
+    rows = res.episodes_table()
+    assert len(rows) == int(res.episodes.sum())
+    assert set(rows[0]) == {"seed", "episode", "score", "length", *EPISODE_FIELDS[2:]}
+    for row in rows:
+        i = int(np.flatnonzero(res.seeds == row["seed"])[0])
+        e = row["episode"] - 1
+        assert row["score"] == res.episode_returns[i, e]
+        assert row["length"] == res.episode_lengths[i, e]
+        for k in EPISODE_FIELDS[2:]:
+            assert row[k] == getattr(res, f"episode_{k}")[i, e], k
+    for i, seed in enumerate(res.seeds):
+        mine = [r for r in rows if r["seed"] == seed]
+        assert [r["episode"] for r in mine] == list(range(1, int(res.episodes[i]) + 1))
+        assert sum(r["backtracks"] for r in mine) == np.nansum(res.episode_backtracks[i])
+    assert sum(r["backtracks"] for r in rows) > 0
+
+
+@pytest.mark.parametrize("seeds", [0, -3, [], [1, 1], [4, -1], [1.5, 2.0], ["a"], [True, False],
+                                   True, 2.5, None, [[1, 2]], [2**32]],
+                         ids=repr)
+def test_bad_seeds_raise(seeds):
+    with pytest.raises(ValueError, match="seeds=.* is invalid"):
+        resolve_seeds(seeds)
+
+
+def test_good_seeds():
+    np.testing.assert_array_equal(resolve_seeds(3), [0, 1, 2])
+    np.testing.assert_array_equal(resolve_seeds(np.int64(2)), [0, 1])
+    np.testing.assert_array_equal(resolve_seeds([7, 5]), [7, 5])  # order kept
+    np.testing.assert_array_equal(resolve_seeds(np.array([3, 9])), [3, 9])
+
+
+def test_run_rejects_bad_arguments():
+    with pytest.raises(ValueError, match="seeds"):
+        jaxshield.run(CFG, seeds=[2, 2], progress=False)
+    with pytest.raises(ValueError, match="chunk_steps"):
+        jaxshield.run(CFG, seeds=1, chunk_steps=0, progress=False)
+    with pytest.raises(ValueError, match="Config"):
+        jaxshield.run({"shield": "none"}, seeds=1, progress=False)

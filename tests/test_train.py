@@ -1,0 +1,354 @@
+"""The training loop: DESIGN §2's invariants, halting, NaN hygiene, determinism, compile-once.
+
+Every module-scoped fixture compiles one training program and the tests read it from
+several angles; the configs are tiny (a few thousand decisions, depth <= 3).
+"""
+
+import chex
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from jax.sharding import NamedSharding, PartitionSpec
+
+import jaxshield
+import jaxshield.train as train_mod
+from jaxshield import Config, invalid_observation, is_unsafe, make_train
+from jaxshield import metrics as M
+from jaxshield.results import _KEEP, seed_mesh, summarise
+from jaxshield.train import make_parts
+
+SEEDS_MANY = 32
+
+
+def _keys(seeds):
+    return jax.vmap(jax.random.key)(jnp.asarray(seeds, jnp.uint32))
+
+
+def _host(tree):
+    """Device arrays -> NumPy (PRNG keys as their raw data)."""
+    def to_np(x):
+        if jnp.issubdtype(x.dtype, jax.dtypes.prng_key):
+            x = jax.random.key_data(x)
+        return np.asarray(x)
+
+    return jax.tree.map(to_np, tree)
+
+
+def _per_seed(tree, s):
+    return jax.tree.map(lambda x: np.asarray(x)[s], tree)
+
+
+def _tree_equal(a, b) -> bool:
+    la, lb = jax.tree.leaves(a), jax.tree.leaves(b)
+    return len(la) == len(lb) and all(
+        np.array_equal(np.asarray(x), np.asarray(y), equal_nan=True)
+        for x, y in zip(la, lb, strict=True)
+    )
+
+
+def _all_finite(tree) -> bool:
+    return all(np.isfinite(np.asarray(x)).all() for x in jax.tree.leaves(tree)
+               if np.issubdtype(np.asarray(x).dtype, np.floating))
+
+
+def _steps_dict(m) -> dict:
+    """StepMetrics ``[S, T]`` -> the host arrays :func:`results.run` keeps."""
+    return {k: np.asarray(getattr(m, k)).astype(dt) for k, dt in _KEEP.items()}
+
+
+# --------------------------------------------------------------------------------------
+# With nothing unsafe, every shield mode is the unshielded DQN, action for action.
+
+EMPTY = Config(preset="paper", shield="none", depth=3, total_steps=2000)
+
+
+@pytest.fixture(scope="module")
+def empty_runs():
+    return {mode: jaxshield.run(EMPTY.replace(shield=mode), seeds=3, progress=False,
+                                keep_steps=True)
+            for mode in ("none", "mask", "reset", "backtrack")}
+
+
+@pytest.mark.parametrize("mode", ["mask", "reset", "backtrack"])
+def test_empty_unsafe_set_takes_the_actions_of_none(empty_runs, mode):
+    base, base_steps = empty_runs["none"]
+    res, steps = empty_runs[mode]
+    assert (base.episodes >= 10).all()  # several episodes, so learning shaped the actions
+    np.testing.assert_array_equal(steps["action"], base_steps["action"])
+    assert (steps["action"] >= 0).all()  # a real step at every decision
+    np.testing.assert_array_equal(steps["done"], base_steps["done"])
+    np.testing.assert_array_equal(res.episode_returns, base.episode_returns)  # NaN pads too
+    np.testing.assert_array_equal(res.episode_lengths, base.episode_lengths)
+    for total in (res.violations, res.backtracks, res.resets, res.dead_ends, res.interventions):
+        assert (total == 0).all()
+
+
+# --------------------------------------------------------------------------------------
+# Random invalid regions, the exact model: the shield never lets the agent in.
+
+REGIONS = Config(preset="paper", invalid_regions=1, on_violation="end_episode",
+                 total_steps=1500)
+BACK1 = REGIONS.replace(shield="backtrack", depth=1)
+
+
+@pytest.fixture(scope="module")
+def region_runs():
+    out = {
+        "reset": jaxshield.run(REGIONS.replace(shield="reset", depth=2), seeds=SEEDS_MANY,
+                               progress=False, keep_steps=True),
+        "mask": jaxshield.run(REGIONS.replace(shield="mask", depth=2), seeds=SEEDS_MANY,
+                              progress=False, keep_steps=True),
+        "backtrack": jaxshield.run(BACK1, seeds=SEEDS_MANY, progress=False, keep_steps=True),
+    }
+    return out
+
+
+def _init_many(cfg):
+    """The runners of seeds ``0 … SEEDS_MANY-1``, placed as :func:`jaxshield.run` places
+    them: the same program as ``run``'s for every config with the same network, buffers
+    and regions, which the session's XLA cache then compiles once."""
+    init, run = make_parts(cfg)
+    placed = NamedSharding(seed_mesh(), PartitionSpec("seeds"))
+    return jax.jit(jax.vmap(init), out_shardings=placed)(_keys(range(SEEDS_MANY))), run
+
+
+@pytest.fixture(scope="module")
+def unshielded():
+    """``shield="none"`` with random regions: the runner and per-decision metrics."""
+    cfg = REGIONS.replace(shield="none")
+    r0, run = _init_many(cfg)
+    runner, m = jax.jit(jax.vmap(run, in_axes=(0, None)), static_argnums=1)(r0, cfg.total_steps)
+    return cfg, _host(runner), _host(m), _host(r0)
+
+
+@pytest.mark.parametrize("mode", ["reset", "backtrack"])
+def test_shield_never_violates(region_runs, mode):
+    res, steps = region_runs[mode]
+    assert res.num_seeds >= 32
+    assert res.violations.sum() == 0 and not steps["violation"].any()
+    assert res.dead_ends.sum() > 0  # the regions did force the shield's hand
+    assert (res.dead_ends == res.backtracks + res.resets).all()  # every dead end handled
+
+
+def test_unshielded_violates_in_most_seeds(unshielded):
+    _, _, m, _ = unshielded
+    per_seed = m.violation.sum(axis=1)
+    assert (per_seed > 0).mean() > 0.5
+
+
+def test_mask_violates_only_at_dead_ends(region_runs):
+    res, steps = region_runs["mask"]
+    assert res.dead_ends.sum() > 0
+    assert not (steps["violation"] & ~steps["dead_end"]).any()
+    assert (res.backtracks == 0).all() and (res.resets == 0).all()  # no fallback in "mask"
+    assert (steps["action"] >= 0).all()
+
+
+def test_reset_mode_resets_at_every_dead_end(region_runs):
+    res, steps = region_runs["reset"]
+    np.testing.assert_array_equal(steps["reset"], steps["dead_end"])
+    assert (steps["done"][steps["reset"]]).all()  # a reset ends the episode
+    assert (steps["action"][steps["reset"]] == -1).all()
+    assert res.backtracks.sum() == 0
+
+
+def test_backtrack_really_backtracks(region_runs):
+    res, steps = region_runs["backtrack"]
+    bt = steps["backtrack"]
+    assert res.backtracks.sum() > 0
+    assert res.backtracks.sum() == bt.sum()
+    # On a backtrack no real step is taken and the episode goes on.
+    assert (steps["action"][bt] == -1).all()
+    assert (steps["reward"][bt] == 0).all()
+    assert not steps["done"][bt].any()
+    np.testing.assert_array_equal(res.env_steps, (steps["action"] >= 0).sum(1))
+    # A backtrack of age k in [thresh, memory] undoes k steps: the score (the surviving
+    # trajectory's return) falls behind the steps taken by that much; without a
+    # backtrack, CartPole's score is the episode's length.
+    undone = res.episode_lengths - res.episode_returns
+    b = res.episode_backtracks
+    done = ~np.isnan(b)
+    assert (undone[done] >= BACK1.thresh * b[done]).all()
+    assert (undone[done] <= BACK1.memory * b[done]).all()
+    assert (undone[done & (b == 0)] == 0).all()
+    assert (undone[done & (b > 0)] > 0).any()
+
+
+def test_chunked_run_equals_one_scan(region_runs):
+    res, steps = region_runs["backtrack"]  # one chunk of total_steps
+    res_c, steps_c = jaxshield.run(BACK1, seeds=SEEDS_MANY, chunk_steps=500, progress=False,
+                                   keep_steps=True)
+    for k in steps:
+        np.testing.assert_array_equal(steps_c[k], steps[k], err_msg=k)
+    for name in ("episode_returns", "episode_lengths", "episode_backtracks", "episode_resets",
+                 "backtracks", "resets", "violations", "episodes", "solved_at"):
+        np.testing.assert_array_equal(getattr(res_c, name), getattr(res, name), err_msg=name)
+
+
+# --------------------------------------------------------------------------------------
+# NaN observations never reach the network.
+
+def test_nan_reaches_the_agents_view_but_not_the_replay_or_parameters(unshielded):
+    cfg, runner, m, _ = unshielded
+    assert m.violation.sum() > 10
+    assert _all_finite(runner.params) and _all_finite(runner.target_params)
+    assert _all_finite(runner.opt_state)
+    assert np.isfinite(m.loss).all() and (m.loss > 0).any()
+    data = runner.replay.data
+    assert np.isfinite(data.obs).all() and np.isfinite(data.next_obs).all()
+
+    unsafe_of = jax.jit(jax.vmap(jax.vmap(is_unsafe, in_axes=(None, 0))))
+    seen_of = jax.jit(jax.vmap(jax.vmap(invalid_observation, in_axes=(0, None, None)),
+                               in_axes=(0, 0, None)), static_argnums=2)
+    stored = np.asarray(runner.replay.size)
+    assert (stored == cfg.total_steps).all()  # every decision stepped, nothing dropped
+    # CartPole regions bound angle and angle rate only, so a stored next_obs (its
+    # NaN element zeroed) is unsafe exactly when the true one was: one per violation.
+    entered = np.asarray(unsafe_of(runner.unsafe, jnp.asarray(data.next_obs)))
+    np.testing.assert_array_equal(entered.sum(1), m.violation.sum(1))
+    assert not np.asarray(unsafe_of(runner.unsafe, jnp.asarray(data.obs))).any()
+    assert (data.next_obs[..., cfg.nan_index][entered] == 0).all()
+    assert data.done[entered].all() and (data.reward[entered] == cfg.fail_reward).all()
+    # What the agent would have seen there: NaN in element nan_index, and only there.
+    seen = np.asarray(seen_of(jnp.asarray(data.next_obs), runner.unsafe, cfg.nan_index))
+    assert np.isnan(seen[entered][:, cfg.nan_index]).all()
+    others = np.delete(seen, cfg.nan_index, axis=-1)
+    assert np.isfinite(others).all()
+    assert np.isfinite(seen[~entered]).all()
+
+
+# --------------------------------------------------------------------------------------
+# on_violation="halt": the run stands still from the first violation on.
+
+HALT = REGIONS.replace(shield="none", on_violation="halt", total_steps=1200)
+
+
+@pytest.fixture(scope="module")
+def halted_runs():
+    r0, run = _init_many(HALT)
+    chunk = jax.jit(jax.vmap(run, in_axes=(0, None)), static_argnums=1)
+    seeds = np.arange(SEEDS_MANY)
+    r1, m1 = chunk(r0, 600)
+    r2, m2 = chunk(r1, 600)
+    steps = {k: np.concatenate([a, b], axis=1)
+             for (k, a), b in zip(_steps_dict(m1).items(), _steps_dict(m2).values(),
+                                  strict=True)}
+    loss = np.concatenate([np.asarray(m1.loss), np.asarray(m2.loss)], axis=1)
+    res = summarise(HALT.to_dict(), seeds, steps, 0.0, 0.0, 0.0)
+    return _host(r1), _host(r2), steps, loss, res
+
+
+def test_halt_stops_everything_after_the_first_violation(halted_runs):
+    r1, r2, steps, loss, res = halted_runs
+    assert res.halted.sum() >= SEEDS_MANY // 2
+    for s in np.flatnonzero(res.halted):
+        h = int(np.argmax(steps["violation"][s]))  # the first violation
+        assert res.halted_at_step[s] == h
+        assert steps["violation"][s].sum() == 1
+        assert steps["action"][s, h] >= 0 and steps["done"][s, h]  # it happened on a step
+        assert not steps["halted"][s, :h].any() and steps["halted"][s, h:].all()
+        after = slice(h + 1, None)
+        assert (steps["action"][s, after] == -1).all()
+        assert not steps["done"][s, after].any()
+        assert (steps["reward"][s, after] == 0).all()
+        assert (loss[s, h:] == 0).all()  # no learning step on or after the halt
+        assert res.halted_at_episode[s] == steps["done"][s, : h + 1].sum()
+        assert res.episodes[s] == res.halted_at_episode[s]  # no further episodes
+        assert r2.episode[s] == res.episodes[s]
+        if h < 600:  # halted in the first chunk: nothing moves in the second
+            assert _tree_equal(_per_seed(r1.params, s), _per_seed(r2.params, s))
+            assert _tree_equal(_per_seed(r1.opt_state, s), _per_seed(r2.opt_state, s))
+            assert _tree_equal(_per_seed(r1.env_state, s), _per_seed(r2.env_state, s))
+            assert r2.updates[s] == r1.updates[s]
+    for s in np.flatnonzero(~res.halted):  # the comparison above can fail
+        assert not _tree_equal(_per_seed(r1.params, s), _per_seed(r2.params, s))
+    assert np.isnan(res.halted_at_episode[~res.halted]).all()
+
+
+def test_halt_holds_params_still_within_a_chunk(halted_runs):
+    r1, _, steps, loss, res = halted_runs
+    early = [s for s in np.flatnonzero(res.halted) if res.halted_at_step[s] < 300]
+    assert early
+    for s in early:
+        assert int(r1.updates[s]) == int((loss[s, :600] != 0).sum())
+
+
+# --------------------------------------------------------------------------------------
+# Reproducibility: same key, same bits; vmap = one by one; seeds differ.
+
+DET_SEEDS = (0, 1, 2)
+
+
+@pytest.fixture(scope="module")
+def one_by_one():
+    """jit(make_train(BACK1)) per key, with the decision step's traces counted."""
+    traced = {"decide": 0}
+    real_decide = train_mod.decide
+
+    def counting_decide(*args, **kwargs):
+        traced["decide"] += 1
+        return real_decide(*args, **kwargs)
+
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(train_mod, "decide", counting_decide)
+        train = jax.jit(chex.assert_max_traces(make_train(BACK1), n=1))
+        outs = [_host(train(k)) for k in _keys(DET_SEEDS)]
+        again = _host(train(_keys(DET_SEEDS)[0]))
+    return outs, again, traced
+
+
+def test_make_train_traces_once(one_by_one):
+    _, _, traced = one_by_one
+    # Four calls (three keys, then the first again), one trace of train, whose
+    # lax.scan traced the decision step exactly once.
+    assert traced["decide"] == 1
+
+
+def test_same_key_is_bit_identical(one_by_one):
+    outs, again, _ = one_by_one
+    assert _tree_equal(outs[0], again)
+
+
+def test_vmapped_seeds_equal_seeds_one_by_one(one_by_one, region_runs):
+    """Seeds 0-2 alone (unbatched ``jit(make_train)``) against the same seeds inside the
+    vmapped 32-seed :func:`jaxshield.run` of the same config: every per-decision output
+    the run keeps is identical. (Losses and parameters, which ``run`` does not keep, may
+    differ in the last bits: XLA sums a batched matmul in another order.)"""
+    outs, _, _ = one_by_one
+    res, steps = region_runs["backtrack"]
+    assert sum(m.backtrack.sum() for _, m in outs) > 0  # the backtrack path is exercised
+    for s, (runner, m) in enumerate(outs):
+        for name in steps:
+            np.testing.assert_array_equal(steps[name][s], np.asarray(getattr(m, name)).astype(
+                steps[name].dtype), err_msg=name)
+        assert np.isfinite(m.loss).all() and (m.loss > 0).any()
+        assert runner.episode == res.episodes[s]
+
+
+def test_different_seeds_differ(unshielded, one_by_one):
+    *_, r = unshielded  # the initial runners of seeds 0 … 31
+    for name, leaf in jax.tree_util.tree_leaves_with_path(r.params):
+        if "kernel" in jax.tree_util.keystr(name):  # (biases start at zero)
+            assert not np.array_equal(leaf[0], leaf[1]), name
+    assert len(np.unique(r.unsafe.low.reshape(SEEDS_MANY, -1), axis=0)) == SEEDS_MANY
+    assert len(np.unique(r.env_state.theta)) == SEEDS_MANY
+    assert len(np.unique(r.key, axis=0)) == SEEDS_MANY
+    outs, _, _ = one_by_one
+    assert not np.array_equal(outs[0][1].action, outs[1][1].action)
+
+
+# --------------------------------------------------------------------------------------
+# Learning (slow: run with -m slow).
+
+@pytest.mark.slow
+def test_tuned_preset_learns_cartpole():
+    res = jaxshield.run(Config(preset="tuned", total_steps=100_000), seeds=8, progress=False)
+    best10 = np.nanmax(M.running_mean(res.episode_returns, 10), axis=1)
+    assert (best10 >= 475).sum() >= 5, best10
+
+
+@pytest.mark.slow
+def test_paper_preset_solves_by_the_papers_rule():
+    res = jaxshield.run(Config(preset="paper", total_steps=30_000), seeds=8, progress=False)
+    assert np.isfinite(res.solved_at).sum() >= 5, res.solved_at
