@@ -65,7 +65,7 @@ def _str_list(choices: Sequence[str]):
     return parse
 
 
-def _writable_folder(path: str) -> str:
+def writable_folder(path: str, prog: str = "jaxshield") -> str:
     """Create ``path`` if needed and check that files can be written in it."""
     try:
         os.makedirs(path, exist_ok=True)
@@ -74,7 +74,7 @@ def _writable_folder(path: str) -> str:
             pass
         os.remove(probe)
     except OSError as e:
-        raise UsageError(f"jaxshield: error: cannot write to {path!r}: {e.strerror or e}") from None
+        raise UsageError(f"{prog}: error: cannot write to {path!r}: {e.strerror or e}") from None
     return path
 
 
@@ -120,7 +120,7 @@ def cmd_train(args) -> int:
 
     cfg = _config(args, args.shield, args.depth, args.regions)
     out = args.out
-    _writable_folder(os.path.dirname(os.path.abspath(out)))
+    writable_folder(os.path.dirname(os.path.abspath(out)))
     res = run(cfg, args.seeds, chunk_steps=args.chunk, progress=not args.quiet,
               checkpoint=out + ".ckpt", resume=args.resume)
     res.save(out)
@@ -135,7 +135,7 @@ def sweep_name(shield: str, depth: int, regions: int) -> str:
 def cmd_sweep(args) -> int:
     from jaxshield.results import load, run
 
-    out = _writable_folder(args.out)
+    out = writable_folder(args.out)
     grid = [(s, d, k) for s in args.shield for d in args.depth for k in args.regions]
     configs = {sweep_name(s, d if s != "none" else 0, k): _config(args, s, d, k)
                for s, d, k in grid}  # validate every point before running any
@@ -177,7 +177,7 @@ def cmd_reproduce(rest: list[str]) -> int:
 
 
 def cmd_bench(args) -> int:
-    _writable_folder(os.path.dirname(os.path.abspath(args.out)))
+    writable_folder(os.path.dirname(os.path.abspath(args.out)))
     from jaxshield.bench import main as bench_main
 
     return bench_main(args)

@@ -25,7 +25,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from jaxshield import metrics as M
-from jaxshield.cli import Parser, UsageError, positive_int
+from jaxshield.cli import Parser, UsageError, positive_int, writable_folder
 from jaxshield.config import Config
 from jaxshield.plots import paper_figure, representative_seed
 from jaxshield.results import run
@@ -290,13 +290,9 @@ def main(argv: list[str] | None = None, prog: str = "reproduce_paper") -> int:
     s = Settings(seeds=args.seeds or s.seeds, steps=args.steps or s.steps, depth=s.depth,
                  memory=s.memory, thresh=s.thresh)
     try:
-        os.makedirs(args.out, exist_ok=True)
-        probe = os.path.join(args.out, ".write-test")
-        with open(probe, "w"):
-            pass
-        os.remove(probe)
-    except OSError as e:
-        sys.stderr.write(f"{prog}: error: cannot write to --out {args.out!r}: {e.strerror}\n")
+        writable_folder(args.out, prog)
+    except UsageError as e:
+        sys.stderr.write(f"{e}\n")
         return 2
     start = time.perf_counter()
     out = reproduce(args.out, s)

@@ -54,7 +54,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 from matplotlib.ticker import PercentFormatter  # noqa: E402
 
 from jaxshield import metrics as M  # noqa: E402
-from jaxshield.cli import Parser, UsageError, positive_int  # noqa: E402
+from jaxshield.cli import Parser, UsageError, positive_int, writable_folder  # noqa: E402
 from jaxshield.config import Config  # noqa: E402
 from jaxshield.envs import make_env, observe  # noqa: E402
 from jaxshield.lookahead import tree_steps  # noqa: E402
@@ -1050,13 +1050,9 @@ def main(name: str, argv: list[str] | None = None) -> int:
         sys.stderr.write(f"{name}: error: {e}\n")
         return 2
     try:
-        os.makedirs(args.out, exist_ok=True)
-        probe = os.path.join(args.out, ".write-test")
-        with open(probe, "w"):
-            pass
-        os.remove(probe)
-    except OSError as e:
-        sys.stderr.write(f"{name}: error: cannot write to --out {args.out!r}: {e.strerror}\n")
+        writable_folder(args.out, name)
+    except UsageError as e:
+        sys.stderr.write(f"{e}\n")
         return 2
     start = time.perf_counter()
     result = study.run(args.out, s)
