@@ -2,7 +2,7 @@
 # One entry point for a fresh machine with Python 3.11:
 #   bash run.sh reproduce [args]   reproduce the paper's figures (results/paper/)
 #   bash run.sh test [args]        run the test suite (python -m pytest)
-#   bash run.sh bench [args]       run the benchmarks
+#   bash run.sh bench [args]       run the benchmarks (results/bench.md)
 # The first call creates .venv and installs the package with its test extras.
 set -euo pipefail
 cd "$(dirname "$0")"
@@ -20,6 +20,6 @@ shift || true
 case "$cmd" in
   reproduce) exec .venv/bin/python experiments/reproduce_paper.py "$@" ;;
   test) exec .venv/bin/python -m pytest "$@" ;;
-  bench) exec .venv/bin/python experiments/bench_lookahead.py "$@" ;;
+  bench) exec .venv/bin/python -m jaxshield.cli bench "$@" ;;
   *) echo "run.sh: unknown command '$cmd' (use reproduce, test or bench)" >&2; exit 2 ;;
 esac

@@ -195,7 +195,7 @@ def parser() -> argparse.ArgumentParser:
     sub.add_parser("reproduce", help="reproduce the paper's figures (see --help)",
                    add_help=False)
     b = sub.add_parser("bench", help="benchmarks: look-ahead cost, training speed, scaling")
-    b.add_argument("--out", default="results/bench.json")
+    b.add_argument("--out", default="results/bench.json", help="results JSON (Markdown beside it)")
     b.add_argument("--quick", action="store_true", help="fewer depths, seeds and repeats")
     return p
 

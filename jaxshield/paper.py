@@ -39,8 +39,6 @@ PAPER_REPORTED = {
 }
 CSV_FIELDS = ("case", "seed", "episode", "score", "length", "violations", "backtracks",
               "resets", "dead_ends", "interventions", "halted")
-README_BEGIN = "<!-- paper-summary:begin -->"
-README_END = "<!-- paper-summary:end -->"
 
 
 @dataclass(frozen=True)
@@ -253,20 +251,29 @@ def reproduce(out: str, settings: Settings, progress: bool = True) -> dict:
     return {"results": results, "summary": summary_rows, "figures": figures, "text": text}
 
 
-def update_readme(readme: str, summary_text: str, out: str) -> None:
-    """Replace the README's generated block with the new figures and table."""
+def replace_readme_block(readme: str, name: str, body: str) -> bool:
+    """Put ``body`` between ``<!-- name:begin -->`` and ``<!-- name:end -->`` in ``readme``.
+
+    Returns whether the README had that block (nothing is written otherwise).
+    """
+    begin, end = f"<!-- {name}:begin -->", f"<!-- {name}:end -->"
     if not os.path.exists(readme):
-        return
+        return False
     with open(readme) as f:
         doc = f.read()
-    if README_BEGIN not in doc or README_END not in doc:
-        return
+    if begin not in doc or end not in doc:
+        return False
+    head, rest = doc.split(begin, 1)
+    write_atomic(readme, f"{head}{begin}\n{body.strip()}\n{end}{rest.split(end, 1)[1]}")
+    return True
+
+
+def update_readme(readme: str, summary_text: str, out: str) -> None:
+    """Replace the README's generated block with the new figures and table."""
     rel = os.path.relpath(out, os.path.dirname(os.path.abspath(readme)))
     body = summary_text.split("\n", 2)[2]  # drop the heading
-    block = (f"{README_BEGIN}\n![Figure 6]({rel}/fig6.png)\n\n![Figure 7]({rel}/fig7.png)\n\n"
-             f"{body.strip()}\n{README_END}")
-    head, rest = doc.split(README_BEGIN, 1)
-    write_atomic(readme, head + block + rest.split(README_END, 1)[1])
+    replace_readme_block(readme, "paper-summary",
+                         f"![Figure 6]({rel}/fig6.png)\n\n![Figure 7]({rel}/fig7.png)\n\n{body}")
 
 
 def parser(prog: str = "reproduce_paper") -> argparse.ArgumentParser:

@@ -207,7 +207,8 @@ def run(
     padded = np.concatenate([seed_arr, np.repeat(seed_arr[:1], (-seed_arr.size) % n_dev)])
     sharding = NamedSharding(mesh, PartitionSpec("seeds"))
     init, run_chunk = make_parts(cfg)
-    chunk_fn = jax.jit(jax.vmap(run_chunk, in_axes=(0, None)), static_argnums=1)
+    chunk_fn = jax.jit(jax.vmap(run_chunk, in_axes=(0, None)), static_argnums=1,
+                       in_shardings=sharding, out_shardings=sharding)
     compiled: dict[int, object] = {}
     identity = {"config": cfg.to_dict(), "seeds": seed_arr.tolist(), "devices_pad": int(n_dev)}
 

@@ -17,8 +17,13 @@ SRC = textwrap.dedent("""
     assert len(jax.devices()) == 4, jax.devices()
     cfg = js.Config(shield="backtrack", depth=2, invalid_regions=1, total_steps=400)
     seeds = [0, 3, 5]  # not a multiple of the device count
-    sharded = js.run(cfg, seeds, progress=False)
+    # Several chunks: the runner goes back in with the shardings the last chunk gave it.
+    sharded = js.run(cfg, seeds, progress=False, chunk_steps=150)
     single = js.run(cfg, seeds, progress=False, devices=jax.devices()[:1])
+    empty = js.Config(total_steps=300)  # zero-size unsafe set: no boxes at all
+    on_one = js.run(empty, 3, progress=False, devices=jax.devices()[:1])
+    on_four = js.run(empty, 3, progress=False, chunk_steps=100)
+    np.testing.assert_array_equal(on_four.episode_returns, on_one.episode_returns)
     for f in ("episode_returns", "episode_backtracks", "violations", "backtracks", "episodes"):
         a, b = getattr(sharded, f), getattr(single, f)
         assert a.shape[0] == 3, (f, a.shape)
