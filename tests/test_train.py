@@ -352,3 +352,14 @@ def test_tuned_preset_learns_cartpole():
 def test_paper_preset_solves_by_the_papers_rule():
     res = jaxshield.run(Config(preset="paper", total_steps=30_000), seeds=8, progress=False)
     assert np.isfinite(res.solved_at).sum() >= 5, res.solved_at
+
+
+def test_default_regions_are_entered_by_the_unshielded_learner():
+    """The region recipe tests something: within its first 30 episodes the unshielded
+    paper DQN enters its random region in at least 80 % of seeds (never at the start)."""
+    cfg = Config(preset="paper", shield="none", invalid_regions=1, on_violation="halt",
+                 total_steps=3000)
+    res = jaxshield.run(cfg, seeds=64, progress=False)
+    entered_early = np.nan_to_num(res.halted_at_episode, nan=np.inf) <= 30
+    assert entered_early.mean() >= 0.8, entered_early.mean()
+    assert (res.halted_at_step[res.halted] > 0).all()  # start states are never unsafe
