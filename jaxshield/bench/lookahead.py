@@ -132,7 +132,7 @@ def bench_depth(env, params, depth: int, repeats: int, key) -> dict:
 
 
 def _targets(rows) -> dict:
-    """The issue's targets: depth 10 within 1.2x of its raw cost, depth 14 under 1 ms."""
+    """The performance targets: depth 10 within 1.2x of its raw cost, depth 14 under 1 ms."""
     by_depth = {r["depth"]: r for r in rows}
     out = {}
     if 10 in by_depth:
