@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import dataclasses
 import json
 import os
 import sys
@@ -290,17 +291,12 @@ def parser(prog: str = "reproduce_paper") -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None, prog: str = "reproduce_paper") -> int:
     try:
         args = parser(prog).parse_args(argv)
-    except UsageError as e:
-        sys.stderr.write(f"{e}\n")
-        return 2
-    s = QUICK if args.quick else Settings()
-    s = Settings(seeds=args.seeds or s.seeds, steps=args.steps or s.steps, depth=s.depth,
-                 memory=s.memory, thresh=s.thresh)
-    try:
         writable_folder(args.out, prog)
     except UsageError as e:
         sys.stderr.write(f"{e}\n")
         return 2
+    s = QUICK if args.quick else Settings()
+    s = dataclasses.replace(s, seeds=args.seeds or s.seeds, steps=args.steps or s.steps)
     start = time.perf_counter()
     out = reproduce(args.out, s)
     print(out["text"])

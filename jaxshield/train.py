@@ -115,8 +115,9 @@ def make_parts(cfg: Config) -> tuple[Callable, Callable]:
     has_target = h.target_every > 0
 
     def agent_view(obs, unsafe):
+        """What the agent sees (NaN inside U when realised), made finite for the network."""
         seen = invalid_observation(obs, unsafe, cfg.nan_index) if cfg.realise_unsafe else obs
-        return jnp.where(jnp.isfinite(seen), seen, 0.0), seen
+        return jnp.where(jnp.isfinite(seen), seen, 0.0)
 
     def init(key: jax.Array) -> Runner:
         k_net, k_env, k_regions, k_loop = jax.random.split(key, 4)
@@ -167,7 +168,7 @@ def make_parts(cfg: Config) -> tuple[Callable, Callable]:
         state, unsafe = runner.env_state, runner.unsafe
         active = ~runner.halted  # a halted run stands still: nothing changes but the clock
         obs = observe(env, params, state)
-        obs_agent, _ = agent_view(obs, unsafe)
+        obs_agent = agent_view(obs, unsafe)
         q = net.apply(runner.params, obs_agent)
         eps = epsilon(h, runner.t, runner.updates)
         if cfg.shield == "none":
@@ -185,7 +186,7 @@ def make_parts(cfg: Config) -> tuple[Callable, Callable]:
         truncated = is_truncated(env, params, next_state)
         next_obs = observe(env, params, next_state)
         violation = stepped & is_unsafe(unsafe, next_obs)
-        next_agent, _ = agent_view(next_obs, unsafe)
+        next_agent = agent_view(next_obs, unsafe)
         fails = terminated | (truncated & h.truncation_is_terminal)
         reward = env_reward
         if h.terminal_reward is not None:
