@@ -99,6 +99,58 @@ def _add_config_args(p: argparse.ArgumentParser, many: bool = False) -> None:
     p.add_argument("--chunk", type=positive_int, default=None, help="decisions per chunk")
     p.add_argument("--resume", action="store_true", help="continue from the last checkpoint")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
+    g = p.add_argument_group(
+        "several hosts", "start the same command on every host; each writes its own seeds' "
+        "results (a .processN suffix on --out)")
+    g.add_argument("--coordinator", metavar="HOST:PORT",
+                   help="address of process 0 (jax.distributed.initialize)")
+    g.add_argument("--num-processes", type=positive_int, help="number of processes in all")
+    g.add_argument("--process-id", type=_nonnegative_int, help="this process, 0 … N-1")
+
+
+def _nonnegative_int(text: str) -> int:
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 0, got {text!r}") from None
+    if v < 0:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 0, got {v}")
+    return v
+
+
+def join_processes(args) -> int | None:
+    """Join the other hosts when asked: ``-> this process's index``, or None if alone."""
+    if args.coordinator is None:
+        if args.num_processes is not None or args.process_id is not None:
+            raise UsageError("jaxshield: error: --num-processes and --process-id need "
+                             "--coordinator HOST:PORT")
+        return None
+    if (args.num_processes is None) != (args.process_id is None):
+        raise UsageError("jaxshield: error: give both --num-processes and --process-id "
+                         "(or neither, to detect them from the cluster)")
+    if args.process_id is not None and args.process_id >= args.num_processes:
+        raise UsageError(f"jaxshield: error: --process-id {args.process_id} must be below "
+                         f"--num-processes {args.num_processes}")
+    import jax
+
+    try:
+        jax.distributed.initialize(coordinator_address=args.coordinator,
+                                   num_processes=args.num_processes,
+                                   process_id=args.process_id)
+    except Exception as e:  # an unreachable or malformed address: the user's to fix
+        raise UsageError(f"jaxshield: error: cannot join {args.coordinator!r}: "
+                         f"{str(e).splitlines()[0] if str(e) else type(e).__name__}") from None
+    return jax.process_index()
+
+
+def _per_process(path: str, index: int | None, folder: bool = False) -> str:
+    """``path`` for this process: unchanged alone, else tagged ``processN``."""
+    if index is None:
+        return path
+    if folder:
+        return os.path.join(path, f"process{index}")
+    stem, ext = os.path.splitext(path)
+    return f"{stem}.process{index}{ext}"
 
 
 def _config(args, shield: str, depth: int, regions: int) -> Config:
@@ -118,8 +170,9 @@ def _summary_line(name: str, res) -> str:
 def cmd_train(args) -> int:
     from jaxshield.results import run
 
+    process = join_processes(args)  # first: a configuration already touches JAX
     cfg = _config(args, args.shield, args.depth, args.regions)
-    out = args.out
+    out = _per_process(args.out, process)
     writable_folder(os.path.dirname(os.path.abspath(out)))
     res = run(cfg, args.seeds, chunk_steps=args.chunk, progress=not args.quiet,
               checkpoint=out + ".ckpt", resume=args.resume)
@@ -135,10 +188,11 @@ def sweep_name(shield: str, depth: int, regions: int) -> str:
 def cmd_sweep(args) -> int:
     from jaxshield.results import load, run
 
-    out = writable_folder(args.out)
+    process = join_processes(args)  # first: a configuration already touches JAX
     grid = [(s, d, k) for s in args.shield for d in args.depth for k in args.regions]
     configs = {sweep_name(s, d if s != "none" else 0, k): _config(args, s, d, k)
                for s, d, k in grid}  # validate every point before running any
+    out = writable_folder(_per_process(args.out, process, folder=True))
     rows = []
     for name, cfg in configs.items():
         path = os.path.join(out, f"{name}.npz")

@@ -18,10 +18,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-import gymnax
 import jax
 import jax.numpy as jnp
-from gymnax.environments import spaces
 
 from jaxshield.safety import UnsafeSet, is_unsafe
 
@@ -31,7 +29,7 @@ SUPPORTED_ENVS = ("CartPole-v1", "Acrobot-v1", "MountainCar-v0")
 
 # ``step_env`` of the supported environments ignores its key (no noise by default);
 # a fixed one keeps the model a pure function of (state, action).
-_MODEL_KEY = jax.random.key(0)
+_MODEL_SEED = 0
 
 
 def make_env(env_id: str):
@@ -46,6 +44,11 @@ def make_env(env_id: str):
     Raises:
       ValueError: unknown id, or an environment without a discrete action space.
     """
+    # Imported here: gymnax builds arrays at import, which starts the XLA backend, and
+    # a process that joins others (``jax.distributed``) must do so before that.
+    import gymnax
+    from gymnax.environments import spaces
+
     if not isinstance(env_id, str) or env_id not in SUPPORTED_ENVS:
         known = getattr(gymnax, "registered_envs", [])
         why = (
@@ -80,7 +83,7 @@ def model_step(env, params, state, action: jax.Array):
 
     ``terminated`` is the natural end (pole down, goal reached), not the time limit.
     """
-    _, next_state, reward, _, _ = env.step_env(_MODEL_KEY, state, action, params)
+    _, next_state, reward, _, _ = env.step_env(jax.random.key(_MODEL_SEED), state, action, params)
     return next_state, jnp.asarray(reward, jnp.float32), env.is_terminated(next_state, params)
 
 

@@ -1,7 +1,8 @@
 """``run(cfg, seeds) -> Results``: build once, jit once, run every seed, return host arrays.
 
-The seeds are ``vmap``-ped through one compiled training loop, cut into chunks of
-decisions so that progress can be shown without a host sync inside a chunk; since
+The seeds are ``vmap``-ped through one compiled training loop per device (blocks of
+seeds laid out by :mod:`jaxshield.placement`), cut into chunks of decisions so that
+progress can be shown and checkpoints written without a host sync inside a chunk; since
 iteration ``t`` draws from ``fold_in(key, t)``, a chunked run equals a single scan
 exactly. The result holds per-episode arrays ``[seeds, episodes]`` (NaN-padded) and
 per-seed totals, and round-trips through :meth:`Results.save` / :func:`load`.
@@ -24,11 +25,12 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 import jax
+import jax.numpy as jnp
 import numpy as np
-from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from jaxshield import checkpoint as ckpt
 from jaxshield import metrics as M
+from jaxshield import placement
 from jaxshield.config import Config
 from jaxshield.train import make_parts
 
@@ -151,13 +153,7 @@ def _progress(done: int, total: int, start: float, label: str) -> None:
 
 _KEEP = {"action": np.int8, "reward": np.float32, "done": bool, "score": np.float32,
          "length": np.int32, "violation": bool, "backtrack": bool, "reset": bool,
-         "dead_end": bool, "intervention": bool, "halted": bool}
-
-
-def seed_mesh(devices: Sequence[jax.Device] | None = None) -> Mesh:
-    """A 1-D mesh named ``"seeds"`` over ``devices`` (default: every visible device)."""
-    devices = list(jax.devices() if devices is None else devices)
-    return Mesh(np.array(devices), ("seeds",))
+         "dead_end": bool, "intervention": bool, "halted": bool, "loss": np.float32}
 
 
 def run(
@@ -173,9 +169,11 @@ def run(
 ) -> Results:
     """Train ``cfg`` for every seed at once and gather the results on the host.
 
-    The seed axis is sharded over a 1-D mesh of ``devices``; seeds are padded to a
-    multiple of the device count and the padding is dropped from the results, so the
-    same seeds give the same results on any number of devices.
+    The seed axis is laid out on a 1-D mesh of ``devices`` by a ``NamedSharding``;
+    seeds are padded to a multiple of the device count and the padding is dropped from
+    the results. Every device runs the same single-device program on its block of seeds
+    (:mod:`jaxshield.placement`), so the same seeds give bit-identical results on any
+    number of devices.
 
     Args:
       cfg: the configuration.
@@ -189,8 +187,10 @@ def run(
       checkpoint: write the runner state and the outputs so far to this ``.npz`` after
         every chunk (atomically); removed when the run completes.
       resume: continue from ``checkpoint`` if it exists (it must belong to the same
-        config and seeds); the result equals an uninterrupted run exactly.
-      devices: devices to shard the seeds over (default: all).
+        config and seeds, on any number of devices); the result equals an
+        uninterrupted run exactly.
+      devices: devices to lay the seeds over (default: all). With several processes
+        (``jax.distributed``), each returns the results of the seeds on its devices.
     """
     if not isinstance(cfg, Config):
         raise ValueError(f"cfg must be a jaxshield.Config, got {type(cfg).__name__}")
@@ -202,53 +202,63 @@ def run(
         raise ValueError(f"chunk_steps={chunk_steps!r} is invalid: must be a positive int")
     label = label or f"{cfg.shield}"
 
-    mesh = seed_mesh(devices)
-    n_dev = mesh.devices.size
-    padded = np.concatenate([seed_arr, np.repeat(seed_arr[:1], (-seed_arr.size) % n_dev)])
-    sharding = NamedSharding(mesh, PartitionSpec("seeds"))
+    lay = placement.layout(seed_arr, devices)
+    real = lay.local_rows < lay.num_seeds  # this process's rows that are not padding
     init, run_chunk = make_parts(cfg)
-    chunk_fn = jax.jit(jax.vmap(run_chunk, in_axes=(0, None)), static_argnums=1,
-                       in_shardings=sharding, out_shardings=sharding)
-    compiled: dict[int, object] = {}
-    identity = {"config": cfg.to_dict(), "seeds": seed_arr.tolist(), "devices_pad": int(n_dev)}
+    chunk_fn = jax.jit(jax.vmap(run_chunk, in_axes=(0, None)), static_argnums=1)
+    identity = {"config": cfg.to_dict(), "seeds": lay.local_seeds.tolist()}
 
     start = time.perf_counter()
-    runner = jax.jit(jax.vmap(init), out_shardings=sharding)(_keys(padded))
-    pieces: list[dict] = []
-    done_steps = 0
-    if checkpoint is not None and resume and os.path.exists(checkpoint):
-        state, steps_so_far, meta = ckpt.restore(os.fspath(checkpoint), runner)
-        if meta.get("identity") != _jsonable(identity):
-            raise ValueError(f"checkpoint {os.fspath(checkpoint)!r} belongs to another "
-                             "configuration or seed list; remove it or drop --resume")
-        runner = jax.device_put(state, sharding)
-        done_steps = int(meta["done_steps"])
-        pieces.append({k: steps_so_far[k] for k in _KEEP})
-    compile_time, run_time = 0.0, 0.0
-    while done_steps < total:
-        n = min(chunk_steps, total - done_steps)
-        if n not in compiled:
+    with placement.BlockRunner(lay) as blocks:
+        fresh = jax.jit(jax.vmap(init))(_keys(lay.padded[lay.local_rows]))
+        pieces: list[dict] = []
+        done_steps = 0
+        if checkpoint is not None and resume and os.path.exists(checkpoint):
+            template = jax.tree.map(lambda x: x[real], fresh)
+            state, steps_so_far, meta = ckpt.restore(os.fspath(checkpoint), template)
+            if meta.get("identity") != _jsonable(identity):
+                raise ValueError(f"checkpoint {os.fspath(checkpoint)!r} belongs to another "
+                                 "configuration or seed list; remove it or drop --resume")
+            fresh = _with_rows(fresh, state, real)  # padding rows start afresh: dropped
+            done_steps = int(meta["done_steps"])
+            pieces.append({k: steps_so_far[k] for k in _KEEP})
+        runner = blocks.scatter(fresh)
+        compiled: dict[int, list] = {}
+        compile_time, run_time = 0.0, 0.0
+        while done_steps < total:
+            n = min(chunk_steps, total - done_steps)
+            if n not in compiled:
+                t0 = time.perf_counter()
+                lowered = [chunk_fn.lower(r, n) for r in runner]
+                compiled[n] = blocks.map(lambda i, d, low: low.compile(), lowered)
+                compile_time += time.perf_counter() - t0
             t0 = time.perf_counter()
-            compiled[n] = chunk_fn.lower(runner, n).compile()
-            compile_time += time.perf_counter() - t0
-        t0 = time.perf_counter()
-        runner, m = compiled[n](runner)
-        pieces.append({k: np.asarray(getattr(m, k)).astype(dt) for k, dt in _KEEP.items()})
-        run_time += time.perf_counter() - t0
-        done_steps += n
-        if checkpoint is not None and done_steps < total:
-            joined = {k: np.concatenate([p[k] for p in pieces], axis=1) for k in _KEEP}
-            pieces = [joined]
-            ckpt.save(os.fspath(checkpoint), runner, joined,
-                      {"identity": _jsonable(identity), "done_steps": done_steps})
-        if progress:
-            _progress(done_steps, total, start, label)
-    steps = {k: np.concatenate([p[k] for p in pieces], axis=1)[: seed_arr.size] for k in _KEEP}
-    results = summarise(cfg.to_dict(), seed_arr, steps, time.perf_counter() - start,
-                        compile_time, total * seed_arr.size / max(run_time, 1e-9))
+            outs = blocks.map(lambda i, d, r, n=n: compiled[n][i](r), runner)
+            runner = [r for r, _ in outs]
+            m = blocks.gather([{k: getattr(mk, k) for k in _KEEP} for _, mk in outs])
+            pieces.append({k: m[k][real].astype(dt) for k, dt in _KEEP.items()})
+            run_time += time.perf_counter() - t0
+            done_steps += n
+            if checkpoint is not None and done_steps < total:
+                joined = {k: np.concatenate([p[k] for p in pieces], axis=1) for k in _KEEP}
+                pieces = [joined]
+                state = jax.tree.map(lambda x: x[real], blocks.gather(runner))
+                ckpt.save(os.fspath(checkpoint), state, joined,
+                          {"identity": _jsonable(identity), "done_steps": done_steps})
+            if progress:
+                _progress(done_steps, total, start, label)
+    steps = {k: np.concatenate([p[k] for p in pieces], axis=1) for k in _KEEP}
+    results = summarise(cfg.to_dict(), lay.local_seeds, steps, time.perf_counter() - start,
+                        compile_time, total * lay.local_seeds.size / max(run_time, 1e-9))
     if checkpoint is not None and os.path.exists(checkpoint):
         os.remove(checkpoint)
     return (results, steps) if keep_steps else results
+
+
+def _with_rows(fresh, restored, real: np.ndarray):
+    """``restored``'s rows where ``real``, ``fresh``'s elsewhere (key arrays included)."""
+    src = np.where(real, np.cumsum(real) - 1, real.sum() + np.arange(real.size))
+    return jax.tree.map(lambda a, b: jnp.concatenate([jnp.asarray(b), a])[src], fresh, restored)
 
 
 def _jsonable(x):

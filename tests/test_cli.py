@@ -38,6 +38,11 @@ BAD = [
     (["bench", "--out", "/proc/forbidden/bench.json"], "cannot write"),
     (["reproduce", "--seeds", "x"], "--seeds"),
     (["fly"], "invalid choice"),
+    (["train", "--num-processes", "2", "--process-id", "0"], "--coordinator"),
+    (["sweep", "--coordinator", "localhost:1", "--num-processes", "2"], "--process-id"),
+    (["train", "--coordinator", "localhost:1", "--num-processes", "2", "--process-id", "2"],
+     "--process-id 2"),
+    (["train", "--process-id", "-1"], "--process-id"),
 ]
 
 

@@ -2,6 +2,7 @@
 
 import os
 import signal
+import socket
 import subprocess
 import sys
 import textwrap
@@ -9,41 +10,118 @@ import time
 
 import jax
 import numpy as np
+import pytest
 
 import jaxshield as js
 
 SRC = textwrap.dedent("""
     import sys, numpy as np, jax, jaxshield as js
+    import jaxshield.checkpoint as ckpt
+    from jaxshield import placement
     assert len(jax.devices()) == 4, jax.devices()
-    cfg = js.Config(shield="backtrack", depth=2, invalid_regions=1, total_steps=400)
+    one = jax.devices()[:1]
+    lay = placement.layout(np.array([7, 1, 4, 9, 2]))
+    assert lay.padded.tolist() == [7, 1, 4, 9, 2, 7, 7, 7]
+    assert [(d.id, s.start, s.stop) for d, s in lay.blocks] == [
+        (0, 0, 2), (1, 2, 4), (2, 4, 6), (3, 6, 8)]
+    assert lay.local_seeds.tolist() == [7, 1, 4, 9, 2]
+    # Learning from the first decisions on: the per-decision TD loss exposes any
+    # last-bit difference in the parameters at once, long before an action flips.
+    cfg = js.Config(shield="backtrack", depth=2, invalid_regions=1, total_steps=600,
+                    learning_starts=20)
     seeds = [0, 3, 5]  # not a multiple of the device count
-    # Several chunks: the runner goes back in with the shardings the last chunk gave it.
-    sharded = js.run(cfg, seeds, progress=False, chunk_steps=150)
-    single = js.run(cfg, seeds, progress=False, devices=jax.devices()[:1])
+    _, four = js.run(cfg, seeds, progress=False, chunk_steps=250, keep_steps=True)
+    _, single = js.run(cfg, seeds, progress=False, devices=one, keep_steps=True)
+    assert (single["loss"] != 0).sum() > 1000  # learning did happen
+    for k in single:
+        assert four[k].shape == single[k].shape == (3, 600), (k, four[k].shape)
+        assert np.array_equal(four[k], single[k]), k
+
+    # Killed after its first checkpoint on 4 devices, resumed on 1: the same result.
+    path = sys.argv[1]
+    save = ckpt.save
+    def save_then_die(*args, **kwargs):
+        save(*args, **kwargs)
+        raise KeyboardInterrupt
+    ckpt.save = save_then_die
+    try:
+        js.run(cfg, seeds, progress=False, chunk_steps=250, checkpoint=path)
+    except KeyboardInterrupt:
+        pass
+    ckpt.save = save
+    _, resumed = js.run(cfg, seeds, progress=False, chunk_steps=250, checkpoint=path,
+                        resume=True, devices=one, keep_steps=True)
+    for k in single:
+        assert np.array_equal(resumed[k], single[k]), k
+
     empty = js.Config(total_steps=300)  # zero-size unsafe set: no boxes at all
-    on_one = js.run(empty, 3, progress=False, devices=jax.devices()[:1])
+    on_one = js.run(empty, 3, progress=False, devices=one)
     on_four = js.run(empty, 3, progress=False, chunk_steps=100)
     np.testing.assert_array_equal(on_four.episode_returns, on_one.episode_returns)
-    for f in ("episode_returns", "episode_backtracks", "violations", "backtracks", "episodes"):
-        a, b = getattr(sharded, f), getattr(single, f)
-        assert a.shape[0] == 3, (f, a.shape)
-        assert np.array_equal(a, b, equal_nan=True), f
     print("OK")
 """)
 
 
 def _env(**extra):
-    env = dict(os.environ, JAX_PLATFORMS="cpu", **extra)
-    return env
+    """The subprocess's environment: CPU only, sharing the session's compilation cache."""
+    cache = {}
+    if jax.config.jax_compilation_cache_dir:
+        cache = {"JAX_COMPILATION_CACHE_DIR": jax.config.jax_compilation_cache_dir,
+                 "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "0",
+                 "JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES": "0"}
+    return dict(os.environ, JAX_PLATFORMS="cpu", **cache, **extra)
 
 
-def test_four_devices_equal_one():
+def test_four_devices_equal_one(tmp_path):
     out = subprocess.run(
-        [sys.executable, "-c", SRC], capture_output=True, text=True, timeout=300,
+        [sys.executable, "-c", SRC, str(tmp_path / "run.ckpt.npz")], capture_output=True,
+        text=True, timeout=300,
         env=_env(XLA_FLAGS="--xla_force_host_platform_device_count=4"),
     )
     assert out.returncode == 0, out.stderr[-2000:]
     assert "OK" in out.stdout
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("localhost", 0))
+        return s.getsockname()[1]
+
+
+def test_two_processes_split_the_seeds_of_one_run(tmp_path):
+    """Two processes (2 devices each) joined by jax.distributed: each writes its own
+    seeds, and together they give exactly the single-process run."""
+    args = ["-m", "jaxshield.cli", "sweep", "--shield", "backtrack", "--depth", "2",
+            "--regions", "1", "--seeds", "5", "--steps", "300", "--quiet"]
+    join = ["--coordinator", f"localhost:{_free_port()}", "--num-processes", "2"]
+    env = _env(XLA_FLAGS="--xla_force_host_platform_device_count=2")
+    procs = [subprocess.Popen([sys.executable, *args, "--out", str(tmp_path / "hosts"), *join,
+                               "--process-id", str(i)], env=env, stdout=subprocess.DEVNULL,
+                              stderr=subprocess.PIPE, text=True) for i in range(2)]
+    for p in procs:
+        _, err = p.communicate(timeout=300)
+        assert p.returncode == 0, err[-2000:]
+    alone = subprocess.run([sys.executable, *args, "--out", str(tmp_path / "alone")], env=_env(),
+                           capture_output=True, text=True, timeout=300)
+    assert alone.returncode == 0, alone.stderr[-2000:]
+
+    name = "backtrack-depth2-regions1.npz"
+    parts = [js.load(tmp_path / "hosts" / f"process{i}" / name) for i in range(2)]
+    whole = js.load(tmp_path / "alone" / name)
+    # 5 seeds padded to 8 over 4 devices: process 0 holds seeds 0-3, process 1 seed 4.
+    assert [p.seeds.tolist() for p in parts] == [[0, 1, 2, 3], [4]]
+    for f in ("episode_returns", "episode_lengths", "backtracks", "violations", "episodes"):
+        joined = np.concatenate([_pad(getattr(p, f), getattr(whole, f)) for p in parts])
+        assert np.array_equal(joined, getattr(whole, f), equal_nan=True), f
+
+
+def _pad(part: np.ndarray, whole: np.ndarray) -> np.ndarray:
+    """Per-episode arrays are NaN-padded to the run's longest seed: match the widths."""
+    if part.ndim == 1:
+        return part
+    out = np.full((part.shape[0], whole.shape[1]), np.nan)
+    out[:, : part.shape[1]] = part
+    return out
 
 
 SWEEP = ["-m", "jaxshield.cli", "sweep", "--shield", "backtrack", "--depth", "2",
@@ -83,6 +161,11 @@ def test_killed_sweep_resumes_to_the_uninterrupted_result(tmp_path):
                            env=_env(), capture_output=True, text=True, timeout=300)
     assert again.returncode == 0 and "skipped" in again.stdout
     assert (killed / "sweep.csv").read_text().count("\n") == 2
+
+
+def test_an_empty_device_list_is_refused():
+    with pytest.raises(ValueError, match=r"devices=\[\] is invalid"):
+        js.run(js.Config(total_steps=10), 1, progress=False, devices=[])
 
 
 def test_checkpoint_of_another_config_is_refused(tmp_path):

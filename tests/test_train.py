@@ -9,13 +9,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from jax.sharding import NamedSharding, PartitionSpec
 
 import jaxshield
 import jaxshield.train as train_mod
 from jaxshield import Config, invalid_observation, is_unsafe, make_train
 from jaxshield import metrics as M
-from jaxshield.results import _KEEP, seed_mesh, summarise
+from jaxshield.results import _KEEP, summarise
 from jaxshield.train import make_parts
 
 SEEDS_MANY = 32
@@ -105,12 +104,11 @@ def region_runs():
 
 
 def _init_many(cfg):
-    """The runners of seeds ``0 … SEEDS_MANY-1``, placed as :func:`jaxshield.run` places
+    """The runners of seeds ``0 … SEEDS_MANY-1``, built as :func:`jaxshield.run` builds
     them: the same program as ``run``'s for every config with the same network, buffers
     and regions, which the session's XLA cache then compiles once."""
     init, run = make_parts(cfg)
-    placed = NamedSharding(seed_mesh(), PartitionSpec("seeds"))
-    return jax.jit(jax.vmap(init), out_shardings=placed)(_keys(range(SEEDS_MANY))), run
+    return jax.jit(jax.vmap(init))(_keys(range(SEEDS_MANY))), run
 
 
 @pytest.fixture(scope="module")
@@ -313,13 +311,14 @@ def test_same_key_is_bit_identical(one_by_one):
 def test_vmapped_seeds_equal_seeds_one_by_one(one_by_one, region_runs):
     """Seeds 0-2 alone (unbatched ``jit(make_train)``) against the same seeds inside the
     vmapped 32-seed :func:`jaxshield.run` of the same config: every per-decision output
-    the run keeps is identical. (Losses and parameters, which ``run`` does not keep, may
-    differ in the last bits: XLA sums a batched matmul in another order.)"""
+    the run keeps is identical but the TD loss, which (like the parameters) may differ in
+    the last bits: XLA sums a batched matmul in another order than an unbatched one.
+    Batches of different sizes agree bit for bit (``test_scale``)."""
     outs, _, _ = one_by_one
     res, steps = region_runs["backtrack"]
     assert sum(m.backtrack.sum() for _, m in outs) > 0  # the backtrack path is exercised
     for s, (runner, m) in enumerate(outs):
-        for name in steps:
+        for name in set(steps) - {"loss"}:
             np.testing.assert_array_equal(steps[name][s], np.asarray(getattr(m, name)).astype(
                 steps[name].dtype), err_msg=name)
         assert np.isfinite(m.loss).all() and (m.loss > 0).any()

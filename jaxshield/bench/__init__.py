@@ -60,12 +60,17 @@ _SCALING = """
 import json, sys, jax, jaxshield as js
 cfg = js.Config(shield="backtrack", depth=4, invalid_regions=1, total_steps={steps})
 res = js.run(cfg, {seeds}, progress=False)
-print(json.dumps({{"devices": jax.device_count(), "decisions_per_second": res.steps_per_second}}))
+print(json.dumps({{"devices": jax.device_count(), "decisions_per_second": res.steps_per_second,
+                  "compile_s": res.compile_time}}))
 """
 
 
 def device_scaling(device_counts=(1, 2, 4), seeds: int = 32, steps: int = 2_000) -> list[dict]:
-    """One sweep on 1, 2, 4 forced host devices (each in a fresh process)."""
+    """One sweep on 1, 2, 4 forced host devices (each in a fresh process).
+
+    Every device compiles its own copy of the program (:mod:`jaxshield.placement`), so
+    the compile time is reported beside the throughput.
+    """
     rows = []
     for d in device_counts:
         env = dict(os.environ, XLA_FLAGS=f"--xla_force_host_platform_device_count={d}",
@@ -131,7 +136,7 @@ def main(args) -> int:
           f"machine's {m['cpu_count']} cores):", "",
           _table(report["device_scaling"], [
               ("devices", "devices", "d"), ("decisions_per_second", "decisions / s", ",.0f"),
-              ("speedup", "speed-up", ".2f")])]
+              ("speedup", "speed-up", ".2f"), ("compile_s", "compile s", ".1f")])]
     out = args.out
     os.makedirs(os.path.dirname(os.path.abspath(out)), exist_ok=True)
     with open(out + ".tmp", "w") as f:

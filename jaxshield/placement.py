@@ -1,0 +1,120 @@
+"""Seeds over devices: a 1-D mesh, one block of seeds per device, one program per block.
+
+The seed axis is laid out by ``NamedSharding(seed_mesh(devices), PartitionSpec("seeds"))``:
+the seeds are padded to a multiple of the device count (with copies of the first seed)
+and device ``i`` of the mesh holds the ``i``-th contiguous block. Each block is then run
+by the *single-device* program of its batch, the same executable on every device, rather
+than by one program partitioned over the mesh. That is what makes a seed's results
+independent of the device count: XLA optimises a partitioned module differently (it
+keeps, for example, a division by a broadcast scalar that the one-device module turns
+into a multiplication by its reciprocal), and those last-bit differences in the Adam
+update grow, over thousands of decisions, into different actions. A seed's row of a
+single-device ``vmap`` does not depend on the batch around it, so blocks of 8 on four
+devices give the bits of one batch of 32 on one.
+
+Blocks run concurrently from a thread pool (XLA releases the GIL). With several
+processes (``jax.distributed``), each process holds and runs the blocks of its own
+devices: :attr:`SeedLayout.local_seeds`.
+
+>>> import numpy as np
+>>> lay = layout(np.array([4, 7, 9]))
+>>> lay.padded.size % len(lay.blocks) == 0, lay.local_seeds.tolist()
+(True, [4, 7, 9])
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
+from typing import Any
+
+import jax
+import numpy as np
+from jax.sharding import Mesh, NamedSharding, PartitionSpec
+
+
+def seed_mesh(devices: Sequence[jax.Device] | None = None) -> Mesh:
+    """A 1-D mesh named ``"seeds"`` over ``devices`` (default: every visible device)."""
+    devices = list(jax.devices() if devices is None else devices)
+    if not devices:
+        raise ValueError("devices=[] is invalid: need at least one device")
+    return Mesh(np.array(devices), ("seeds",))
+
+
+@dataclass(frozen=True)
+class SeedLayout:
+    """Where every seed lives: the mesh's sharding and this process's blocks."""
+
+    sharding: NamedSharding  # of the padded seed axis
+    padded: np.ndarray  # int [P], the seeds padded to a multiple of the device count
+    num_seeds: int  # S, the real seeds (the first S entries of ``padded``)
+    blocks: tuple[tuple[jax.Device, slice], ...]  # this process's devices, in seed order
+
+    @property
+    def local_rows(self) -> np.ndarray:
+        """Indices into ``padded`` of this process's blocks, concatenated in order."""
+        return np.concatenate([np.arange(s.start, s.stop) for _, s in self.blocks])
+
+    @property
+    def local_seeds(self) -> np.ndarray:
+        """This process's real seeds, padding dropped (all seeds on a single host)."""
+        rows = self.local_rows
+        return self.padded[rows[rows < self.num_seeds]]
+
+
+def layout(seeds: np.ndarray, devices: Sequence[jax.Device] | None = None) -> SeedLayout:
+    """Pad ``seeds`` ``[S]`` to the device count and assign each device its block."""
+    mesh = seed_mesh(devices)
+    n_dev = mesh.devices.size
+    padded = np.concatenate([seeds, np.repeat(seeds[:1], (-seeds.size) % n_dev)])
+    sharding = NamedSharding(mesh, PartitionSpec("seeds"))
+    where = sharding.addressable_devices_indices_map(padded.shape)
+    blocks = sorted(((d, slice(*idx[0].indices(padded.size))) for d, idx in where.items()),
+                    key=lambda b: b[1].start)
+    return SeedLayout(sharding, padded, int(seeds.size), tuple(blocks))
+
+
+class BlockRunner:
+    """Runs one function on every block of a :class:`SeedLayout`, concurrently.
+
+    A value is held as a list of per-block pytrees, each committed to its block's
+    device. Use as a context manager (it owns a thread pool).
+    """
+
+    def __init__(self, lay: SeedLayout):
+        self.layout = lay
+        self._pool = ThreadPoolExecutor(max_workers=len(lay.blocks))
+
+    def __enter__(self) -> BlockRunner:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self._pool.shutdown(wait=True)
+
+    def map(self, fn: Callable[[int, jax.Device, Any], Any], values: Sequence[Any]) -> list:
+        """``[fn(i, device_i, values[i]) for each block i]``, run in parallel."""
+        jobs = [self._pool.submit(fn, i, dev, v)
+                for i, ((dev, _), v) in enumerate(zip(self.layout.blocks, values, strict=True))]
+        return [j.result() for j in jobs]
+
+    def scatter(self, tree: Any) -> list:
+        """Host (or one-device) pytree with leading axis ``len(local_rows)`` -> blocks."""
+        sizes = [s.stop - s.start for _, s in self.layout.blocks]
+        ends = np.cumsum(sizes)
+        return [jax.device_put(jax.tree.map(lambda x, a=end - n, b=end: x[a:b], tree), dev)
+                for (dev, _), n, end in zip(self.layout.blocks, sizes, ends, strict=True)]
+
+    def gather(self, values: Sequence[Any]) -> Any:
+        """Blocks -> one host pytree of NumPy arrays, blocks concatenated on axis 0.
+
+        PRNG key arrays come back as their key data (``jax.random.key_data``).
+        """
+        hosts = self.map(lambda i, d, v: jax.tree.map(_to_host, v), values)
+        return jax.tree.map(lambda *xs: np.concatenate(xs), *hosts)
+
+
+def _to_host(x) -> np.ndarray:
+    if isinstance(x, jax.Array) and jax.dtypes.issubdtype(x.dtype, jax.dtypes.prng_key):
+        x = jax.random.key_data(x)
+    return np.asarray(x)
