@@ -62,6 +62,7 @@ class Results:
     halted: np.ndarray  # bool [S]
     halted_at_episode: np.ndarray  # [S] 1-based episode of the halt, NaN if none
     halted_at_step: np.ndarray  # [S] 0-based decision of the halt, NaN if none
+    # CartPole's solve rules (all NaN for other environments, whose scores they don't fit):
     solved_at: np.ndarray  # [S] paper rule (score >= 190 twice), 1-based episode or NaN
     solved_at_mean195: np.ndarray  # [S] 100-episode mean >= 195
     solved_at_mean475: np.ndarray  # [S] 100-episode mean >= 475
@@ -286,6 +287,8 @@ def summarise(config: dict, seeds: np.ndarray, steps: dict, wall_time: float,
         np.nan,
     )
     scores = ep["returns"]
+    if config.get("env_id", "CartPole-v1") != "CartPole-v1":
+        scores = scores[:, :0]  # no finished episode to judge: every rule gives NaN
     return Results(
         config=config,
         seeds=np.asarray(seeds),

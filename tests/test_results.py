@@ -136,3 +136,20 @@ def test_run_rejects_bad_arguments():
         jaxshield.run(CFG, seeds=1, chunk_steps=0, progress=False)
     with pytest.raises(ValueError, match="Config"):
         jaxshield.run({"shield": "none"}, seeds=1, progress=False)
+
+
+def test_cartpole_solve_rules_apply_to_cartpole_only():
+    """Three episodes scoring 200: solved at episode 2 by the paper's rule on CartPole;
+    on Acrobot, whose returns are negative step counts, no CartPole rule is applied."""
+    from jaxshield.results import _KEEP, summarise
+
+    t = 6
+    steps = {k: np.zeros((1, t), dt) for k, dt in _KEEP.items()}
+    steps["done"][0, 1::2] = True
+    steps["score"][0, 1::2] = 200.0
+    steps["action"][:] = 1
+    cart = summarise({"env_id": "CartPole-v1"}, np.array([0]), steps, 1.0, 0.0, 1.0)
+    acro = summarise({"env_id": "Acrobot-v1"}, np.array([0]), steps, 1.0, 0.0, 1.0)
+    assert cart.solved_at.tolist() == [2.0]
+    assert np.isnan(acro.solved_at).all() and np.isnan(acro.solved_at_mean195).all()
+    assert acro.episode_returns.tolist() == cart.episode_returns.tolist() == [[200.0] * 3]
