@@ -99,6 +99,10 @@ def _add_config_args(p: argparse.ArgumentParser, many: bool = False) -> None:
     p.add_argument("--chunk", type=positive_int, default=None, help="decisions per chunk")
     p.add_argument("--resume", action="store_true", help="continue from the last checkpoint")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.add_argument("--cpu-devices", type=positive_int, metavar="N",
+                   help="split the CPU into N devices (about a core each) and lay the seeds "
+                        "over them: faster long runs, one compilation per device, the same "
+                        "results")
     g = p.add_argument_group(
         "several hosts", "start the same command on every host; each writes its own seeds' "
         "results (a .processN suffix on --out)")
@@ -116,6 +120,20 @@ def _nonnegative_int(text: str) -> int:
     if v < 0:
         raise argparse.ArgumentTypeError(f"expected an integer >= 0, got {v}")
     return v
+
+
+def cpu_devices(args):
+    """Split the CPU into ``--cpu-devices`` XLA devices: ``-> the devices``, or None."""
+    if args.cpu_devices is None:
+        return None
+    import jax
+
+    try:
+        jax.config.update("jax_num_cpu_devices", args.cpu_devices)
+    except RuntimeError:  # JAX already started in this process (only when called in-process)
+        raise UsageError("jaxshield: error: --cpu-devices must be given before JAX starts; "
+                         "run the command in a fresh process") from None
+    return jax.devices("cpu")
 
 
 def join_processes(args) -> int | None:
@@ -170,12 +188,13 @@ def _summary_line(name: str, res) -> str:
 def cmd_train(args) -> int:
     from jaxshield.results import run
 
-    process = join_processes(args)  # first: a configuration already touches JAX
+    devices = cpu_devices(args)  # these two first: a configuration already starts JAX
+    process = join_processes(args)
     cfg = _config(args, args.shield, args.depth, args.regions)
     out = _per_process(args.out, process)
     writable_folder(os.path.dirname(os.path.abspath(out)))
     res = run(cfg, args.seeds, chunk_steps=args.chunk, progress=not args.quiet,
-              checkpoint=out + ".ckpt", resume=args.resume)
+              checkpoint=out + ".ckpt", resume=args.resume, devices=devices)
     res.save(out)
     print(_summary_line(os.path.basename(out), res))
     return 0
@@ -188,7 +207,8 @@ def sweep_name(shield: str, depth: int, regions: int) -> str:
 def cmd_sweep(args) -> int:
     from jaxshield.results import load, run
 
-    process = join_processes(args)  # first: a configuration already touches JAX
+    devices = cpu_devices(args)  # these two first: a configuration already starts JAX
+    process = join_processes(args)
     grid = [(s, d, k) for s in args.shield for d in args.depth for k in args.regions]
     configs = {sweep_name(s, d if s != "none" else 0, k): _config(args, s, d, k)
                for s, d, k in grid}  # validate every point before running any
@@ -202,7 +222,7 @@ def cmd_sweep(args) -> int:
         else:
             res = run(cfg, args.seeds, chunk_steps=args.chunk, progress=not args.quiet,
                       label=name, checkpoint=os.path.join(out, f"{name}.ckpt.npz"),
-                      resume=args.resume)
+                      resume=args.resume, devices=devices)
             res.save(path)
             print(_summary_line(name, res))
         rows.append({"name": name, "shield": cfg.shield, "depth": cfg.depth,

@@ -43,6 +43,7 @@ BAD = [
     (["train", "--coordinator", "localhost:1", "--num-processes", "2", "--process-id", "2"],
      "--process-id 2"),
     (["train", "--process-id", "-1"], "--process-id"),
+    (["sweep", "--cpu-devices", "0"], "--cpu-devices"),
 ]
 
 

@@ -132,8 +132,10 @@ def test_killed_sweep_resumes_to_the_uninterrupted_result(tmp_path):
     killed, clean = tmp_path / "killed", tmp_path / "clean"
     name = "backtrack-depth2-regions1"
     ckpt, final = killed / f"{name}.ckpt.npz", killed / f"{name}.npz"
-    proc = subprocess.Popen([sys.executable, *SWEEP, "--out", str(killed)], env=_env(),
-                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    # Killed on 2 CPU devices, resumed on 1, compared with a run on 3: checkpoints and
+    # results do not depend on the device count.
+    proc = subprocess.Popen([sys.executable, *SWEEP, "--out", str(killed), "--cpu-devices", "2"],
+                            env=_env(), stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
     deadline = time.time() + 240
     while not ckpt.exists() and proc.poll() is None and time.time() < deadline:
         time.sleep(0.005)
@@ -148,8 +150,8 @@ def test_killed_sweep_resumes_to_the_uninterrupted_result(tmp_path):
                              env=_env(), capture_output=True, text=True, timeout=300)
     assert resumed.returncode == 0, resumed.stderr[-2000:]
     assert final.exists() and not ckpt.exists()
-    whole = subprocess.run([sys.executable, *SWEEP, "--out", str(clean)], env=_env(),
-                           capture_output=True, text=True, timeout=300)
+    whole = subprocess.run([sys.executable, *SWEEP, "--out", str(clean), "--cpu-devices", "3"],
+                           env=_env(), capture_output=True, text=True, timeout=300)
     assert whole.returncode == 0, whole.stderr[-2000:]
 
     a, b = js.load(final), js.load(clean / f"{name}.npz")
