@@ -124,6 +124,29 @@ def _pad(part: np.ndarray, whole: np.ndarray) -> np.ndarray:
     return out
 
 
+LONG = textwrap.dedent("""
+    import numpy as np, jax, jaxshield as js
+    cfg = js.Config(shield="backtrack", depth=2, invalid_regions=1, total_steps=20_000)
+    _, one = js.run(cfg, 32, progress=False, keep_steps=True, devices=jax.devices()[:1])
+    for n in (2, 4):
+        _, many = js.run(cfg, 32, progress=False, keep_steps=True, chunk_steps=3_000,
+                         devices=jax.devices()[:n])
+        for k in one:
+            assert np.array_equal(one[k], many[k]), (n, k)
+    print("OK")
+""")
+
+
+@pytest.mark.slow
+def test_long_runs_agree_on_1_2_and_4_devices():
+    """The README's claim: 32 seeds × 20 000 decisions, every per-decision output."""
+    out = subprocess.run([sys.executable, "-c", LONG], capture_output=True, text=True,
+                         timeout=1800,
+                         env=_env(XLA_FLAGS="--xla_force_host_platform_device_count=4"))
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert "OK" in out.stdout
+
+
 SWEEP = ["-m", "jaxshield.cli", "sweep", "--shield", "backtrack", "--depth", "2",
          "--regions", "1", "--seeds", "3", "--steps", "6000", "--chunk", "300", "--quiet"]
 
