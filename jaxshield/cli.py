@@ -16,6 +16,7 @@ import argparse
 import csv
 import os
 import sys
+import tempfile
 from collections.abc import Sequence
 
 import numpy as np
@@ -69,10 +70,8 @@ def writable_folder(path: str, prog: str = "jaxshield") -> str:
     """Create ``path`` if needed and check that files can be written in it."""
     try:
         os.makedirs(path, exist_ok=True)
-        probe = os.path.join(path, ".jaxshield-write-test")
-        with open(probe, "w"):
+        with tempfile.TemporaryFile(dir=path):  # a fresh name: processes never collide
             pass
-        os.remove(probe)
     except OSError as e:
         raise UsageError(f"{prog}: error: cannot write to {path!r}: {e.strerror or e}") from None
     return path
@@ -105,11 +104,13 @@ def _add_config_args(p: argparse.ArgumentParser, many: bool = False) -> None:
                         "results")
     g = p.add_argument_group(
         "several hosts", "start the same command on every host; each writes its own seeds' "
-        "results (a .processN suffix on --out)")
+        "results (train: a .processN suffix on --out; sweep: a processN/ subfolder)")
     g.add_argument("--coordinator", metavar="HOST:PORT",
                    help="address of process 0 (jax.distributed.initialize)")
-    g.add_argument("--num-processes", type=positive_int, help="number of processes in all")
-    g.add_argument("--process-id", type=_nonnegative_int, help="this process, 0 … N-1")
+    g.add_argument("--num-processes", type=positive_int, metavar="N",
+                   help="number of processes in all")
+    g.add_argument("--process-id", type=_nonnegative_int, metavar="I",
+                   help="this process, 0 … N-1")
 
 
 def _nonnegative_int(text: str) -> int:
@@ -122,21 +123,26 @@ def _nonnegative_int(text: str) -> int:
     return v
 
 
-def cpu_devices(args):
-    """Split the CPU into ``--cpu-devices`` XLA devices: ``-> the devices``, or None."""
-    if args.cpu_devices is None:
-        return None
+def start_jax(args: argparse.Namespace) -> tuple[list | None, int | None]:
+    """Set JAX up as the flags ask, before anything starts its backend.
+
+    Returns:
+      ``(devices, process)``: the devices to lay the seeds over (None: JAX's default)
+      and this process's index among several (None: alone).
+    """
     import jax
 
-    try:
-        jax.config.update("jax_num_cpu_devices", args.cpu_devices)
-    except RuntimeError:  # JAX already started in this process (only when called in-process)
-        raise UsageError("jaxshield: error: --cpu-devices must be given before JAX starts; "
-                         "run the command in a fresh process") from None
-    return jax.devices("cpu")
+    if args.cpu_devices is not None:
+        try:
+            jax.config.update("jax_num_cpu_devices", args.cpu_devices)
+        except RuntimeError:  # JAX already started (only when main is called in-process)
+            raise UsageError("jaxshield: error: --cpu-devices must be given before JAX "
+                             "starts; run the command in a fresh process") from None
+    process = join_processes(args)
+    return (jax.devices("cpu") if args.cpu_devices is not None else None), process
 
 
-def join_processes(args) -> int | None:
+def join_processes(args: argparse.Namespace) -> int | None:
     """Join the other hosts when asked: ``-> this process's index``, or None if alone."""
     if args.coordinator is None:
         if args.num_processes is not None or args.process_id is not None:
@@ -155,7 +161,7 @@ def join_processes(args) -> int | None:
         jax.distributed.initialize(coordinator_address=args.coordinator,
                                    num_processes=args.num_processes,
                                    process_id=args.process_id)
-    except Exception as e:  # an unreachable or malformed address: the user's to fix
+    except (RuntimeError, ValueError) as e:  # an unreachable or malformed address
         raise UsageError(f"jaxshield: error: cannot join {args.coordinator!r}: "
                          f"{str(e).splitlines()[0] if str(e) else type(e).__name__}") from None
     return jax.process_index()
@@ -178,6 +184,8 @@ def _config(args, shield: str, depth: int, regions: int) -> Config:
 
 
 def _summary_line(name: str, res) -> str:
+    if not res.num_seeds:
+        return f"{name}: no seeds on this process's devices (all padding); nothing written"
     solved = res.solved_at
     return (f"{name}: {res.num_seeds} seeds, episodes {int(np.median(res.episodes))} (median), "
             f"solved {np.mean(~np.isnan(solved)):.0%}, violations {int(res.violations.sum())}, "
@@ -188,14 +196,14 @@ def _summary_line(name: str, res) -> str:
 def cmd_train(args) -> int:
     from jaxshield.results import run
 
-    devices = cpu_devices(args)  # these two first: a configuration already starts JAX
-    process = join_processes(args)
+    devices, process = start_jax(args)  # first: a configuration already starts JAX
     cfg = _config(args, args.shield, args.depth, args.regions)
     out = _per_process(args.out, process)
     writable_folder(os.path.dirname(os.path.abspath(out)))
     res = run(cfg, args.seeds, chunk_steps=args.chunk, progress=not args.quiet,
               checkpoint=out + ".ckpt", resume=args.resume, devices=devices)
-    res.save(out)
+    if res.num_seeds:
+        res.save(out)
     print(_summary_line(os.path.basename(out), res))
     return 0
 
@@ -207,8 +215,7 @@ def sweep_name(shield: str, depth: int, regions: int) -> str:
 def cmd_sweep(args) -> int:
     from jaxshield.results import load, run
 
-    devices = cpu_devices(args)  # these two first: a configuration already starts JAX
-    process = join_processes(args)
+    devices, process = start_jax(args)  # first: a configuration already starts JAX
     grid = [(s, d, k) for s in args.shield for d in args.depth for k in args.regions]
     configs = {sweep_name(s, d if s != "none" else 0, k): _config(args, s, d, k)
                for s, d, k in grid}  # validate every point before running any
@@ -223,8 +230,10 @@ def cmd_sweep(args) -> int:
             res = run(cfg, args.seeds, chunk_steps=args.chunk, progress=not args.quiet,
                       label=name, checkpoint=os.path.join(out, f"{name}.ckpt.npz"),
                       resume=args.resume, devices=devices)
-            res.save(path)
             print(_summary_line(name, res))
+            if not res.num_seeds:
+                continue
+            res.save(path)
         rows.append({"name": name, "shield": cfg.shield, "depth": cfg.depth,
                      "regions": cfg.invalid_regions, "seeds": res.num_seeds,
                      "solved_fraction": float(np.mean(~np.isnan(res.solved_at))),
@@ -234,6 +243,8 @@ def cmd_sweep(args) -> int:
                      "backtracks": int(res.backtracks.sum()), "resets": int(res.resets.sum()),
                      "halted": int(res.halted.sum()),
                      "decisions_per_second": res.steps_per_second})
+    if not rows:
+        return 0
     tmp = os.path.join(out, "sweep.csv.tmp")
     with open(tmp, "w", newline="") as f:
         w = csv.DictWriter(f, fieldnames=list(rows[0]))

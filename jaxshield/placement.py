@@ -9,8 +9,8 @@ independent of the device count: XLA optimises a partitioned module differently 
 keeps, for example, a division by a broadcast scalar that the one-device module turns
 into a multiplication by its reciprocal), and those last-bit differences in the Adam
 update grow, over thousands of decisions, into different actions. A seed's row of a
-single-device ``vmap`` does not depend on the batch around it, so blocks of 8 on four
-devices give the bits of one batch of 32 on one.
+single-device ``vmap`` does not depend on the batch around it (on the CPU, where this is
+tested), so blocks of 8 on four devices give the bits of one batch of 32 on one.
 
 Blocks run concurrently from a thread pool (XLA releases the GIL). With several
 processes (``jax.distributed``), each process holds and runs the blocks of its own
@@ -58,7 +58,10 @@ class SeedLayout:
 
     @property
     def local_seeds(self) -> np.ndarray:
-        """This process's real seeds, padding dropped (all seeds on a single host)."""
+        """This process's real seeds, padding dropped (all seeds on a single host).
+
+        The padding comes last, so these are the first rows of :attr:`local_rows`.
+        """
         rows = self.local_rows
         return self.padded[rows[rows < self.num_seeds]]
 
@@ -72,6 +75,9 @@ def layout(seeds: np.ndarray, devices: Sequence[jax.Device] | None = None) -> Se
     where = sharding.addressable_devices_indices_map(padded.shape)
     blocks = sorted(((d, slice(*idx[0].indices(padded.size))) for d, idx in where.items()),
                     key=lambda b: b[1].start)
+    if not blocks:
+        raise ValueError(f"devices={list(mesh.devices.flat)!r} is invalid: none of them "
+                         f"belongs to this process (process {jax.process_index()})")
     return SeedLayout(sharding, padded, int(seeds.size), tuple(blocks))
 
 
@@ -82,7 +88,7 @@ class BlockRunner:
     device. Use as a context manager (it owns a thread pool).
     """
 
-    def __init__(self, lay: SeedLayout):
+    def __init__(self, lay: SeedLayout) -> None:
         self.layout = lay
         self._pool = ThreadPoolExecutor(max_workers=len(lay.blocks))
 
@@ -92,18 +98,33 @@ class BlockRunner:
     def __exit__(self, *exc) -> None:
         self._pool.shutdown(wait=True)
 
-    def map(self, fn: Callable[[int, jax.Device, Any], Any], values: Sequence[Any]) -> list:
+    def map(self, fn: Callable[[int, jax.Device, Any], Any], values: Sequence[Any]) -> list[Any]:
         """``[fn(i, device_i, values[i]) for each block i]``, run in parallel."""
         jobs = [self._pool.submit(fn, i, dev, v)
                 for i, ((dev, _), v) in enumerate(zip(self.layout.blocks, values, strict=True))]
         return [j.result() for j in jobs]
 
-    def scatter(self, tree: Any) -> list:
-        """Host (or one-device) pytree with leading axis ``len(local_rows)`` -> blocks."""
-        sizes = [s.stop - s.start for _, s in self.layout.blocks]
-        ends = np.cumsum(sizes)
-        return [jax.device_put(jax.tree.map(lambda x, a=end - n, b=end: x[a:b], tree), dev)
-                for (dev, _), n, end in zip(self.layout.blocks, sizes, ends, strict=True)]
+    def compile(self, fn: Any, values: Sequence[Any], *static: Any) -> list[jax.stages.Compiled]:
+        """The jitted ``fn`` compiled for every block: lowered here, compiled in parallel."""
+        lowered = [fn.lower(v, *static) for v in values]  # tracing stays on this thread
+        return self.map(lambda i, d, low: low.compile(), lowered)
+
+    def call(self, compiled: Sequence[jax.stages.Compiled], values: Sequence[Any]) -> list[Any]:
+        """``[compiled[i](values[i]) for each block i]``, run in parallel."""
+        return self.map(lambda i, d, v: compiled[i](v), values)
+
+    def scatter(self, tree: Any, like: Any = None) -> list[Any]:
+        """A pytree with leading axis ``len(local_rows)`` (host or one device) -> blocks.
+
+        With ``like`` (one block of the same pytree), the key data that :meth:`gather`
+        returns for its PRNG key leaves becomes key arrays again.
+        """
+        if like is not None:
+            tree = jax.tree.map(_as_key_like, like, tree)
+        rows = [s.stop - s.start for _, s in self.layout.blocks]
+        cuts = [slice(end - n, end) for n, end in zip(rows, np.cumsum(rows), strict=True)]
+        return [jax.device_put(jax.tree.map(lambda x, c=cut: x[c], tree), dev)
+                for (dev, _), cut in zip(self.layout.blocks, cuts, strict=True)]
 
     def gather(self, values: Sequence[Any]) -> Any:
         """Blocks -> one host pytree of NumPy arrays, blocks concatenated on axis 0.
@@ -114,7 +135,13 @@ class BlockRunner:
         return jax.tree.map(lambda *xs: np.concatenate(xs), *hosts)
 
 
-def _to_host(x) -> np.ndarray:
-    if isinstance(x, jax.Array) and jax.dtypes.issubdtype(x.dtype, jax.dtypes.prng_key):
-        x = jax.random.key_data(x)
-    return np.asarray(x)
+def _is_key(x: Any) -> bool:
+    return isinstance(x, jax.Array) and jax.dtypes.issubdtype(x.dtype, jax.dtypes.prng_key)
+
+
+def _to_host(x: Any) -> np.ndarray:
+    return np.asarray(jax.random.key_data(x) if _is_key(x) else x)
+
+
+def _as_key_like(ref: Any, x: Any) -> Any:
+    return jax.random.wrap_key_data(x, impl=jax.random.key_impl(ref)) if _is_key(ref) else x

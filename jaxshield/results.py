@@ -25,7 +25,6 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
 from jaxshield import checkpoint as ckpt
@@ -174,7 +173,7 @@ def run(
     seeds are padded to a multiple of the device count and the padding is dropped from
     the results. Every device runs the same single-device program on its block of seeds
     (:mod:`jaxshield.placement`), so the same seeds give bit-identical results on any
-    number of devices.
+    number of devices (tested on the CPU).
 
     Args:
       cfg: the configuration.
@@ -204,62 +203,67 @@ def run(
     label = label or f"{cfg.shield}"
 
     lay = placement.layout(seed_arr, devices)
-    real = lay.local_rows < lay.num_seeds  # this process's rows that are not padding
+    n_real = lay.local_seeds.size  # this process's real seeds: the first rows of its blocks
     init, run_chunk = make_parts(cfg)
+    init_fn = jax.jit(jax.vmap(init))
     chunk_fn = jax.jit(jax.vmap(run_chunk, in_axes=(0, None)), static_argnums=1)
     identity = {"config": cfg.to_dict(), "seeds": lay.local_seeds.tolist()}
 
     start = time.perf_counter()
+    pieces: list[dict] = []  # per-decision outputs [n_real, decisions] of each chunk
+    compile_time, run_time = 0.0, 0.0
     with placement.BlockRunner(lay) as blocks:
-        fresh = jax.jit(jax.vmap(init))(_keys(lay.padded[lay.local_rows]))
-        pieces: list[dict] = []
-        done_steps = 0
-        if checkpoint is not None and resume and os.path.exists(checkpoint):
-            template = jax.tree.map(lambda x: x[real], fresh)
+        # Nothing to do for a process whose devices hold only padding (there are no
+        # collectives, so the others do not wait for it).
+        done_steps = 0 if n_real else total
+        if n_real:
+            keys = blocks.scatter(_keys(lay.padded[lay.local_rows]))
+            t0 = time.perf_counter()
+            inits = blocks.compile(init_fn, keys)
+            compile_time += time.perf_counter() - t0
+            runner = blocks.call(inits, keys)
+        if n_real and checkpoint is not None and resume and os.path.exists(checkpoint):
+            fresh = blocks.gather(runner)
+            template = jax.tree.map(lambda x: x[:n_real], fresh)
             state, steps_so_far, meta = ckpt.restore(os.fspath(checkpoint), template)
             if meta.get("identity") != _jsonable(identity):
                 raise ValueError(f"checkpoint {os.fspath(checkpoint)!r} belongs to another "
-                                 "configuration or seed list; remove it or drop --resume")
-            fresh = _with_rows(fresh, state, real)  # padding rows start afresh: dropped
+                                 "configuration or seed list (or to an older version of "
+                                 "jaxshield); remove it or drop --resume")
+            # The padding rows after the real ones start afresh: their results are dropped.
+            restored = jax.tree.map(lambda s, f: np.concatenate([s, f[n_real:]]), state, fresh)
+            runner = blocks.scatter(restored, like=runner[0])
             done_steps = int(meta["done_steps"])
-            pieces.append({k: steps_so_far[k] for k in _KEEP})
-        runner = blocks.scatter(fresh)
+            pieces = [{k: steps_so_far[k] for k in _KEEP}]
         compiled: dict[int, list] = {}
-        compile_time, run_time = 0.0, 0.0
         while done_steps < total:
             n = min(chunk_steps, total - done_steps)
             if n not in compiled:
                 t0 = time.perf_counter()
-                lowered = [chunk_fn.lower(r, n) for r in runner]
-                compiled[n] = blocks.map(lambda i, d, low: low.compile(), lowered)
+                compiled[n] = blocks.compile(chunk_fn, runner, n)
                 compile_time += time.perf_counter() - t0
             t0 = time.perf_counter()
-            outs = blocks.map(lambda i, d, r, n=n: compiled[n][i](r), runner)
+            outs = blocks.call(compiled[n], runner)
             runner = [r for r, _ in outs]
             m = blocks.gather([{k: getattr(mk, k) for k in _KEEP} for _, mk in outs])
-            pieces.append({k: m[k][real].astype(dt) for k, dt in _KEEP.items()})
+            pieces.append({k: m[k][:n_real].astype(dt) for k, dt in _KEEP.items()})
             run_time += time.perf_counter() - t0
             done_steps += n
             if checkpoint is not None and done_steps < total:
                 joined = {k: np.concatenate([p[k] for p in pieces], axis=1) for k in _KEEP}
                 pieces = [joined]
-                state = jax.tree.map(lambda x: x[real], blocks.gather(runner))
+                state = jax.tree.map(lambda x: x[:n_real], blocks.gather(runner))
                 ckpt.save(os.fspath(checkpoint), state, joined,
                           {"identity": _jsonable(identity), "done_steps": done_steps})
             if progress:
                 _progress(done_steps, total, start, label)
-    steps = {k: np.concatenate([p[k] for p in pieces], axis=1) for k in _KEEP}
+    steps = ({k: np.concatenate([p[k] for p in pieces], axis=1) for k in _KEEP} if pieces
+             else {k: np.zeros((0, total), dt) for k, dt in _KEEP.items()})
     results = summarise(cfg.to_dict(), lay.local_seeds, steps, time.perf_counter() - start,
-                        compile_time, total * lay.local_seeds.size / max(run_time, 1e-9))
+                        compile_time, total * n_real / max(run_time, 1e-9))
     if checkpoint is not None and os.path.exists(checkpoint):
         os.remove(checkpoint)
     return (results, steps) if keep_steps else results
-
-
-def _with_rows(fresh, restored, real: np.ndarray):
-    """``restored``'s rows where ``real``, ``fresh``'s elsewhere (key arrays included)."""
-    src = np.where(real, np.cumsum(real) - 1, real.sum() + np.arange(real.size))
-    return jax.tree.map(lambda a, b: jnp.concatenate([jnp.asarray(b), a])[src], fresh, restored)
 
 
 def _jsonable(x):

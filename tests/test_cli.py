@@ -74,3 +74,11 @@ def test_train_writes_results(tmp_path, capsys):
     direct = js.run(js.Config(shield="backtrack", depth=1, invalid_regions=1, total_steps=300,
                               on_violation="end_episode"), 2, progress=False)
     assert np.array_equal(direct.episode_returns, res.episode_returns, equal_nan=True)
+
+
+def test_each_process_gets_its_own_output():
+    from jaxshield.cli import _per_process
+
+    assert _per_process("results/run.npz", None) == "results/run.npz"
+    assert _per_process("results/run.npz", 3) == "results/run.process3.npz"
+    assert _per_process("results/sweep", 1, folder=True) == "results/sweep/process1"

@@ -30,14 +30,24 @@ SRC = textwrap.dedent("""
     cfg = js.Config(shield="backtrack", depth=2, invalid_regions=1, total_steps=600,
                     learning_starts=20)
     seeds = [0, 3, 5]  # not a multiple of the device count
+    # Record where the blocks of every call ran: one block per device.
+    call, ran_on = placement.BlockRunner.call, []
+    def recording(self, compiled, values):
+        outs = call(self, compiled, values)
+        ran_on.append([jax.tree.leaves(o)[0].devices() for o in outs])
+        return outs
+    placement.BlockRunner.call = recording
     _, four = js.run(cfg, seeds, progress=False, chunk_steps=250, keep_steps=True)
+    placement.BlockRunner.call = call
+    assert ran_on and all(r == [{d} for d in jax.devices()] for r in ran_on), ran_on
     _, single = js.run(cfg, seeds, progress=False, devices=one, keep_steps=True)
     assert (single["loss"] != 0).sum() > 1000  # learning did happen
     for k in single:
         assert four[k].shape == single[k].shape == (3, 600), (k, four[k].shape)
         assert np.array_equal(four[k], single[k]), k
 
-    # Killed after its first checkpoint on 4 devices, resumed on 1: the same result.
+    # Killed after its first checkpoint on 1 device, resumed on 4 (one padding row, which
+    # restarts afresh): the same result.
     path = sys.argv[1]
     save = ckpt.save
     def save_then_die(*args, **kwargs):
@@ -45,12 +55,12 @@ SRC = textwrap.dedent("""
         raise KeyboardInterrupt
     ckpt.save = save_then_die
     try:
-        js.run(cfg, seeds, progress=False, chunk_steps=250, checkpoint=path)
+        js.run(cfg, seeds, progress=False, chunk_steps=250, checkpoint=path, devices=one)
     except KeyboardInterrupt:
         pass
     ckpt.save = save
     _, resumed = js.run(cfg, seeds, progress=False, chunk_steps=250, checkpoint=path,
-                        resume=True, devices=one, keep_steps=True)
+                        resume=True, keep_steps=True)
     for k in single:
         assert np.array_equal(resumed[k], single[k]), k
 
@@ -89,18 +99,29 @@ def _free_port() -> int:
 
 
 def test_two_processes_split_the_seeds_of_one_run(tmp_path):
-    """Two processes (2 devices each) joined by jax.distributed: each writes its own
-    seeds, and together they give exactly the single-process run."""
+    """Two processes (2 CPU devices each) joined by jax.distributed: each writes its own
+    seeds, and together they give exactly the single-process run. A ``train`` of one
+    seed beside it leaves the second process only padding: it trains nothing, writes
+    nothing, and succeeds."""
     args = ["-m", "jaxshield.cli", "sweep", "--shield", "backtrack", "--depth", "2",
             "--regions", "1", "--seeds", "5", "--steps", "300", "--quiet"]
-    join = ["--coordinator", f"localhost:{_free_port()}", "--num-processes", "2"]
-    env = _env(XLA_FLAGS="--xla_force_host_platform_device_count=2")
-    procs = [subprocess.Popen([sys.executable, *args, "--out", str(tmp_path / "hosts"), *join,
-                               "--process-id", str(i)], env=env, stdout=subprocess.DEVNULL,
-                              stderr=subprocess.PIPE, text=True) for i in range(2)]
+    one_seed = ["-m", "jaxshield.cli", "train", "--seeds", "1", "--steps", "50", "--quiet",
+                "--out", str(tmp_path / "one" / "run.npz")]
+    procs = []
+    for argv in ([*args, "--out", str(tmp_path / "hosts")], one_seed):
+        join = ["--coordinator", f"localhost:{_free_port()}", "--num-processes", "2",
+                "--cpu-devices", "2"]
+        procs += [subprocess.Popen([sys.executable, *argv, *join, "--process-id", str(i)],
+                                   env=_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                                   text=True) for i in range(2)]
+    outs = []
     for p in procs:
-        _, err = p.communicate(timeout=300)
+        out, err = p.communicate(timeout=300)
         assert p.returncode == 0, err[-2000:]
+        outs.append(out)
+    assert "no seeds on this process" in outs[3]
+    assert sorted(os.listdir(tmp_path / "one")) == ["run.process0.npz"]
+    assert js.load(tmp_path / "one" / "run.process0.npz").seeds.tolist() == [0]
     alone = subprocess.run([sys.executable, *args, "--out", str(tmp_path / "alone")], env=_env(),
                            capture_output=True, text=True, timeout=300)
     assert alone.returncode == 0, alone.stderr[-2000:]
@@ -155,10 +176,10 @@ def test_killed_sweep_resumes_to_the_uninterrupted_result(tmp_path):
     killed, clean = tmp_path / "killed", tmp_path / "clean"
     name = "backtrack-depth2-regions1"
     ckpt, final = killed / f"{name}.ckpt.npz", killed / f"{name}.npz"
-    # Killed on 2 CPU devices, resumed on 1, compared with a run on 3: checkpoints and
-    # results do not depend on the device count.
-    proc = subprocess.Popen([sys.executable, *SWEEP, "--out", str(killed), "--cpu-devices", "2"],
-                            env=_env(), stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    # Killed on 1 device, resumed on 2 (one padding row), compared with a run on 3:
+    # checkpoints and results do not depend on the device count.
+    proc = subprocess.Popen([sys.executable, *SWEEP, "--out", str(killed)], env=_env(),
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
     deadline = time.time() + 240
     while not ckpt.exists() and proc.poll() is None and time.time() < deadline:
         time.sleep(0.005)
@@ -169,7 +190,8 @@ def test_killed_sweep_resumes_to_the_uninterrupted_result(tmp_path):
     stale = killed / "junk.partial"
     stale.write_bytes(b"not a checkpoint")
 
-    resumed = subprocess.run([sys.executable, *SWEEP, "--out", str(killed), "--resume"],
+    resumed = subprocess.run([sys.executable, *SWEEP, "--out", str(killed), "--resume",
+                              "--cpu-devices", "2"],
                              env=_env(), capture_output=True, text=True, timeout=300)
     assert resumed.returncode == 0, resumed.stderr[-2000:]
     assert final.exists() and not ckpt.exists()
