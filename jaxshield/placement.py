@@ -36,9 +36,16 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 def seed_mesh(devices: Sequence[jax.Device] | None = None) -> Mesh:
     """A 1-D mesh named ``"seeds"`` over ``devices`` (default: every visible device)."""
-    devices = list(jax.devices() if devices is None else devices)
-    if not devices:
-        raise ValueError("devices=[] is invalid: need at least one device")
+    given = devices
+    try:
+        devices = list(jax.devices() if devices is None else devices)
+    except TypeError:  # not iterable
+        devices = [given]
+    if not devices or not all(isinstance(d, jax.Device) for d in devices):
+        raise ValueError(f"devices={given!r} is invalid: give a non-empty list of jax "
+                         "devices, e.g. jax.devices()[:2]")
+    if len(set(devices)) != len(devices):
+        raise ValueError(f"devices={given!r} is invalid: a device is listed twice")
     return Mesh(np.array(devices), ("seeds",))
 
 

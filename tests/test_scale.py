@@ -210,9 +210,12 @@ def test_killed_sweep_resumes_to_the_uninterrupted_result(tmp_path):
     assert (killed / "sweep.csv").read_text().count("\n") == 2
 
 
-def test_an_empty_device_list_is_refused():
-    with pytest.raises(ValueError, match=r"devices=\[\] is invalid"):
-        js.run(js.Config(total_steps=10), 1, progress=False, devices=[])
+@pytest.mark.parametrize("devices", [[], "cpu", [0], 3, "twice"])
+def test_bad_device_lists_are_refused(devices):
+    if devices == "twice":
+        devices = jax.devices()[:1] * 2
+    with pytest.raises(ValueError, match=r"devices=.* is invalid"):
+        js.run(js.Config(total_steps=10), 1, progress=False, devices=devices)
 
 
 def test_checkpoint_of_another_config_is_refused(tmp_path):
