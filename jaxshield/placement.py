@@ -105,6 +105,11 @@ class BlockRunner:
     def __exit__(self, *exc) -> None:
         self._pool.shutdown(wait=True)
 
+    @property
+    def on_host(self) -> bool:
+        """Every block is on a CPU device: they all share this host's memory."""
+        return all(dev.platform == "cpu" for dev, _ in self.layout.blocks)
+
     def map(self, fn: Callable[[int, jax.Device, Any], Any], values: Sequence[Any]) -> list[Any]:
         """``[fn(i, device_i, values[i]) for each block i]``, run in parallel."""
         jobs = [self._pool.submit(fn, i, dev, v)

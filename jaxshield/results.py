@@ -68,7 +68,7 @@ class Results:
     episodes: np.ndarray  # int [S] finished episodes
     env_steps: np.ndarray  # int [S] real environment steps
     wall_time: float  # seconds, compile included
-    compile_time: float  # seconds spent compiling the chunk functions
+    compile_time: float  # seconds spent compiling (initialisation and chunks, every device)
     steps_per_second: float  # decisions per second over all seeds, compile excluded
 
     @property
@@ -217,11 +217,17 @@ def run(
         # collectives, so the others do not wait for it).
         done_steps = 0 if n_real else total
         if n_real:
-            keys = blocks.scatter(_keys(lay.padded[lay.local_rows]))
+            keys = _keys(lay.padded[lay.local_rows])
             t0 = time.perf_counter()
-            inits = blocks.compile(init_fn, keys)
-            compile_time += time.perf_counter() - t0
-            runner = blocks.call(inits, keys)
+            if blocks.on_host:  # CPU devices share the host's memory: build all, then split
+                build = init_fn.lower(keys).compile()
+                compile_time += time.perf_counter() - t0
+                runner = blocks.scatter(build(keys))
+            else:  # each accelerator builds its own block, in its own memory
+                keys = blocks.scatter(keys)
+                builds = blocks.compile(init_fn, keys)
+                compile_time += time.perf_counter() - t0
+                runner = blocks.call(builds, keys)
         if n_real and checkpoint is not None and resume and os.path.exists(checkpoint):
             fresh = blocks.gather(runner)
             template = jax.tree.map(lambda x: x[:n_real], fresh)
