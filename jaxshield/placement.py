@@ -116,14 +116,16 @@ class BlockRunner:
                 for i, ((dev, _), v) in enumerate(zip(self.layout.blocks, values, strict=True))]
         return [j.result() for j in jobs]
 
-    def compile(self, fn: Any, values: Sequence[Any], *static: Any) -> list[jax.stages.Compiled]:
-        """The jitted ``fn`` compiled for every block: lowered here, compiled in parallel."""
-        lowered = [fn.lower(v, *static) for v in values]  # tracing stays on this thread
+    def compile(self, fn: Any, values: Sequence[Any], *args: Any) -> list[jax.stages.Compiled]:
+        """The jitted ``fn(values[i], *args)`` compiled for every block: lowered here,
+        compiled in parallel."""
+        lowered = [fn.lower(v, *args) for v in values]  # tracing stays on this thread
         return self.map(lambda i, d, low: low.compile(), lowered)
 
-    def call(self, compiled: Sequence[jax.stages.Compiled], values: Sequence[Any]) -> list[Any]:
-        """``[compiled[i](values[i]) for each block i]``, run in parallel."""
-        return self.map(lambda i, d, v: compiled[i](v), values)
+    def call(self, compiled: Sequence[jax.stages.Compiled], values: Sequence[Any],
+             *args: Any) -> list[Any]:
+        """``[compiled[i](values[i], *args) for each block i]``, run in parallel."""
+        return self.map(lambda i, d, v: compiled[i](v, *args), values)
 
     def scatter(self, tree: Any, like: Any = None) -> list[Any]:
         """A pytree with leading axis ``len(local_rows)`` (host or one device) -> blocks.

@@ -206,7 +206,8 @@ def run(
     n_real = lay.local_seeds.size  # this process's real seeds: the first rows of its blocks
     init, run_chunk = make_parts(cfg)
     init_fn = jax.jit(jax.vmap(init))
-    chunk_fn = jax.jit(jax.vmap(run_chunk, in_axes=(0, None)), static_argnums=1)
+    # The clock (decisions so far) is one scalar for every seed, unbatched.
+    chunk_fn = jax.jit(jax.vmap(run_chunk, in_axes=(0, None, None)), static_argnums=1)
     identity = {"config": cfg.to_dict(), "seeds": lay.local_seeds.tolist()}
 
     start = time.perf_counter()
@@ -246,10 +247,10 @@ def run(
             n = min(chunk_steps, total - done_steps)
             if n not in compiled:
                 t0 = time.perf_counter()
-                compiled[n] = blocks.compile(chunk_fn, runner, n)
+                compiled[n] = blocks.compile(chunk_fn, runner, n, np.int32(done_steps))
                 compile_time += time.perf_counter() - t0
             t0 = time.perf_counter()
-            outs = blocks.call(compiled[n], runner)
+            outs = blocks.call(compiled[n], runner, np.int32(done_steps))
             runner = [r for r, _ in outs]
             m = blocks.gather([{k: getattr(mk, k) for k in _KEEP} for _, mk in outs])
             pieces.append({k: m[k][:n_real].astype(dt) for k, dt in _KEEP.items()})

@@ -101,10 +101,16 @@ def _seed_unsafe(cfg: Config, key: jax.Array, obs_dim: int):
 
 
 def make_parts(cfg: Config) -> tuple[Callable, Callable]:
-    """``(init(key) -> Runner, run(runner, steps) -> (Runner, StepMetrics))``.
+    """``(init(key) -> Runner, run(runner, steps, clock=None) -> (Runner, StepMetrics))``.
 
     ``steps`` is static: ``run`` jits once per chunk length. ``train`` is ``run`` of
     ``init`` for ``cfg.total_steps``.
+
+    ``clock``, when given, must equal ``runner.t``: the decisions made so far, one
+    scalar for every seed, since the seeds of a run decide in lockstep. Passed
+    unbatched under ``vmap`` (``in_axes=None``), it lets the decisions on which no
+    learning step can be due (``train_every > 1``) skip that step's computation, not
+    only its result; the outputs are the same either way.
     """
     h = cfg.hyper()
     env, params = make_env(cfg.env_id)
@@ -162,7 +168,7 @@ def make_parts(cfg: Config) -> tuple[Callable, Callable]:
         updates, opt_state = tx.update(grads, runner.opt_state, runner.params)
         return optax.apply_updates(runner.params, updates), opt_state, loss
 
-    def decision(runner: Runner, _) -> tuple[Runner, StepMetrics]:
+    def decision(runner: Runner, clock: jax.Array | None) -> tuple[Runner, StepMetrics]:
         key = jax.random.fold_in(runner.key, runner.t)
         k_act, k_back, k_reset, k_learn = jax.random.split(key, 4)
         state, unsafe = runner.env_state, runner.unsafe
@@ -237,9 +243,18 @@ def make_parts(cfg: Config) -> tuple[Callable, Callable]:
             & (runner.t % h.train_every == 0)
             & active & ~halt
         )
-        new_params, opt_state, loss = learn(runner.replace(replay=replay), k_learn)
-        keep = lambda new, old: jax.tree.map(lambda a, b: jnp.where(due, a, b), new, old)
-        new_params, opt_state = keep(new_params, runner.params), keep(opt_state, runner.opt_state)
+        def learned():
+            new_params, opt_state, loss = learn(runner.replace(replay=replay), k_learn)
+            keep = lambda new, old: jax.tree.map(lambda a, b: jnp.where(due, a, b), new, old)
+            return keep(new_params, runner.params), keep(opt_state, runner.opt_state), loss
+
+        if clock is None or h.train_every == 1:
+            new_params, opt_state, loss = learned()
+        else:  # `due` is False for every seed off the schedule: skip the whole step
+            new_params, opt_state, loss = jax.lax.cond(
+                clock % h.train_every == 0, learned,
+                lambda: (runner.params, runner.opt_state, jnp.zeros((), jnp.float32)),
+            )
         target_params = runner.target_params
         if has_target:
             copy = (runner.t + 1) % h.target_every == 0
@@ -282,8 +297,10 @@ def make_parts(cfg: Config) -> tuple[Callable, Callable]:
         )
         return new, metrics
 
-    def run(runner: Runner, steps: int) -> tuple[Runner, StepMetrics]:
-        return jax.lax.scan(decision, runner, None, length=steps)
+    def run(runner: Runner, steps: int, clock: jax.Array | int | None = None,
+            ) -> tuple[Runner, StepMetrics]:
+        clocks = None if clock is None else clock + jnp.arange(steps, dtype=jnp.int32)
+        return jax.lax.scan(decision, runner, clocks, length=steps)
 
     return init, run
 
@@ -305,6 +322,6 @@ def make_train(cfg: Config) -> Callable[[jax.Array], tuple[Runner, StepMetrics]]
     init, run = make_parts(cfg)
 
     def train(key: jax.Array):
-        return run(init(key), cfg.total_steps)
+        return run(init(key), cfg.total_steps, clock=0)
 
     return train

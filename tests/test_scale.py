@@ -32,8 +32,8 @@ SRC = textwrap.dedent("""
     seeds = [0, 3, 5]  # not a multiple of the device count
     # Record where the blocks of every call ran: one block per device.
     call, ran_on = placement.BlockRunner.call, []
-    def recording(self, compiled, values):
-        outs = call(self, compiled, values)
+    def recording(self, compiled, values, *args):
+        outs = call(self, compiled, values, *args)
         ran_on.append([jax.tree.leaves(o)[0].devices() for o in outs])
         return outs
     placement.BlockRunner.call = recording

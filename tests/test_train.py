@@ -362,3 +362,43 @@ def test_default_regions_are_entered_by_the_unshielded_learner():
     entered_early = np.nan_to_num(res.halted_at_episode, nan=np.inf) <= 30
     assert entered_early.mean() >= 0.8, entered_early.mean()
     assert (res.halted_at_step[res.halted] > 0).all()  # start states are never unsafe
+
+
+def test_the_clock_skips_the_learning_step_and_changes_nothing():
+    """With ``train_every=3``, passing the shared clock turns the per-seed select of the
+    learning step into one ``cond`` (the step is skipped, not computed and discarded);
+    runner and outputs stay bit for bit those of the clock-less run, over two chunks."""
+    cfg = Config(preset="tuned", shield="backtrack", depth=1, invalid_regions=1,
+                 total_steps=300, learning_starts=64, train_every=3)
+    init, run = make_parts(cfg)
+    r0 = jax.jit(jax.vmap(init))(_keys([0, 1, 2]))
+    plain = jax.jit(jax.vmap(run, in_axes=(0, None)), static_argnums=1)
+    clocked = jax.jit(jax.vmap(run, in_axes=(0, None, None)), static_argnums=1)
+    a1, ma1 = plain(r0, 149)  # a chunk boundary off the learning schedule
+    a2, ma2 = plain(a1, 151)
+    b1, mb1 = clocked(r0, 149, 0)
+    b2, mb2 = clocked(b1, 151, 149)
+    assert (np.asarray(ma2.loss) != 0).sum() > 100  # learning happened
+    assert _tree_equal(_host(a2), _host(b2))
+    assert _tree_equal(_host((ma1, ma2)), _host((mb1, mb2)))
+
+    with_clock = jax.make_jaxpr(jax.vmap(run, in_axes=(0, None, None)),
+                                static_argnums=1)(r0, 10, 0)
+    without = jax.make_jaxpr(jax.vmap(run, in_axes=(0, None)), static_argnums=1)(r0, 10)
+    assert _count(with_clock.jaxpr, "cond") == _count(without.jaxpr, "cond") + 1
+
+
+def _count(jaxpr, primitive: str) -> int:
+    """How many equations of ``primitive`` a jaxpr holds, sub-jaxprs included."""
+    def subs(value):
+        if hasattr(value, "eqns"):
+            yield value
+        elif hasattr(value, "jaxpr"):
+            yield from subs(value.jaxpr)
+        elif isinstance(value, (tuple, list)):
+            for v in value:
+                yield from subs(v)
+
+    return sum((eqn.primitive.name == primitive)
+               + sum(_count(sub, primitive) for v in eqn.params.values() for sub in subs(v))
+               for eqn in jaxpr.eqns)

@@ -34,6 +34,7 @@ from pathlib import Path
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 import optax
 
 from jaxshield import Config, ring
@@ -56,14 +57,17 @@ class _Chunk:
     def __init__(self, cfg: Config, n_seeds: int, steps: int):
         init, run = make_parts(cfg)
         self.runner = jax.jit(jax.vmap(init))(_keys(n_seeds))
-        chunk = jax.jit(jax.vmap(run, in_axes=(0, None)), static_argnums=1, donate_argnums=0)
+        self.steps, self.clock = steps, 0  # the clock: decisions so far, as `run` takes it
+        chunk = jax.jit(jax.vmap(run, in_axes=(0, None, None)), static_argnums=1,
+                        donate_argnums=0)
         t0 = time.perf_counter()
-        self.fn = chunk.lower(self.runner, steps).compile()
+        self.fn = chunk.lower(self.runner, steps, np.int32(0)).compile()
         self.compile_s = time.perf_counter() - t0
         self()  # warm-up (first-call allocations)
 
     def __call__(self):
-        self.runner, metrics = self.fn(self.runner)
+        self.runner, metrics = self.fn(self.runner, np.int32(self.clock))
+        self.clock += self.steps
         return self.runner, metrics
 
 
