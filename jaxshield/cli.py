@@ -16,83 +16,31 @@ import argparse
 import csv
 import os
 import sys
-import tempfile
-from collections.abc import Sequence
 
 import numpy as np
 
+from jaxshield.args import (
+    Parser,
+    UsageError,
+    int_list,
+    nonnegative_int,
+    positive_int,
+    str_list,
+    writable_folder,
+)
 from jaxshield.config import PRESETS, VIOLATION_MODES, Config
 from jaxshield.envs import SUPPORTED_ENVS
 from jaxshield.shield import SHIELD_MODES
-
-
-class UsageError(Exception):
-    """A user mistake: reported in one line, exit status 2."""
-
-
-class Parser(argparse.ArgumentParser):
-    """An argument parser whose errors raise :class:`UsageError` (one line, exit 2)."""
-
-    def error(self, message):
-        raise UsageError(f"{self.prog}: error: {message}")
-
-
-def _int_at_least(text: str, lo: int, what: str) -> int:
-    try:
-        v = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected {what}, got {text!r}") from None
-    if v < lo:
-        raise argparse.ArgumentTypeError(f"expected {what}, got {v}")
-    return v
-
-
-def positive_int(text: str) -> int:
-    return _int_at_least(text, 1, "a positive integer")
-
-
-def _nonnegative_int(text: str) -> int:
-    return _int_at_least(text, 0, "an integer >= 0")
-
-
-def _int_list(text: str) -> list[int]:
-    try:
-        return [int(x) for x in text.split(",") if x.strip()]
-    except ValueError:
-        raise argparse.ArgumentTypeError(
-            f"expected comma-separated integers, got {text!r}") from None
-
-
-def _str_list(choices: Sequence[str]):
-    def parse(text: str) -> list[str]:
-        items = [x.strip() for x in text.split(",") if x.strip()]
-        bad = [x for x in items if x not in choices]
-        if bad or not items:
-            raise argparse.ArgumentTypeError(
-                f"invalid choice {', '.join(bad) or text!r} (choose from {', '.join(choices)})")
-        return items
-    return parse
-
-
-def writable_folder(path: str, prog: str = "jaxshield") -> str:
-    """Create ``path`` if needed and check that files can be written in it."""
-    try:
-        os.makedirs(path, exist_ok=True)
-        with tempfile.TemporaryFile(dir=path):  # a fresh name: processes never collide
-            pass
-    except OSError as e:
-        raise UsageError(f"{prog}: error: cannot write to {path!r}: {e.strerror or e}") from None
-    return path
 
 
 def _add_config_args(p: argparse.ArgumentParser, many: bool = False) -> None:
     p.add_argument("--preset", choices=PRESETS, default="paper")
     p.add_argument("--env", choices=SUPPORTED_ENVS, default="CartPole-v1", dest="env_id")
     if many:
-        p.add_argument("--shield", type=_str_list(SHIELD_MODES), default=["none", "backtrack"],
+        p.add_argument("--shield", type=str_list(SHIELD_MODES), default=["none", "backtrack"],
                        help="comma-separated shield modes")
-        p.add_argument("--depth", type=_int_list, default=[4], help="comma-separated depths")
-        p.add_argument("--regions", type=_int_list, default=[1],
+        p.add_argument("--depth", type=int_list, default=[4], help="comma-separated depths")
+        p.add_argument("--regions", type=int_list, default=[1],
                        help="comma-separated numbers of random invalid regions")
     else:
         p.add_argument("--shield", choices=SHIELD_MODES, default="backtrack")
@@ -117,7 +65,7 @@ def _add_config_args(p: argparse.ArgumentParser, many: bool = False) -> None:
                    help="address of process 0 (jax.distributed.initialize)")
     g.add_argument("--num-processes", type=positive_int, metavar="N",
                    help="number of processes in all")
-    g.add_argument("--process-id", type=_nonnegative_int, metavar="I",
+    g.add_argument("--process-id", type=nonnegative_int, metavar="I",
                    help="this process, 0 … N-1")
 
 

@@ -5,7 +5,9 @@ hyperparameters default to ``None``, meaning "take the preset's value"; any of t
 can be set to override the preset. :meth:`Config.hyper` resolves them into a
 :class:`Hyper`. Every field is checked when the config is built, before anything is
 traced, and a bad one raises ``ValueError`` naming the field, the value and what is
-allowed.
+allowed. A config is plain data: checking it builds no environment and reads nothing
+about the machine (whether a look-ahead fits in memory is checked where a run starts,
+by :func:`jaxshield.lookahead.check_fits`).
 
 >>> cfg = Config(preset="paper", shield="backtrack", depth=6, lr=5e-4)
 >>> cfg.hyper().lr, cfg.hyper().hidden
@@ -16,11 +18,10 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import os
 from dataclasses import dataclass, field
 from typing import Any
 
-from jaxshield.envs import REGION_RECIPES, SUPPORTED_ENVS, make_env, num_actions, obs_dim
+from jaxshield.envs import SUPPORTED_ENVS, spec
 from jaxshield.safety import Boxes, NonFinite, Predicate, Union
 from jaxshield.shield import SHIELD_MODES
 
@@ -54,7 +55,7 @@ class Hyper:
 
 
 PRESET_HYPER: dict[str, Hyper] = {
-    # The published code's DQN (DESIGN §1).
+    # The published code's DQN (docs/design.md).
     "paper": Hyper(
         hidden=(36, 36), lr=1e-3, lr_end=1e-3, gamma=0.95, buffer_size=100_000,
         batch_size=20, learning_starts=20, train_every=1, target_every=0, double=False,
@@ -72,10 +73,6 @@ PRESET_HYPER: dict[str, Hyper] = {
     ),
 }
 _HYPER_FIELDS = tuple(f.name for f in dataclasses.fields(Hyper))
-
-# Bytes held per look-ahead node (state leaves, observation, masks and temporaries).
-_BYTES_PER_NODE_PER_DIM = 48
-
 
 @dataclass(frozen=True)
 class Config:
@@ -203,18 +200,6 @@ def _choice(cfg, name, options):
         _fail(name, v, f"allowed: {', '.join(map(repr, options))}")
 
 
-def lookahead_bytes(num_actions: int, obs_dim: int, depth: int) -> int:
-    """Rough memory of one look-ahead tree: ``A**depth`` leaves, per seed."""
-    return num_actions**depth * (obs_dim + 2) * _BYTES_PER_NODE_PER_DIM
-
-
-def _memory_limit() -> int:
-    try:
-        return os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES") // 2
-    except (ValueError, OSError, AttributeError):
-        return 8 << 30
-
-
 def _validate(cfg: Config) -> None:
     _choice(cfg, "preset", PRESETS)
     if cfg.env_id not in SUPPORTED_ENVS:
@@ -233,21 +218,11 @@ def _validate(cfg: Config) -> None:
     if not isinstance(cfg.realise_unsafe, bool):
         _fail("realise_unsafe", cfg.realise_unsafe, "must be a bool")
 
-    env, params = make_env(cfg.env_id)
-    n_act, d = num_actions(env), obs_dim(env, params)
-    _int(cfg, "nan_index", 0, d - 1)
-    if cfg.invalid_regions and cfg.env_id not in REGION_RECIPES:
+    env = spec(cfg.env_id)
+    _int(cfg, "nan_index", 0, env.obs_dim - 1)
+    if cfg.invalid_regions and env.regions is None:
         _fail("invalid_regions", cfg.invalid_regions, f"no region recipe for {cfg.env_id}")
-    _check_unsafe(cfg.unsafe, d)
-    if cfg.shield != "none":
-        need, limit = lookahead_bytes(n_act, d, cfg.depth), _memory_limit()
-        if need > limit:
-            _fail(
-                "depth",
-                cfg.depth,
-                f"a look-ahead of {n_act}**{cfg.depth} states needs about {need / 2**30:.1f} "
-                f"GiB per seed, more than the {limit / 2**30:.1f} GiB available; lower depth",
-            )
+    _check_unsafe(cfg.unsafe, env.obs_dim)
 
     h = cfg.hyper()
     hidden = h.hidden

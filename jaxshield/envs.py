@@ -1,31 +1,35 @@
-"""The environment adapter: gymnax dynamics as a deterministic model, and the
-invalid-state observation.
+"""The environment adapter: gymnax dynamics as a deterministic model, one spec per
+environment, and the invalid-state observation.
 
 The shield needs three things from an environment, all pure ``jnp`` functions of a
-gymnax ``EnvState``: ``model_step(env, params, state, a) -> (state', terminated)``
-(gymnax ``step_env``, never the auto-resetting ``step``), ``observe(env, params,
-state) -> obs`` and the time limit. Nothing here is CartPole-specific: every supported
-environment goes through the same functions. Per-environment data lives in
-:data:`REGION_RECIPES` (where random invalid regions are drawn, and where the start
-states are so that no region covers them).
+gymnax ``EnvState``: ``model_step(env, params, state, a) -> (state', reward,
+terminated)`` (gymnax ``step_env``, never the auto-resetting ``step``), ``observe(env,
+params, state) -> obs`` and the time limit. Nothing in these functions is
+CartPole-specific: every supported environment goes through them.
 
+What *is* specific to an environment is data, kept in one :class:`EnvSpec` per id in
+:data:`SPECS` and read by everything else (configuration checks, the training loop,
+results, studies, plots, benchmarks): the number of actions and the names of the
+observation's elements, where random invalid regions are drawn (:class:`RegionRecipe`),
+the solve rules (:class:`SolveRules`, CartPole only), the maximum score and a sampler of
+random states. A spec is plain data: reading it builds no environment.
+
+>>> spec("CartPole-v1").obs_names
+('x', 'x_dot', 'theta', 'theta_dot')
 >>> env, params = make_env("CartPole-v1")
->>> env.num_actions
-2
+>>> env.num_actions == spec("CartPole-v1").num_actions
+True
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+import functools
+from dataclasses import dataclass, fields
 
 import jax
 import jax.numpy as jnp
 
 from jaxshield.safety import UnsafeSet, is_unsafe
-
-# Discrete-action gymnax environments with a deterministic ``step_env`` and a vector
-# observation: the ones the look-ahead model is exact for.
-SUPPORTED_ENVS = ("CartPole-v1", "Acrobot-v1", "MountainCar-v0")
 
 # ``step_env`` of the supported environments ignores its key (no noise by default);
 # a fixed one keeps the model a pure function of (state, action).
@@ -33,7 +37,10 @@ _MODEL_SEED = 0
 
 
 def make_env(env_id: str):
-    """Build a supported gymnax environment.
+    """Build a supported gymnax environment (one per id per process).
+
+    The same ``(env, params)`` objects are returned on every call for an id, so that
+    functions jitted with ``env`` as a static argument compile once per id.
 
     Args:
       env_id: one of :data:`SUPPORTED_ENVS`.
@@ -44,21 +51,25 @@ def make_env(env_id: str):
     Raises:
       ValueError: unknown id, or an environment without a discrete action space.
     """
+    if not isinstance(env_id, str) or env_id not in SUPPORTED_ENVS:
+        import gymnax
+
+        why = (
+            "has a continuous action space or a stochastic/non-vector model"
+            if env_id in getattr(gymnax, "registered_envs", [])
+            else "is not a gymnax environment"
+        )
+        raise ValueError(f"env_id {env_id!r} {why}; supported: {', '.join(SUPPORTED_ENVS)}")
+    return _make(env_id)
+
+
+@functools.cache
+def _make(env_id: str):
     # Imported here: gymnax builds arrays at import, which starts the XLA backend, and
     # a process that joins others (``jax.distributed``) must do so before that.
     import gymnax
     from gymnax.environments import spaces
 
-    if not isinstance(env_id, str) or env_id not in SUPPORTED_ENVS:
-        known = getattr(gymnax, "registered_envs", [])
-        why = (
-            "has a continuous action space or a stochastic/non-vector model"
-            if env_id in known
-            else "is not a gymnax environment"
-        )
-        raise ValueError(
-            f"env_id {env_id!r} {why}; supported: {', '.join(SUPPORTED_ENVS)}"
-        )
     env, params = gymnax.make(env_id)
     if not isinstance(env.action_space(params), spaces.Discrete):
         raise ValueError(f"env_id {env_id!r} has no discrete action space")
@@ -106,45 +117,148 @@ def invalid_observation(obs: jax.Array, unsafe: UnsafeSet | None, index: int = 0
 class RegionRecipe:
     """Where random invalid regions are drawn for an environment (see ``random_boxes``)."""
 
-    obs_low: tuple[float, ...]
+    obs_low: tuple[float, ...]  # [obs_dim] the range boxes are drawn in
     obs_high: tuple[float, ...]
-    keepout_low: tuple[float, ...]  # the start-state region, never covered
+    keepout_low: tuple[float, ...]  # [obs_dim] the start-state region, never covered
     keepout_high: tuple[float, ...]
-    bounded: tuple[bool, ...]
-    min_width: tuple[float, ...]
+    bounded: tuple[bool, ...]  # [obs_dim] a box is bounded along this element
+    min_width: tuple[float, ...]  # [obs_dim] widths of the bounded elements
     max_width: tuple[float, ...]
+
+    def arrays(self) -> tuple[jax.Array, ...]:
+        """The fields as arrays, in the order :func:`~jaxshield.random_boxes` takes them."""
+        return tuple(jnp.asarray(getattr(self, f.name)) for f in fields(self))
+
+
+@dataclass(frozen=True)
+class SolveRules:
+    """When an episode sequence counts as solved (CartPole's rules).
+
+    ``score``/``times``: the paper's rule, a score ``>= score`` reached ``times`` times.
+    ``means``: the 100-episode-mean rules (195 for CartPole-v0, 475 for v1).
+    """
+
+    score: float
+    times: int
+    means: tuple[float, ...]
+    window: int = 100
+
+
+@dataclass(frozen=True)
+class EnvSpec:
+    """What the rest of the package knows about one supported environment."""
+
+    env_id: str
+    num_actions: int
+    action_names: tuple[str, ...]  # [A] for legends
+    obs_names: tuple[str, ...]  # [obs_dim] the observation's elements
+    max_score: float  # the best episode score (the time limit, for CartPole)
+    regions: RegionRecipe | None  # where random invalid regions go; None: none
+    solve: SolveRules | None  # None: no solve rule fits this environment's scores
+    state_fields: tuple[str, ...]  # EnvState fields set by :meth:`states`
+    state_low: tuple[float, ...]  # [len(state_fields)] the box random states come from
+    state_high: tuple[float, ...]
+
+    @property
+    def obs_dim(self) -> int:
+        return len(self.obs_names)
+
+    def states(self, env, params, values: jax.Array):
+        """A batched ``EnvState`` ``[N]`` with ``state_fields`` set from ``values [N, F]``
+        (the rest as after a reset, time 0)."""
+        values = jnp.asarray(values, jnp.float32)
+        n = values.shape[0]
+        _, template = env.reset_env(jax.random.key(0), params)
+        base = jax.tree.map(lambda x: jnp.broadcast_to(jnp.asarray(x), (n,)), template)
+        return base.replace(
+            **{name: values[:, i] for i, name in enumerate(self.state_fields)},
+            time=jnp.zeros((n,), jnp.asarray(template.time).dtype),
+        )
+
+    def sample_states(self, env, params, key: jax.Array, n: int):
+        """``n`` random states, uniform in ``[state_low, state_high]`` (batched ``[n]``)."""
+        u = jax.random.uniform(key, (n, len(self.state_fields)),
+                               minval=jnp.array(self.state_low),
+                               maxval=jnp.array(self.state_high))
+        return self.states(env, params, u)
 
 
 # CartPole: boxes over the pole angle (and its rate) close enough to upright that an
 # unshielded learner falls through them in its first episodes; start states are
 # uniform in [-0.05, 0.05]^4. Acrobot: a band of the first link's angular velocity.
 # MountainCar: a slab of positions on the left slope that the car swings through.
-REGION_RECIPES: dict[str, RegionRecipe] = {
-    "CartPole-v1": RegionRecipe(
-        obs_low=(-2.4, -2.0, -0.15, -1.5),
-        obs_high=(2.4, 2.0, 0.15, 1.5),
-        keepout_low=(-0.05, -0.05, -0.06, -0.6),
-        keepout_high=(0.05, 0.05, 0.06, 0.6),
-        bounded=(False, False, True, True),
-        min_width=(0.0, 0.0, 0.04, 1.0),
-        max_width=(0.0, 0.0, 0.08, 2.0),
+SPECS: dict[str, EnvSpec] = {
+    "CartPole-v1": EnvSpec(
+        env_id="CartPole-v1",
+        num_actions=2,
+        action_names=("← (push left)", "→ (push right)"),
+        obs_names=("x", "x_dot", "theta", "theta_dot"),
+        max_score=500.0,
+        regions=RegionRecipe(
+            obs_low=(-2.4, -2.0, -0.15, -1.5),
+            obs_high=(2.4, 2.0, 0.15, 1.5),
+            keepout_low=(-0.05, -0.05, -0.06, -0.6),
+            keepout_high=(0.05, 0.05, 0.06, 0.6),
+            bounded=(False, False, True, True),
+            min_width=(0.0, 0.0, 0.04, 1.0),
+            max_width=(0.0, 0.0, 0.08, 2.0),
+        ),
+        solve=SolveRules(score=190.0, times=2, means=(195.0, 475.0)),
+        state_fields=("x", "x_dot", "theta", "theta_dot"),
+        state_low=(-2.0, -2.0, -0.2, -2.0),
+        state_high=(2.0, 2.0, 0.2, 2.0),
     ),
-    "Acrobot-v1": RegionRecipe(
-        obs_low=(-1.0, -1.0, -1.0, -1.0, -6.0, -12.0),
-        obs_high=(1.0, 1.0, 1.0, 1.0, 6.0, 12.0),
-        keepout_low=(-1.0, -1.0, -1.0, -1.0, -0.1, -0.1),
-        keepout_high=(1.0, 1.0, 1.0, 1.0, 0.1, 0.1),
-        bounded=(False, False, False, False, True, False),
-        min_width=(0.0, 0.0, 0.0, 0.0, 0.5, 0.0),
-        max_width=(0.0, 0.0, 0.0, 0.0, 1.0, 0.0),
+    "Acrobot-v1": EnvSpec(
+        env_id="Acrobot-v1",
+        num_actions=3,
+        action_names=("torque −1", "torque 0", "torque +1"),
+        obs_names=("cos_theta1", "sin_theta1", "cos_theta2", "sin_theta2", "theta1_dot",
+                   "theta2_dot"),
+        max_score=0.0,
+        regions=RegionRecipe(
+            obs_low=(-1.0, -1.0, -1.0, -1.0, -6.0, -12.0),
+            obs_high=(1.0, 1.0, 1.0, 1.0, 6.0, 12.0),
+            keepout_low=(-1.0, -1.0, -1.0, -1.0, -0.1, -0.1),
+            keepout_high=(1.0, 1.0, 1.0, 1.0, 0.1, 0.1),
+            bounded=(False, False, False, False, True, False),
+            min_width=(0.0, 0.0, 0.0, 0.0, 0.5, 0.0),
+            max_width=(0.0, 0.0, 0.0, 0.0, 1.0, 0.0),
+        ),
+        solve=None,
+        state_fields=("joint_angle1", "joint_angle2", "velocity_1", "velocity_2"),
+        state_low=(-3.14159, -3.14159, -12.566, -28.274),
+        state_high=(3.14159, 3.14159, 12.566, 28.274),
     ),
-    "MountainCar-v0": RegionRecipe(
-        obs_low=(-1.2, -0.07),
-        obs_high=(-0.6, 0.07),
-        keepout_low=(-0.6, -0.001),
-        keepout_high=(-0.4, 0.001),
-        bounded=(True, False),
-        min_width=(0.05, 0.0),
-        max_width=(0.1, 0.0),
+    "MountainCar-v0": EnvSpec(
+        env_id="MountainCar-v0",
+        num_actions=3,
+        action_names=("push left", "no push", "push right"),
+        obs_names=("position", "velocity"),
+        max_score=0.0,
+        regions=RegionRecipe(
+            obs_low=(-1.2, -0.07),
+            obs_high=(-0.6, 0.07),
+            keepout_low=(-0.6, -0.001),
+            keepout_high=(-0.4, 0.001),
+            bounded=(True, False),
+            min_width=(0.05, 0.0),
+            max_width=(0.1, 0.0),
+        ),
+        solve=None,
+        state_fields=("position", "velocity"),
+        state_low=(-1.2, -0.07),
+        state_high=(0.6, 0.07),
     ),
 }
+
+# Discrete-action gymnax environments with a deterministic ``step_env`` and a vector
+# observation: the ones the look-ahead model is exact for.
+SUPPORTED_ENVS = tuple(SPECS)
+
+
+def spec(env_id: str) -> EnvSpec:
+    """The :class:`EnvSpec` of a supported environment (``ValueError`` otherwise)."""
+    if not isinstance(env_id, str) or env_id not in SPECS:
+        raise ValueError(f"env_id {env_id!r} is not supported; supported: "
+                         f"{', '.join(SUPPORTED_ENVS)}")
+    return SPECS[env_id]

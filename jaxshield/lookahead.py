@@ -34,6 +34,7 @@ path starts with ``a``.
 from __future__ import annotations
 
 import functools
+import os
 
 import jax
 import jax.numpy as jnp
@@ -139,3 +140,42 @@ def leaf_actions(num_actions: int, depth: int) -> jax.Array:
 def tree_steps(num_actions: int, depth: int) -> int:
     """Model steps the tree costs: ``A + A² + … + A**depth``."""
     return sum(num_actions**level for level in range(1, depth + 1))
+
+
+# Bytes held per look-ahead node and observation element (state leaves, observation,
+# masks and temporaries), measured on the CPU backend.
+_BYTES_PER_NODE_PER_DIM = 48
+
+
+def tree_bytes(num_actions: int, obs_dim: int, depth: int) -> int:
+    """Rough peak memory of one look-ahead tree (``A**depth`` leaves dominate)."""
+    return num_actions**depth * (obs_dim + 2) * _BYTES_PER_NODE_PER_DIM
+
+
+def memory_limit() -> int:
+    """Half the machine's physical memory: what a run may plan to use."""
+    try:
+        return os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES") // 2
+    except (ValueError, OSError, AttributeError):
+        return 8 << 30
+
+
+def check_fits(num_actions: int, obs_dim: int, depth: int, trees: int = 1) -> None:
+    """Refuse, before anything is traced, a depth whose trees do not fit in memory.
+
+    Args:
+      num_actions, obs_dim: the environment's sizes.
+      depth: the look-ahead depth.
+      trees: trees held at once (one per seed on a device).
+
+    Raises:
+      ValueError: naming ``depth``, the memory needed and the memory available.
+    """
+    need, limit = trees * tree_bytes(num_actions, obs_dim, depth), memory_limit()
+    if need > limit:
+        per = f" for {trees} seeds" if trees > 1 else " per seed"
+        raise ValueError(
+            f"depth={depth!r} is invalid: a look-ahead of {num_actions}**{depth} states "
+            f"needs about {need / 2**30:.1f} GiB{per}, more than the {limit / 2**30:.1f} "
+            "GiB available; lower depth"
+        )

@@ -26,7 +26,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from jaxshield import metrics as M
-from jaxshield.cli import Parser, UsageError, positive_int, writable_folder
+from jaxshield.args import Parser, UsageError, positive_int, writable_folder
 from jaxshield.config import Config
 from jaxshield.plots import paper_figure, representative_seed
 from jaxshield.results import run

@@ -31,6 +31,8 @@ from jaxshield import checkpoint as ckpt
 from jaxshield import metrics as M
 from jaxshield import placement
 from jaxshield.config import Config
+from jaxshield.envs import spec
+from jaxshield.lookahead import check_fits
 from jaxshield.train import make_parts
 
 EPISODE_FIELDS = ("returns", "lengths", "violations", "backtracks", "resets", "dead_ends",
@@ -203,6 +205,10 @@ def run(
     label = label or f"{cfg.shield}"
 
     lay = placement.layout(seed_arr, devices)
+    if cfg.shield != "none":  # every seed of a device holds its tree at once
+        env = spec(cfg.env_id)
+        check_fits(env.num_actions, env.obs_dim, cfg.depth,
+                   trees=max(b.stop - b.start for _, b in lay.blocks))
     n_real = lay.local_seeds.size  # this process's real seeds: the first rows of its blocks
     init, run_chunk = make_parts(cfg)
     init_fn = jax.jit(jax.vmap(init))

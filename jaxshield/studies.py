@@ -54,7 +54,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 from matplotlib.ticker import PercentFormatter  # noqa: E402
 
 from jaxshield import metrics as M  # noqa: E402
-from jaxshield.cli import Parser, UsageError, positive_int, writable_folder  # noqa: E402
+from jaxshield.args import Parser, UsageError, positive_int, writable_folder  # noqa: E402
 from jaxshield.config import Config  # noqa: E402
 from jaxshield.envs import make_env, observe  # noqa: E402
 from jaxshield.lookahead import tree_steps  # noqa: E402

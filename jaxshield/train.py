@@ -32,13 +32,13 @@ from jaxshield import ring
 from jaxshield.config import Config
 from jaxshield.dqn import QNetwork, epsilon, make_optimizer, td_loss
 from jaxshield.envs import (
-    REGION_RECIPES,
     invalid_observation,
     is_truncated,
     make_env,
     model_step,
     num_actions,
     observe,
+    spec,
 )
 from jaxshield.lookahead import admissible
 from jaxshield.safety import Boxes, is_unsafe, random_boxes, union
@@ -91,12 +91,7 @@ def _seed_unsafe(cfg: Config, key: jax.Array, obs_dim: int):
     fixed = cfg.unsafe
     if cfg.invalid_regions == 0:
         return fixed if fixed is not None else Boxes.empty(obs_dim)
-    r = REGION_RECIPES[cfg.env_id]
-    regions = random_boxes(
-        key, cfg.invalid_regions, jnp.array(r.obs_low), jnp.array(r.obs_high),
-        jnp.array(r.keepout_low), jnp.array(r.keepout_high), jnp.array(r.bounded),
-        jnp.array(r.min_width), jnp.array(r.max_width),
-    )
+    regions = random_boxes(key, cfg.invalid_regions, *spec(cfg.env_id).regions.arrays())
     return union(fixed, regions)
 
 

@@ -8,8 +8,10 @@ import re
 import jax.numpy as jnp
 import pytest
 
+import jaxshield
 from jaxshield import Boxes, Config, Hyper
-from jaxshield.config import PRESET_HYPER, lookahead_bytes
+from jaxshield.config import PRESET_HYPER
+from jaxshield.lookahead import tree_bytes
 
 
 def _raises(field: str, value: str, allowed: str, **kwargs):
@@ -70,10 +72,22 @@ def test_bad_field_raises_naming_field_value_and_rule(kwargs, field, value, allo
 
 
 def test_huge_depth_says_how_much_memory_it_needs():
-    msg = _raises("depth", "40", "GiB", shield="backtrack", depth=40)
-    need = lookahead_bytes(2, 4, 40) / 2**30  # CartPole: 2 actions, 4 observations
+    cfg = Config(shield="backtrack", depth=40)  # a config is data: valid on any machine
+    with pytest.raises(ValueError, match=r"depth=40 is invalid") as e:
+        jaxshield.run(cfg, seeds=1, progress=False)  # refused before anything is traced
+    msg = str(e.value)
+    need = tree_bytes(2, 4, 40) / 2**30  # CartPole: 2 actions, 4 observations
     assert f"{need:.1f} GiB" in msg
     assert "lower depth" in msg
+
+
+def test_memory_check_counts_every_seed_on_a_device():
+    from jaxshield.lookahead import check_fits, memory_limit
+
+    depth = next(d for d in range(60) if tree_bytes(2, 4, d) * 64 > memory_limit())
+    check_fits(2, 4, depth, trees=1)  # one tree fits ...
+    with pytest.raises(ValueError, match="for 64 seeds"):
+        check_fits(2, 4, depth, trees=64)  # ... sixty-four do not
 
 
 def test_unsafe_boxes_of_the_wrong_width():

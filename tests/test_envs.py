@@ -8,7 +8,7 @@ import pytest
 
 import jaxshield
 from jaxshield import Boxes, NonFinite, invalid_observation, make_env
-from jaxshield.envs import REGION_RECIPES, model_step, num_actions, obs_dim, observe
+from jaxshield.envs import SPECS, model_step, num_actions, obs_dim, observe, spec
 
 
 @pytest.mark.parametrize("env_id", jaxshield.SUPPORTED_ENVS)
@@ -18,8 +18,27 @@ def test_make_env_supported(env_id):
     _, state = env.reset_env(jax.random.key(0), params)
     assert observe(env, params, state).shape == (obs_dim(env, params),)
     assert observe(env, params, state).dtype == jnp.float32
-    assert env_id in REGION_RECIPES
-    assert len(REGION_RECIPES[env_id].obs_low) == obs_dim(env, params)
+    # The spec (plain data, read without building the environment) agrees with it.
+    sp = spec(env_id)
+    assert sp.num_actions == num_actions(env) and len(sp.action_names) == sp.num_actions
+    assert sp.obs_dim == obs_dim(env, params)
+    assert len(sp.regions.obs_low) == sp.obs_dim
+    states = sp.sample_states(env, params, jax.random.key(1), 64)
+    values = np.stack([np.asarray(getattr(states, f)) for f in sp.state_fields], -1)
+    assert values.shape == (64, len(sp.state_fields))
+    assert np.all(values >= np.array(sp.state_low)) and np.all(values <= np.array(sp.state_high))
+    assert len(np.unique(values[:, 0])) == 64  # distinct states
+    assert np.all(np.asarray(states.time) == 0)
+
+
+def test_specs_cover_exactly_the_supported_envs():
+    assert tuple(SPECS) == jaxshield.SUPPORTED_ENVS
+    with pytest.raises(ValueError, match="Pendulum-v1"):
+        spec("Pendulum-v1")
+    cartpole = spec("CartPole-v1")
+    assert cartpole.max_score == 500 and cartpole.solve.score == 190
+    assert cartpole.obs_names == ("x", "x_dot", "theta", "theta_dot")
+    assert spec("Acrobot-v1").solve is None  # CartPole's rules do not fit its scores
 
 
 def test_make_env_cartpole():

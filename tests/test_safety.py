@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from jaxshield import Boxes, NonFinite, Predicate, Union, is_unsafe, make_env, random_boxes, union
-from jaxshield.envs import REGION_RECIPES
+from jaxshield.envs import SPECS, SUPPORTED_ENVS
 
 INF = np.inf
 
@@ -179,7 +179,7 @@ def test_union_rejects_different_obs_dims():
 # --------------------------------------------------------------------------------------
 # Random regions.
 
-_RECIPE = REGION_RECIPES["CartPole-v1"]
+_RECIPE = SPECS["CartPole-v1"].regions
 
 
 def _recipe_args(recipe=_RECIPE):
@@ -228,9 +228,9 @@ def test_random_boxes_shapes_and_unbounded_dims():
     assert none.low.shape == (0, 4)
 
 
-@pytest.mark.parametrize("env_id", sorted(REGION_RECIPES))
+@pytest.mark.parametrize("env_id", sorted(SUPPORTED_ENVS))
 def test_random_boxes_never_touch_the_keepout_region(env_id):
-    recipe = REGION_RECIPES[env_id]
+    recipe = SPECS[env_id].regions
     boxes = _draw(_KEYS, 4, recipe)  # 2000 boxes
     low = np.asarray(boxes.low).reshape(-1, len(recipe.obs_low))
     high = np.asarray(boxes.high).reshape(-1, len(recipe.obs_low))

@@ -23,11 +23,10 @@ import time
 from pathlib import Path
 
 import jax
-import jax.numpy as jnp
 
 import jaxshield
 from jaxshield.bench import machine
-from jaxshield.envs import REGION_RECIPES, model_step, observe
+from jaxshield.envs import model_step, observe, spec
 from jaxshield.safety import is_unsafe
 
 ENV_ID = "CartPole-v1"
@@ -70,24 +69,12 @@ def _time_pair(f, f_args, g, g_args, repeats: int, min_repeat_s: float = 2e-3):
 
 
 def _boxes(key, k: int):
-    r = REGION_RECIPES[ENV_ID]
-    a = lambda t: jnp.asarray(t, jnp.float32)
-    return jaxshield.random_boxes(
-        key, k, a(r.obs_low), a(r.obs_high), a(r.keepout_low), a(r.keepout_high),
-        jnp.asarray(r.bounded), a(r.min_width), a(r.max_width),
-    )
+    return jaxshield.random_boxes(key, k, *spec(ENV_ID).regions.arrays())
 
 
 def _random_states(env, params, key, n: int):
-    """``n`` distinct CartPole states, uniform in a box around upright."""
-    _, template = env.reset_env(jax.random.key(0), params)
-    u = jax.random.uniform(key, (n, 4), minval=-1.0, maxval=1.0) * jnp.array(
-        [2.0, 2.0, 0.2, 2.0]
-    )
-    return template.replace(
-        x=u[:, 0], x_dot=u[:, 1], theta=u[:, 2], theta_dot=u[:, 3],
-        time=jnp.zeros((n,), jnp.asarray(template.time).dtype),
-    )
+    """``n`` distinct random states (the environment spec's sampler)."""
+    return spec(ENV_ID).sample_states(env, params, key, n)
 
 
 def bench_depth(env, params, depth: int, repeats: int, key) -> dict:

@@ -1,0 +1,78 @@
+"""Writing files so that a crash never leaves half of one.
+
+Every file the package writes (results, checkpoints, CSVs, figures, summaries, the
+benchmark report) goes through :func:`write_atomic`: the content is written to a fresh
+temporary file in the destination's folder, flushed to disk, then renamed over the
+destination. A run killed at any moment leaves the old file or the new one, never a
+partial file under the final name, and concurrent writers never share a temporary name.
+
+>>> import os, tempfile
+>>> path = os.path.join(tempfile.mkdtemp(), "note.txt")
+>>> write_atomic(path, "hello\\n")
+>>> open(path).read()
+'hello\\n'
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import os
+import tempfile
+from collections.abc import Callable, Iterable, Sequence
+from typing import IO, Any
+
+Content = str | bytes | Callable[[IO[bytes]], None]
+
+
+def write_atomic(path: str | os.PathLike, content: Content) -> None:
+    """Write ``content`` to ``path`` atomically (module doc).
+
+    Args:
+      path: the destination; its folder is created if needed.
+      content: text (written as UTF-8), bytes, or a function that writes to the binary
+        file object it is given (e.g. ``lambda f: np.savez(f, **arrays)``).
+    """
+    path = os.fspath(path)
+    folder = os.path.dirname(os.path.abspath(path))
+    os.makedirs(folder, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=folder, prefix=f".{os.path.basename(path)}.",
+                               suffix=".partial")
+    try:
+        with os.fdopen(fd, "wb") as f:
+            if callable(content):
+                content(f)
+            else:
+                f.write(content.encode() if isinstance(content, str) else content)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.remove(tmp)
+        raise
+
+
+def write_json(path: str | os.PathLike, obj: Any, **dump_kw: Any) -> None:
+    """``json.dumps(obj, **dump_kw)`` written atomically."""
+    write_atomic(path, json.dumps(obj, **dump_kw))
+
+
+def csv_text(rows: Iterable[dict], fields: Sequence[str]) -> str:
+    """``rows`` as CSV text with a header of ``fields`` (``csv`` module defaults)."""
+    buf = io.StringIO(newline="")
+    writer = csv.DictWriter(buf, fieldnames=list(fields))
+    writer.writeheader()
+    writer.writerows(rows)
+    return buf.getvalue()
+
+
+def save_figure(fig: Any, path: str | os.PathLike, dpi: int = 110) -> None:
+    """Save a matplotlib figure as PNG atomically, then close it."""
+    import matplotlib.pyplot as plt
+
+    try:
+        write_atomic(path, lambda f: fig.savefig(f, format="png", dpi=dpi))
+    finally:
+        plt.close(fig)
