@@ -107,7 +107,7 @@ class Results:
                     "score": float(self.episode_returns[i, e]),
                     "length": int(self.episode_lengths[i, e]),
                     **{k: int(getattr(self, f"episode_{k}")[i, e])
-                       for k in EPISODE_FIELDS[2:]},
+                       for k in EVENT_FIELDS},
                 })
         return rows
 

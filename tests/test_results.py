@@ -8,7 +8,7 @@ import pytest
 
 import jaxshield
 from jaxshield import Config, Results, load
-from jaxshield.results import EPISODE_FIELDS, resolve_seeds
+from jaxshield.results import EPISODE_COLUMNS, EVENT_FIELDS, resolve_seeds
 
 CFG = Config(preset="paper", shield="backtrack", depth=1, invalid_regions=1, total_steps=800)
 
@@ -99,13 +99,14 @@ def test_episodes_table_rows_agree_with_the_arrays(two_seeds):
     res, _ = two_seeds
     rows = res.episodes_table()
     assert len(rows) == int(res.episodes.sum())
-    assert set(rows[0]) == {"seed", "episode", "score", "length", *EPISODE_FIELDS[2:]}
+    assert tuple(rows[0]) == EPISODE_COLUMNS
+    assert set(rows[0]) == {"seed", "episode", "score", "length", *EVENT_FIELDS}
     for row in rows:
         i = int(np.flatnonzero(res.seeds == row["seed"])[0])
         e = row["episode"] - 1
         assert row["score"] == res.episode_returns[i, e]
         assert row["length"] == res.episode_lengths[i, e]
-        for k in EPISODE_FIELDS[2:]:
+        for k in EVENT_FIELDS:
             assert row[k] == getattr(res, f"episode_{k}")[i, e], k
     for i, seed in enumerate(res.seeds):
         mine = [r for r in rows if r["seed"] == seed]
