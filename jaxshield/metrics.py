@@ -16,10 +16,6 @@ from __future__ import annotations
 
 import numpy as np
 
-SOLVE_SCORE = 190.0  # the paper's rule: a score >= 190 reached twice
-SOLVE_TIMES = 2
-
-
 def episode_ids(done: np.ndarray) -> np.ndarray:
     """``[S, T] -> [S, T]``: the episode each decision belongs to (0-based)."""
     done = np.asarray(done, bool)
@@ -52,10 +48,10 @@ def at_episode_end(values: np.ndarray, done: np.ndarray, episodes: int | None = 
     return out
 
 
-def solved_at_paper(scores: np.ndarray, threshold: float = SOLVE_SCORE,
-                    times: int = SOLVE_TIMES) -> np.ndarray:
+def solved_at_paper(scores: np.ndarray, threshold: float, times: int) -> np.ndarray:
     """``[S, E] -> [S]``: first episode (1-based) by which ``score >= threshold`` has
-    occurred ``times`` times; NaN if never."""
+    occurred ``times`` times; NaN if never. The paper's rule for CartPole is
+    ``threshold=190, times=2`` (``jaxshield.envs.spec(env_id).solve``)."""
     scores = np.asarray(scores, float)
     if scores.shape[-1] == 0:  # no finished episode: never solved (argmax needs one)
         return np.full(scores.shape[:-1], np.nan)

@@ -31,12 +31,14 @@ from jaxshield import checkpoint as ckpt
 from jaxshield import metrics as M
 from jaxshield import placement
 from jaxshield.config import Config
-from jaxshield.envs import spec
+from jaxshield.envs import SolveRules, spec
 from jaxshield.lookahead import check_fits
 from jaxshield.train import make_parts
 
-EPISODE_FIELDS = ("returns", "lengths", "violations", "backtracks", "resets", "dead_ends",
-                  "interventions")
+# Events counted per episode (``Results.episode_<name>``) and per seed (``Results.<name>``).
+EVENT_FIELDS = ("violations", "backtracks", "resets", "dead_ends", "interventions")
+# The columns of :meth:`Results.episodes_table`, one row per finished episode.
+EPISODE_COLUMNS = ("seed", "episode", "score", "length", *EVENT_FIELDS)
 TOTAL_FIELDS = ("violations", "backtracks", "resets", "dead_ends", "interventions", "halted",
                 "halted_at_episode", "halted_at_step", "solved_at", "solved_at_mean195",
                 "solved_at_mean475", "episodes", "env_steps")
@@ -303,9 +305,10 @@ def summarise(config: dict, seeds: np.ndarray, steps: dict, wall_time: float,
         np.array([done[s, : halt_step[s] + 1].sum() for s in range(done.shape[0])]),
         np.nan,
     )
+    rules = spec(config.get("env_id", "CartPole-v1")).solve
     scores = ep["returns"]
-    if config.get("env_id", "CartPole-v1") != "CartPole-v1":
-        scores = scores[:, :0]  # no finished episode to judge: every rule gives NaN
+    if rules is None:  # no solve rule fits this environment's scores: every rule gives NaN
+        scores, rules = scores[:, :0], SolveRules(0.0, 1, (0.0, 0.0))
     return Results(
         config=config,
         seeds=np.asarray(seeds),
@@ -318,9 +321,9 @@ def summarise(config: dict, seeds: np.ndarray, steps: dict, wall_time: float,
         halted=halted,
         halted_at_episode=halted_at_episode.astype(float),
         halted_at_step=halted_at_step.astype(float),
-        solved_at=M.solved_at_paper(scores),
-        solved_at_mean195=M.solved_at_mean(scores, 195.0),
-        solved_at_mean475=M.solved_at_mean(scores, 475.0),
+        solved_at=M.solved_at_paper(scores, rules.score, rules.times),
+        solved_at_mean195=M.solved_at_mean(scores, rules.means[0], rules.window),
+        solved_at_mean475=M.solved_at_mean(scores, rules.means[1], rules.window),
         episodes=done.sum(1),
         env_steps=(steps["action"] >= 0).sum(1),
         wall_time=float(wall_time),

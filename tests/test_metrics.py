@@ -38,7 +38,7 @@ def test_no_finished_episode_gives_an_empty_axis():
     done = np.zeros((2, 4), bool)
     assert M.per_episode_sum(np.ones((2, 4)), done).shape == (2, 0)
     assert M.at_episode_end(np.ones((2, 4)), done).shape == (2, 0)
-    np.testing.assert_array_equal(M.solved_at_paper(np.zeros((2, 0))), [NAN, NAN])
+    np.testing.assert_array_equal(M.solved_at_paper(np.zeros((2, 0)), 190, 2), [NAN, NAN])
 
 
 def test_solved_at_paper_is_the_second_score_of_190():
@@ -48,7 +48,7 @@ def test_solved_at_paper_is_the_second_score_of_190():
         [189, 500, 189, 189],  # only once -> never
         [500, NAN, NAN, NAN],  # NaN padding is not a hit
     ])
-    np.testing.assert_array_equal(M.solved_at_paper(scores), [4, 2, NAN, NAN])
+    np.testing.assert_array_equal(M.solved_at_paper(scores, 190, 2), [4, 2, NAN, NAN])
     np.testing.assert_array_equal(M.solved_at_paper(scores, threshold=100, times=3),
                                   [4, NAN, 3, NAN])
 
