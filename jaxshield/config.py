@@ -27,11 +27,24 @@ from jaxshield.shield import SHIELD_MODES
 
 PRESETS = ("paper", "tuned")
 VIOLATION_MODES = ("halt", "end_episode")
+LOSSES = ("mse", "huber", "mse_outputs")
+KERNEL_INITS = ("lecun_normal", "glorot_uniform")
+OPTIMIZERS = ("adam", "keras_adam")
 
 
 @dataclass(frozen=True)
 class Hyper:
-    """Resolved DQN hyperparameters (every field set)."""
+    """Resolved DQN hyperparameters (every field set).
+
+    One *learning call* is made per decision when due. It takes ``gradient_steps``
+    sequential gradient steps, each on its own batch of ``batch_size`` transitions
+    sampled from the replay (all distinct within the call when ``sample_distinct``),
+    each step's TD targets computed with the parameters the previous step left. The
+    ``"exp"`` ε schedule decays once per learning call. ``loss="mse_outputs"`` is the
+    mean squared error over every action output with the untaken ones fitted to their
+    own values (Keras's ``mse`` on ``y = Q(s)`` with ``y[a]`` = target), i.e.
+    ``(Q(s, a) - target)² / A``.
+    """
 
     hidden: tuple[int, ...]  # hidden layer widths of the MLP
     lr: float  # Adam learning rate at the start
@@ -43,7 +56,7 @@ class Hyper:
     train_every: int  # one learning step every this many decisions
     target_every: int  # hard target copy every this many decisions; 0 = no target net
     double: bool  # Double DQN targets
-    loss: str  # "mse" | "huber"
+    loss: str  # "mse" | "huber" over the taken action; "mse_outputs": Keras's MSE (below)
     max_grad_norm: float  # global-norm gradient clip; inf = none
     eps_start: float
     eps_end: float
@@ -52,6 +65,13 @@ class Hyper:
     eps_steps: int
     terminal_reward: float | None  # reward on a terminal step (None: the env's reward)
     truncation_is_terminal: bool  # the time limit counts as a failure (no bootstrap)
+    # How one learning call runs (the published learner differs from a batch DQN here):
+    gradient_steps: int = 1  # sequential gradient steps per call, each on its own batch
+    sample_distinct: bool = False  # a call's batches hold distinct transitions
+    learn_on_terminal: bool = True  # learn on a decision whose real step ended the episode
+    kernel_init: str = "lecun_normal"  # "lecun_normal" (Flax) | "glorot_uniform" (Keras)
+    optimizer: str = "adam"  # "adam" (optax) | "keras_adam" (ε added to √v, Keras's form)
+    adam_eps: float = 1e-8
 
 
 PRESET_HYPER: dict[str, Hyper] = {
@@ -123,6 +143,12 @@ class Config:
     eps_steps: int | None = None
     terminal_reward: float | None = field(default=None)
     truncation_is_terminal: bool | None = None
+    gradient_steps: int | None = None
+    sample_distinct: bool | None = None
+    learn_on_terminal: bool | None = None
+    kernel_init: str | None = None
+    optimizer: str | None = None
+    adam_eps: float | None = None
 
     def __post_init__(self):
         _validate(self)
@@ -243,9 +269,13 @@ def _validate(cfg: Config) -> None:
     _real(h, "max_grad_norm", 0.0, allow_inf=True)
     for name in ("eps_start", "eps_end", "eps_decay"):
         _real(h, name, 0.0, 1.0)
-    _choice(h, "loss", ("mse", "huber"))
+    _choice(h, "loss", LOSSES)
+    _int(h, "gradient_steps", 1, 1_000)
+    _choice(h, "kernel_init", KERNEL_INITS)
+    _choice(h, "optimizer", OPTIMIZERS)
+    _real(h, "adam_eps", 0.0)
     _choice(h, "eps_schedule", ("exp", "linear"))
-    for name in ("double", "truncation_is_terminal"):
+    for name in ("double", "truncation_is_terminal", "sample_distinct", "learn_on_terminal"):
         if not isinstance(getattr(h, name), bool):
             _fail(name, getattr(h, name), "must be a bool")
     if h.terminal_reward is not None:

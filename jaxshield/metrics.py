@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import numpy as np
 
+
 def episode_ids(done: np.ndarray) -> np.ndarray:
     """``[S, T] -> [S, T]``: the episode each decision belongs to (0-based)."""
     done = np.asarray(done, bool)

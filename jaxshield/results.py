@@ -122,7 +122,8 @@ def load(path: str | os.PathLike) -> Results:
     return Results(config=meta["config"], **arrays, **meta["scalars"])
 
 
-def _keys(seeds: Sequence[int]) -> jax.Array:
+def seed_keys(seeds: Sequence[int] | np.ndarray) -> jax.Array:
+    """``[S]`` seeds -> ``[S]`` keys: seed ``s`` trains from ``jax.random.key(s)``."""
     return jax.vmap(jax.random.key)(np.asarray(seeds, np.uint32))
 
 
@@ -226,7 +227,7 @@ def run(
         # collectives, so the others do not wait for it).
         done_steps = 0 if n_real else total
         if n_real:
-            keys = _keys(lay.padded[lay.local_rows])
+            keys = seed_keys(lay.padded[lay.local_rows])
             t0 = time.perf_counter()
             if blocks.on_host:  # CPU devices share the host's memory: build all, then split
                 build = init_fn.lower(keys).compile()
