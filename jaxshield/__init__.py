@@ -16,9 +16,10 @@ from jaxshield import metrics, ring
 from jaxshield.config import Config, Hyper
 from jaxshield.envs import SUPPORTED_ENVS, invalid_observation, make_env
 from jaxshield.lookahead import Tree, admissible, expand, leaf_actions, tree_steps
+from jaxshield.memory import Transition, Visit, backtrack
 from jaxshield.results import Results, load, run
 from jaxshield.safety import Boxes, NonFinite, Predicate, Union, is_unsafe, random_boxes, union
-from jaxshield.shield import SHIELD_MODES, Decision, Transition, Visit, backtrack, decide
+from jaxshield.shield import SHIELD_MODES, Decision, decide
 from jaxshield.train import make_train
 
 __all__ = [

@@ -21,7 +21,7 @@ import jax.numpy as jnp
 import optax
 
 from jaxshield.config import Hyper
-from jaxshield.shield import Transition
+from jaxshield.memory import Transition
 
 
 class QNetwork(nn.Module):

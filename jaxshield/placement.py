@@ -88,7 +88,7 @@ def layout(seeds: np.ndarray, devices: Sequence[jax.Device] | None = None) -> Se
     return SeedLayout(sharding, padded, int(seeds.size), tuple(blocks))
 
 
-class BlockRunner:
+class BlockPool:
     """Runs one function on every block of a :class:`SeedLayout`, concurrently.
 
     A value is held as a list of per-block pytrees, each committed to its block's
@@ -99,7 +99,7 @@ class BlockRunner:
         self.layout = lay
         self._pool = ThreadPoolExecutor(max_workers=len(lay.blocks))
 
-    def __enter__(self) -> BlockRunner:
+    def __enter__(self) -> BlockPool:
         return self
 
     def __exit__(self, *exc) -> None:

@@ -19,7 +19,6 @@ import dataclasses
 import json
 import os
 import sys
-import tempfile
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -32,11 +31,15 @@ from jaxshield import metrics as M
 from jaxshield import placement
 from jaxshield.config import Config
 from jaxshield.envs import SolveRules, spec
+from jaxshield.files import write_atomic
 from jaxshield.lookahead import check_fits
-from jaxshield.train import make_parts
+from jaxshield.train import STEP_FIELDS, make_parts
 
 # Events counted per episode (``Results.episode_<name>``) and per seed (``Results.<name>``).
 EVENT_FIELDS = ("violations", "backtracks", "resets", "dead_ends", "interventions")
+# ... and the per-decision flag (``STEP_FIELDS``) each one counts.
+EVENT_FLAGS = {"violations": "violation", "backtracks": "backtrack", "resets": "reset",
+               "dead_ends": "dead_end", "interventions": "intervention"}
 # The columns of :meth:`Results.episodes_table`, one row per finished episode.
 EPISODE_COLUMNS = ("seed", "episode", "score", "length", *EVENT_FIELDS)
 TOTAL_FIELDS = ("violations", "backtracks", "resets", "dead_ends", "interventions", "halted",
@@ -86,18 +89,7 @@ class Results:
         scalars = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)
                    if isinstance(getattr(self, f.name), float)}
         meta = json.dumps({"config": self.config, "scalars": scalars})
-        path = os.fspath(path)
-        folder = os.path.dirname(os.path.abspath(path))
-        os.makedirs(folder, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(dir=folder, suffix=".tmp.npz")
-        try:
-            with os.fdopen(fd, "wb") as f:
-                np.savez(f, __meta__=np.array(meta), **arrays)
-            os.replace(tmp, path)
-        except BaseException:
-            if os.path.exists(tmp):
-                os.remove(tmp)
-            raise
+        write_atomic(path, lambda f: np.savez(f, __meta__=np.array(meta), **arrays))
 
     def episodes_table(self) -> list[dict]:
         """Tidy rows ``{seed, episode, score, length, violations, …}`` for a CSV."""
@@ -146,19 +138,77 @@ def resolve_seeds(seeds: int | Sequence[int]) -> np.ndarray:
     return arr
 
 
-def _progress(done: int, total: int, start: float, label: str) -> None:
-    frac = done / total
-    bar = "#" * int(30 * frac)
-    sys.stderr.write(f"\r{label} [{bar:<30}] {done}/{total} decisions "
-                     f"{time.perf_counter() - start:6.1f}s")
-    if done == total:
-        sys.stderr.write("\n")
-    sys.stderr.flush()
+def progress_bar(total: int, label: str, enabled: bool = True):
+    """A ``tqdm.auto`` bar over ``total`` decisions (a widget in notebooks).
+
+    When stderr is not a terminal (a log file), the bar is redrawn at most every 30 s,
+    each state on its own line, so the file stays readable.
+    """
+    from tqdm.auto import tqdm
+
+    to_file = not sys.stderr.isatty()
+    return tqdm(total=total, desc=label, unit="decision", unit_scale=True,
+                disable=not enabled, mininterval=30.0 if to_file else 0.1,
+                ascii=to_file or None, dynamic_ncols=not to_file)
 
 
-_KEEP = {"action": np.int8, "reward": np.float32, "done": bool, "score": np.float32,
-         "length": np.int32, "violation": bool, "backtrack": bool, "reset": bool,
-         "dead_end": bool, "intervention": bool, "halted": bool, "loss": np.float32}
+@dataclass
+class _Clock:
+    """Seconds spent compiling and running, for the results' timings."""
+
+    start: float = dataclasses.field(default_factory=time.perf_counter)
+    compile: float = 0.0
+    run: float = 0.0
+
+    def timed(self, what: str, fn, *args):
+        t0 = time.perf_counter()
+        out = fn(*args)
+        setattr(self, what, getattr(self, what) + time.perf_counter() - t0)
+        return out
+
+
+def _chunk_length(chunk_steps: int | None, total: int) -> int:
+    if chunk_steps is None:
+        return -(-total // 10) if total > 10_000 else total
+    if isinstance(chunk_steps, bool) or not isinstance(chunk_steps, int) or chunk_steps < 1:
+        raise ValueError(f"chunk_steps={chunk_steps!r} is invalid: must be a positive int")
+    return chunk_steps
+
+
+def _start(blocks: placement.BlockPool, init_fn, clock: _Clock) -> list:
+    """Every block's fresh runners, each on its block's device."""
+    lay = blocks.layout
+    keys = seed_keys(lay.padded[lay.local_rows])
+    if blocks.on_host:  # CPU devices share the host's memory: build all, then split
+        build = clock.timed("compile", lambda: init_fn.lower(keys).compile())
+        return blocks.scatter(build(keys))
+    keys = blocks.scatter(keys)  # each accelerator builds its own block, in its own memory
+    builds = clock.timed("compile", blocks.compile, init_fn, keys)
+    return blocks.call(builds, keys)
+
+
+def _resume(blocks: placement.BlockPool, runner: list, path: str, identity: dict,
+            ) -> tuple[list, int, dict]:
+    """Runners, decisions made and outputs so far, from the checkpoint at ``path``."""
+    n_real = blocks.layout.local_seeds.size
+    fresh = blocks.gather(runner)
+    template = jax.tree.map(lambda x: x[:n_real], fresh)
+    state, so_far, meta = ckpt.restore(path, template)
+    if meta.get("identity") != _jsonable(identity):
+        raise ValueError(f"checkpoint {path!r} belongs to another configuration or seed "
+                         "list (or to an older version of jaxshield); remove it or drop "
+                         "--resume")
+    # The padding rows after the real ones start afresh: their results are dropped.
+    restored = jax.tree.map(lambda s, f: np.concatenate([s, f[n_real:]]), state, fresh)
+    return (blocks.scatter(restored, like=runner[0]), int(meta["done_steps"]),
+            {k: so_far[k] for k in STEP_FIELDS})
+
+
+def _join(pieces: list[dict], n_real: int, total: int) -> dict[str, np.ndarray]:
+    """The per-decision outputs of every chunk, ``[n_real, decisions]`` per field."""
+    if not pieces:
+        return {k: np.zeros((n_real, total), dt) for k, dt in STEP_FIELDS.items()}
+    return {k: np.concatenate([p[k] for p in pieces], axis=1) for k in STEP_FIELDS}
 
 
 def run(
@@ -186,9 +236,10 @@ def run(
         trains from ``jax.random.key(s)``.
       chunk_steps: decisions per compiled chunk (default: ``total_steps`` in at most 10
         chunks). Results do not depend on it.
-      progress: print a progress bar to stderr.
+      progress: show a progress bar (stderr; a widget in notebooks).
       label: the progress bar's label.
-      keep_steps: also return the per-decision arrays (as ``(results, steps)``).
+      keep_steps: also return the per-decision arrays ``{field: [S, total_steps]}``
+        (fields: ``jaxshield.train.STEP_FIELDS``), as ``(results, per_decision)``.
       checkpoint: write the runner state and the outputs so far to this ``.npz`` after
         every chunk (atomically); removed when the run completes.
       resume: continue from ``checkpoint`` if it exists (it must belong to the same
@@ -201,85 +252,57 @@ def run(
         raise ValueError(f"cfg must be a jaxshield.Config, got {type(cfg).__name__}")
     seed_arr = resolve_seeds(seeds)
     total = cfg.total_steps
-    if chunk_steps is None:
-        chunk_steps = -(-total // 10) if total > 10_000 else total
-    if isinstance(chunk_steps, bool) or not isinstance(chunk_steps, int) or chunk_steps < 1:
-        raise ValueError(f"chunk_steps={chunk_steps!r} is invalid: must be a positive int")
-    label = label or f"{cfg.shield}"
-
+    chunk = _chunk_length(chunk_steps, total)
     lay = placement.layout(seed_arr, devices)
     if cfg.shield != "none":  # every seed of a device holds its tree at once
         env = spec(cfg.env_id)
         check_fits(env.num_actions, env.obs_dim, cfg.depth,
                    trees=max(b.stop - b.start for _, b in lay.blocks))
     n_real = lay.local_seeds.size  # this process's real seeds: the first rows of its blocks
-    init, run_chunk = make_parts(cfg)
+    init, advance = make_parts(cfg)
     init_fn = jax.jit(jax.vmap(init))
     # The clock (decisions so far) is one scalar for every seed, unbatched.
-    chunk_fn = jax.jit(jax.vmap(run_chunk, in_axes=(0, None, None)), static_argnums=1)
+    chunk_fn = jax.jit(jax.vmap(advance, in_axes=(0, None, None)), static_argnums=1)
     identity = {"config": cfg.to_dict(), "seeds": lay.local_seeds.tolist()}
+    path = None if checkpoint is None else os.fspath(checkpoint)
 
-    start = time.perf_counter()
+    clock = _Clock()
     pieces: list[dict] = []  # per-decision outputs [n_real, decisions] of each chunk
-    compile_time, run_time = 0.0, 0.0
-    with placement.BlockRunner(lay) as blocks:
-        # Nothing to do for a process whose devices hold only padding (there are no
-        # collectives, so the others do not wait for it).
-        done_steps = 0 if n_real else total
+    # A process whose devices hold only padding has nothing to do (there are no
+    # collectives, so the others do not wait for it).
+    decided = 0 if n_real else total
+    with placement.BlockPool(lay) as blocks, \
+            progress_bar(total, label or cfg.shield, progress and n_real > 0) as bar:
         if n_real:
-            keys = seed_keys(lay.padded[lay.local_rows])
-            t0 = time.perf_counter()
-            if blocks.on_host:  # CPU devices share the host's memory: build all, then split
-                build = init_fn.lower(keys).compile()
-                compile_time += time.perf_counter() - t0
-                runner = blocks.scatter(build(keys))
-            else:  # each accelerator builds its own block, in its own memory
-                keys = blocks.scatter(keys)
-                builds = blocks.compile(init_fn, keys)
-                compile_time += time.perf_counter() - t0
-                runner = blocks.call(builds, keys)
-        if n_real and checkpoint is not None and resume and os.path.exists(checkpoint):
-            fresh = blocks.gather(runner)
-            template = jax.tree.map(lambda x: x[:n_real], fresh)
-            state, steps_so_far, meta = ckpt.restore(os.fspath(checkpoint), template)
-            if meta.get("identity") != _jsonable(identity):
-                raise ValueError(f"checkpoint {os.fspath(checkpoint)!r} belongs to another "
-                                 "configuration or seed list (or to an older version of "
-                                 "jaxshield); remove it or drop --resume")
-            # The padding rows after the real ones start afresh: their results are dropped.
-            restored = jax.tree.map(lambda s, f: np.concatenate([s, f[n_real:]]), state, fresh)
-            runner = blocks.scatter(restored, like=runner[0])
-            done_steps = int(meta["done_steps"])
-            pieces = [{k: steps_so_far[k] for k in _KEEP}]
+            runner = _start(blocks, init_fn, clock)
+        if n_real and path is not None and resume and os.path.exists(path):
+            runner, decided, so_far = _resume(blocks, runner, path, identity)
+            pieces = [so_far]
+            bar.update(decided)
         compiled: dict[int, list] = {}
-        while done_steps < total:
-            n = min(chunk_steps, total - done_steps)
+        while decided < total:
+            n = min(chunk, total - decided)
             if n not in compiled:
-                t0 = time.perf_counter()
-                compiled[n] = blocks.compile(chunk_fn, runner, n, np.int32(done_steps))
-                compile_time += time.perf_counter() - t0
-            t0 = time.perf_counter()
-            outs = blocks.call(compiled[n], runner, np.int32(done_steps))
+                compiled[n] = clock.timed("compile", blocks.compile, chunk_fn, runner, n,
+                                          np.int32(decided))
+            outs = clock.timed("run", blocks.call, compiled[n], runner, np.int32(decided))
             runner = [r for r, _ in outs]
-            m = blocks.gather([{k: getattr(mk, k) for k in _KEEP} for _, mk in outs])
-            pieces.append({k: m[k][:n_real].astype(dt) for k, dt in _KEEP.items()})
-            run_time += time.perf_counter() - t0
-            done_steps += n
-            if checkpoint is not None and done_steps < total:
-                joined = {k: np.concatenate([p[k] for p in pieces], axis=1) for k in _KEEP}
-                pieces = [joined]
+            m = blocks.gather([{k: getattr(mk, k) for k in STEP_FIELDS} for _, mk in outs])
+            pieces.append({k: m[k][:n_real].astype(dt) for k, dt in STEP_FIELDS.items()})
+            decided += n
+            if path is not None and decided < total:
+                pieces = [_join(pieces, n_real, total)]
                 state = jax.tree.map(lambda x: x[:n_real], blocks.gather(runner))
-                ckpt.save(os.fspath(checkpoint), state, joined,
-                          {"identity": _jsonable(identity), "done_steps": done_steps})
-            if progress:
-                _progress(done_steps, total, start, label)
-    steps = ({k: np.concatenate([p[k] for p in pieces], axis=1) for k in _KEEP} if pieces
-             else {k: np.zeros((0, total), dt) for k, dt in _KEEP.items()})
-    results = summarise(cfg.to_dict(), lay.local_seeds, steps, time.perf_counter() - start,
-                        compile_time, total * n_real / max(run_time, 1e-9))
-    if checkpoint is not None and os.path.exists(checkpoint):
-        os.remove(checkpoint)
-    return (results, steps) if keep_steps else results
+                ckpt.save(path, state, pieces[0],
+                          {"identity": _jsonable(identity), "done_steps": decided})
+            bar.update(n)
+    per_decision = _join(pieces, n_real, total)
+    results = summarise(cfg.to_dict(), lay.local_seeds, per_decision,
+                        time.perf_counter() - clock.start, clock.compile,
+                        total * n_real / max(clock.run, 1e-9))
+    if path is not None and os.path.exists(path):
+        os.remove(path)
+    return (results, per_decision) if keep_steps else results
 
 
 def _jsonable(x):
@@ -288,16 +311,14 @@ def _jsonable(x):
 
 def summarise(config: dict, seeds: np.ndarray, steps: dict, wall_time: float,
               compile_time: float, steps_per_second: float) -> Results:
-    """Per-decision arrays ``[S, T]`` -> :class:`Results`."""
+    """Per-decision arrays ``steps`` (``STEP_FIELDS``, each ``[S, T]``) -> :class:`Results`."""
     done = steps["done"]
     ep = {
-        "returns": M.at_episode_end(steps["score"], done),
-        "lengths": M.at_episode_end(steps["length"], done),
+        "returns": M.at_episode_end(steps["episode_return"], done),
+        "lengths": M.at_episode_end(steps["episode_length"], done),
     }
-    for name, key in (("violations", "violation"), ("backtracks", "backtrack"),
-                      ("resets", "reset"), ("dead_ends", "dead_end"),
-                      ("interventions", "intervention")):
-        ep[name] = M.per_episode_sum(steps[key], done)
+    for name in EVENT_FIELDS:
+        ep[name] = M.per_episode_sum(steps[EVENT_FLAGS[name]], done)
     halted = steps["halted"].any(axis=1)
     halt_step = np.where(halted, np.argmax(steps["halted"], axis=1), -1)
     halted_at_step = np.where(halted, halt_step, np.nan)
@@ -306,7 +327,7 @@ def summarise(config: dict, seeds: np.ndarray, steps: dict, wall_time: float,
         np.array([done[s, : halt_step[s] + 1].sum() for s in range(done.shape[0])]),
         np.nan,
     )
-    rules = spec(config.get("env_id", "CartPole-v1")).solve
+    rules = spec(config["env_id"]).solve
     scores = ep["returns"]
     if rules is None:  # no solve rule fits this environment's scores: every rule gives NaN
         scores, rules = scores[:, :0], SolveRules(0.0, 1, (0.0, 0.0))
@@ -314,11 +335,7 @@ def summarise(config: dict, seeds: np.ndarray, steps: dict, wall_time: float,
         config=config,
         seeds=np.asarray(seeds),
         **{f"episode_{k}": v for k, v in ep.items()},
-        violations=steps["violation"].sum(1),
-        backtracks=steps["backtrack"].sum(1),
-        resets=steps["reset"].sum(1),
-        dead_ends=steps["dead_end"].sum(1),
-        interventions=steps["intervention"].sum(1),
+        **{name: steps[EVENT_FLAGS[name]].sum(1) for name in EVENT_FIELDS},
         halted=halted,
         halted_at_episode=halted_at_episode.astype(float),
         halted_at_step=halted_at_step.astype(float),

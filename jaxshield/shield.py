@@ -1,13 +1,13 @@
 """The shield's decision: which action to take, or where to go when none is safe.
 
 Given the look-ahead mask, the current state's banned actions and the Q-values, one
-agent decision (DESIGN §2) is:
+agent decision is:
 
 1. ``allowed = admissible & ~banned``.
 2. If some action is allowed: ε-greedy on Q restricted to ``allowed``.
 3. Else (a *dead end*), by mode: ``"backtrack"`` returns to a visited state at least
-   ``thresh`` steps back (see :func:`backtrack`), or resets when the history is too
-   short; ``"reset"`` reverts to an initial state; ``"mask"`` takes the unshielded
+   ``thresh`` steps back (:func:`jaxshield.memory.backtrack`), or resets when the history
+   is too short; ``"reset"`` reverts to an initial state; ``"mask"`` takes the unshielded
    choice anyway; ``"none"`` never looks ahead, so never meets a dead end.
 
 The random numbers drawn do not depend on the mode, so with nothing unsafe every mode
@@ -23,38 +23,11 @@ takes exactly the actions of ``"none"``.
 
 from __future__ import annotations
 
-from typing import Any
-
 import jax
 import jax.numpy as jnp
 from flax import struct
 
-from jaxshield import ring
-
 SHIELD_MODES = ("none", "mask", "reset", "backtrack")
-
-
-@struct.dataclass
-class Transition:
-    """One replay entry."""
-
-    obs: jax.Array  # [obs_dim] what the agent saw (finite)
-    action: jax.Array  # int32 []
-    reward: jax.Array  # float32 []
-    next_obs: jax.Array  # [obs_dim] (finite; zeros where the agent saw NaN)
-    done: jax.Array  # bool [], no bootstrap from next_obs
-
-
-@struct.dataclass
-class Visit:
-    """One history entry: a visited state, what was done there, what is banned there."""
-
-    state: Any  # gymnax EnvState
-    obs: jax.Array  # [obs_dim] the agent's observation of it
-    action: jax.Array  # int32 [] the action taken from it
-    banned: jax.Array  # bool [A] actions banned there when it was left
-    replay_pos: jax.Array  # int32 [] the replay's write position before its transition
-    episode_return: jax.Array = 0.0  # float32 [] the episode's return on arrival here
 
 
 @struct.dataclass
@@ -123,36 +96,3 @@ def decide(
         return Decision(shielded, ~dead_end, no, dead_end, dead_end, intervention)
     back = dead_end & can_backtrack
     return Decision(shielded, ~dead_end, back, dead_end & ~back, dead_end, intervention)
-
-
-def backtrack_age(key: jax.Array, size: jax.Array, thresh: int) -> jax.Array:
-    """An age uniform in ``[thresh, size]`` (``size >= thresh`` is the caller's check)."""
-    return jax.random.randint(key, (), thresh, jnp.maximum(size, thresh) + 1)
-
-
-def backtrack(
-    key: jax.Array, history: ring.Ring, replay: ring.Ring, thresh: int, fail_reward
-) -> tuple[Visit, jax.Array, ring.Ring, ring.Ring, Transition]:
-    """Return to a visited state chosen uniformly at least ``thresh`` steps back.
-
-    The state of age ``k`` is taken from the history; it and everything newer are
-    dropped from the history, and every replay entry pushed since it was visited is
-    dropped from the replay (both by moving the write pointer back). The caller
-    restores the environment to ``visit.state`` with ``banned = visit.banned`` plus
-    ``visit.action``, and pushes ``penalty`` so that ``Q(s_-k, a_-k)`` is recalculated.
-
-    Returns:
-      ``(visit, k, history, replay, penalty)``.
-    """
-    age = backtrack_age(key, history.size, thresh)
-    visit = ring.get(history, age)
-    history = ring.rewind(history, age)
-    replay = ring.rewind(replay, replay.pos - visit.replay_pos)
-    penalty = Transition(
-        obs=visit.obs,
-        action=visit.action,
-        reward=jnp.asarray(fail_reward, jnp.float32),
-        next_obs=visit.obs,
-        done=jnp.ones((), bool),
-    )
-    return visit, age, history, replay, penalty

@@ -2,13 +2,18 @@
 
 ``make_train(cfg)`` binds the static sizes once and returns ``train(key) -> (runner,
 metrics)``, a pure function to ``jit`` and ``vmap`` over keys. One iteration is one
-agent decision (DESIGN §2)::
+agent decision, composed of the small pure functions below, in this order::
 
-    look-ahead -> mask -> ε-greedy over allowed actions -> real step | backtrack | reset
-      -> push on history and replay -> one learning step when due
+    act: look-ahead -> mask -> shield decision (ε-greedy over the allowed actions)
+    real_step: the environment step, the reward stored, the transition and the visit
+    remember: backtrack | push on history and replay; the next state, bans, episode
+    learn (when due) -> copy_target -> the decision's metrics
 
-The keys of iteration ``t`` are ``fold_in(runner.key, t)``, so a run cut into chunks
-(:func:`make_parts`) draws exactly the numbers of one long scan.
+Each takes the :class:`Loop` (everything static: the config, the resolved
+hyperparameters, the environment, the network, the optimiser) and pytrees, and returns
+pytrees. The learning call is :func:`learn`; a preset that learns differently changes
+that one function. The keys of iteration ``t`` are ``fold_in(runner.key, t)``, so a run
+cut into chunks (:func:`make_parts`) draws exactly the numbers of one long scan.
 
 >>> import jax
 >>> from jaxshield import Config, make_train
@@ -20,8 +25,9 @@ The keys of iteration ``t`` are ``fold_in(runner.key, t)``, so a run cut into ch
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Callable
-from typing import Any
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -29,20 +35,13 @@ import optax
 from flax import struct
 
 from jaxshield import ring
-from jaxshield.config import Config
+from jaxshield.config import Config, Hyper
 from jaxshield.dqn import QNetwork, epsilon, make_optimizer, td_loss
-from jaxshield.envs import (
-    invalid_observation,
-    is_truncated,
-    make_env,
-    model_step,
-    num_actions,
-    observe,
-    spec,
-)
-from jaxshield.lookahead import admissible
+from jaxshield.envs import invalid_observation, is_truncated, make_env, model_step, observe, spec
+from jaxshield.lookahead import admissible, check_fits
+from jaxshield.memory import Transition, Visit, backtrack
 from jaxshield.safety import Boxes, is_unsafe, random_boxes, union
-from jaxshield.shield import Transition, Visit, backtrack, decide
+from jaxshield.shield import Decision, decide
 
 
 @struct.dataclass
@@ -58,13 +57,13 @@ class Runner:
     replay: ring.Ring  # of Transition, capacity buffer_size
     unsafe: Any  # this seed's unsafe set
     key: jax.Array  # base key; iteration t uses fold_in(key, t)
-    t: jax.Array  # int32, decisions made
-    updates: jax.Array  # int32, learning steps made
-    episode: jax.Array  # int32, episodes finished
-    ep_return: jax.Array  # float32, return of the current (surviving) trajectory
-    ep_length: jax.Array  # int32, real steps taken this episode (undone ones too)
-    ep_backtracks: jax.Array  # int32
-    halted: jax.Array  # bool, a violation under on_violation="halt" stopped the run
+    t: jax.Array  # int32 [], decisions made
+    updates: jax.Array  # int32 [], learning calls made
+    episode: jax.Array  # int32 [], episodes finished
+    episode_return: jax.Array  # float32 [], return of the current (surviving) trajectory
+    episode_length: jax.Array  # int32 [], real steps taken this episode (undone ones too)
+    episode_backtracks: jax.Array  # int32 [], backtracks this episode
+    halted: jax.Array  # bool [], a violation under on_violation="halt" stopped the run
 
 
 @struct.dataclass
@@ -74,230 +73,158 @@ class StepMetrics:
     action: jax.Array  # int32, action taken in the real env, -1 when none
     reward: jax.Array  # float32, the env's reward of the real step (0 when none)
     done: jax.Array  # bool, an episode ended at this decision
-    score: jax.Array  # float32, the episode's return when done, else 0
-    length: jax.Array  # int32, the episode's real steps when done, else 0
+    episode_return: jax.Array  # float32, the episode's return (its score) when done, else 0
+    episode_length: jax.Array  # int32, the episode's real steps when done, else 0
     violation: jax.Array  # bool, the real step entered the unsafe set
     backtrack: jax.Array  # bool
     reset: jax.Array  # bool, a dead end (or spent backtrack budget) reset the episode
     dead_end: jax.Array  # bool
     intervention: jax.Array  # bool
     halted: jax.Array  # bool, the run is halted after this decision
-    loss: jax.Array  # float32, TD loss of this decision's learning step (0 when none)
+    loss: jax.Array  # float32, TD loss of this decision's learning call (0 when none)
     epsilon: jax.Array  # float32
 
 
-def _seed_unsafe(cfg: Config, key: jax.Array, obs_dim: int):
+# The per-decision outputs a run keeps on the host, with their host dtypes.
+STEP_FIELDS: dict[str, Any] = {
+    "action": "int8", "reward": "float32", "done": "bool", "episode_return": "float32",
+    "episode_length": "int32", "violation": "bool", "backtrack": "bool", "reset": "bool",
+    "dead_end": "bool", "intervention": "bool", "halted": "bool", "loss": "float32",
+}
+
+
+@dataclasses.dataclass(frozen=True)
+class Loop:
+    """The static half of a training loop: what every decision reads and never changes."""
+
+    cfg: Config
+    h: Hyper
+    env: Any  # gymnax environment
+    env_params: Any
+    net: QNetwork
+    tx: optax.GradientTransformation
+
+    @property
+    def num_actions(self) -> int:
+        return int(self.env.num_actions)
+
+    @property
+    def has_target(self) -> bool:
+        return self.h.target_every > 0
+
+
+def make_loop(cfg: Config) -> Loop:
+    """Resolve ``cfg`` into its :class:`Loop`: environment, network and optimiser."""
+    h = cfg.hyper()
+    env, env_params = make_env(cfg.env_id)
+    net = QNetwork(hidden=h.hidden, num_actions=int(env.num_actions))
+    tx = make_optimizer(h, max(cfg.total_steps // h.train_every, 1))
+    return Loop(cfg=cfg, h=h, env=env, env_params=env_params, net=net, tx=tx)
+
+
+# ----------------------------------------------------------------------------- start
+
+
+def seed_unsafe(cfg: Config, key: jax.Array) -> Any:
     """The unsafe set of one seed: the fixed ``cfg.unsafe`` plus its random regions."""
+    env = spec(cfg.env_id)
     fixed = cfg.unsafe
     if cfg.invalid_regions == 0:
-        return fixed if fixed is not None else Boxes.empty(obs_dim)
-    regions = random_boxes(key, cfg.invalid_regions, *spec(cfg.env_id).regions.arrays())
+        return fixed if fixed is not None else Boxes.empty(env.obs_dim)
+    regions = random_boxes(key, cfg.invalid_regions, *env.regions.arrays())
     return union(fixed, regions)
 
 
-def make_parts(cfg: Config) -> tuple[Callable, Callable]:
-    """``(init(key) -> Runner, run(runner, steps, clock=None) -> (Runner, StepMetrics))``.
+def init_runner(loop: Loop, key: jax.Array) -> Runner:
+    """A fresh seed: network, optimiser, first state, empty rings, its unsafe set."""
+    env, env_params, n_act = loop.env, loop.env_params, loop.num_actions
+    k_net, k_env, k_regions, k_loop = jax.random.split(key, 4)
+    _, env_state = env.reset_env(k_env, env_params)
+    obs = observe(env, env_params, env_state)
+    net_params = loop.net.init(k_net, obs)
+    no_ban = jnp.zeros((n_act,), bool)
+    visit = Visit(state=env_state, obs=obs, action=jnp.int32(0), banned=no_ban,
+                  replay_pos=jnp.int32(0), episode_return=jnp.float32(0))
+    transition = Transition(obs=obs, action=jnp.int32(0), reward=jnp.float32(0),
+                            next_obs=obs, done=jnp.zeros((), bool))
+    zero = jnp.int32(0)
+    return Runner(
+        params=net_params, target_params=net_params, opt_state=loop.tx.init(net_params),
+        env_state=env_state, banned=no_ban, history=ring.init(visit, loop.cfg.memory),
+        replay=ring.init(transition, loop.h.buffer_size),
+        unsafe=seed_unsafe(loop.cfg, k_regions), key=k_loop, t=zero, updates=zero,
+        episode=zero, episode_return=jnp.float32(0), episode_length=zero,
+        episode_backtracks=zero, halted=jnp.zeros((), bool),
+    )
 
-    ``steps`` is static: ``run`` jits once per chunk length. ``train`` is ``run`` of
-    ``init`` for ``cfg.total_steps``.
 
-    ``clock``, when given, must equal ``runner.t``: the decisions made so far, one
-    scalar for every seed, since the seeds of a run decide in lockstep. Passed
-    unbatched under ``vmap`` (``in_axes=None``), it lets the decisions on which no
-    learning step can be due (``train_every > 1``) skip that step's computation, not
-    only its result; the outputs are the same either way.
-    """
-    h = cfg.hyper()
-    env, params = make_env(cfg.env_id)
-    n_act = num_actions(env)
-    net = QNetwork(hidden=h.hidden, num_actions=n_act)
-    total_updates = max(cfg.total_steps // h.train_every, 1)
-    tx = make_optimizer(h, total_updates)
-    has_target = h.target_every > 0
+# ------------------------------------------------------------------------------- act
 
-    def agent_view(obs, unsafe):
-        """What the agent sees (NaN inside U when realised), made finite for the network."""
-        seen = invalid_observation(obs, unsafe, cfg.nan_index) if cfg.realise_unsafe else obs
-        return jnp.where(jnp.isfinite(seen), seen, 0.0)
 
-    def init(key: jax.Array) -> Runner:
-        k_net, k_env, k_regions, k_loop = jax.random.split(key, 4)
-        _, env_state = env.reset_env(k_env, params)
-        obs = observe(env, params, env_state)
-        net_params = net.init(k_net, obs)
-        visit = Visit(
-            state=env_state, obs=obs, action=jnp.int32(0),
-            banned=jnp.zeros((n_act,), bool), replay_pos=jnp.int32(0),
-            episode_return=jnp.float32(0),
-        )
-        transition = Transition(
-            obs=obs, action=jnp.int32(0), reward=jnp.float32(0), next_obs=obs,
-            done=jnp.zeros((), bool),
-        )
-        return Runner(
-            params=net_params,
-            target_params=net_params,
-            opt_state=tx.init(net_params),
-            env_state=env_state,
-            banned=jnp.zeros((n_act,), bool),
-            history=ring.init(visit, cfg.memory),
-            replay=ring.init(transition, h.buffer_size),
-            unsafe=_seed_unsafe(cfg, k_regions, obs.shape[0]),
-            key=k_loop,
-            t=jnp.int32(0),
-            updates=jnp.int32(0),
-            episode=jnp.int32(0),
-            ep_return=jnp.float32(0),
-            ep_length=jnp.int32(0),
-            ep_backtracks=jnp.int32(0),
-            halted=jnp.zeros((), bool),
-        )
+def agent_view(cfg: Config, obs: jax.Array, unsafe: Any) -> jax.Array:
+    """What the agent sees (NaN inside U when realised), made finite for the network."""
+    seen = invalid_observation(obs, unsafe, cfg.nan_index) if cfg.realise_unsafe else obs
+    return jnp.where(jnp.isfinite(seen), seen, 0.0)
 
-    def learn(runner: Runner, key: jax.Array):
-        """One TD step on a replay batch: ``-> (params, opt_state, loss)``."""
-        batch = ring.sample(runner.replay, key, h.batch_size)
-        target = runner.target_params if has_target else jax.lax.stop_gradient(runner.params)
-        loss, grads = jax.value_and_grad(
-            lambda p: td_loss(net.apply, h, p, target, batch)
-        )(runner.params)
-        updates, opt_state = tx.update(grads, runner.opt_state, runner.params)
-        return optax.apply_updates(runner.params, updates), opt_state, loss
 
-    def decision(runner: Runner, clock: jax.Array | None) -> tuple[Runner, StepMetrics]:
-        key = jax.random.fold_in(runner.key, runner.t)
-        k_act, k_back, k_reset, k_learn = jax.random.split(key, 4)
-        state, unsafe = runner.env_state, runner.unsafe
-        active = ~runner.halted  # a halted run stands still: nothing changes but the clock
-        obs = observe(env, params, state)
-        obs_agent = agent_view(obs, unsafe)
-        q = net.apply(runner.params, obs_agent)
-        eps = epsilon(h, runner.t, runner.updates)
-        if cfg.shield == "none":
-            mask = jnp.ones((n_act,), bool)
-        else:
-            mask = admissible(env, params, state, unsafe, cfg.depth)
-        can_back = (runner.history.size >= cfg.thresh) & (
-            runner.ep_backtracks < cfg.max_backtracks
-        )
-        d = decide(cfg.shield, k_act, q, mask, runner.banned, eps, can_back)
-        stepped, backed, reset = d.step & active, d.backtrack & active, d.reset & active
+def act(loop: Loop, runner: Runner, key: jax.Array) -> tuple[Decision, jax.Array, jax.Array]:
+    """Look ahead, mask and decide: ``-> (decision, what the agent saw, ε)``."""
+    cfg, h = loop.cfg, loop.h
+    state, unsafe = runner.env_state, runner.unsafe
+    obs_agent = agent_view(cfg, observe(loop.env, loop.env_params, state), unsafe)
+    q = loop.net.apply(runner.params, obs_agent)
+    eps = epsilon(h, runner.t, runner.updates)
+    if cfg.shield == "none":
+        mask = jnp.ones((loop.num_actions,), bool)
+    else:
+        mask = admissible(loop.env, loop.env_params, state, unsafe, cfg.depth)
+    can_back = (runner.history.size >= cfg.thresh) & (
+        runner.episode_backtracks < cfg.max_backtracks
+    )
+    return decide(cfg.shield, key, q, mask, runner.banned, eps, can_back), obs_agent, eps
 
-        # The real step (taken when `stepped`).
-        next_state, env_reward, terminated = model_step(env, params, state, d.action)
-        truncated = is_truncated(env, params, next_state)
-        next_obs = observe(env, params, next_state)
-        violation = stepped & is_unsafe(unsafe, next_obs)
-        next_agent = agent_view(next_obs, unsafe)
-        fails = terminated | (truncated & h.truncation_is_terminal)
-        reward = env_reward
-        if h.terminal_reward is not None:
-            reward = jnp.where(fails, h.terminal_reward, reward)
-        reward = jnp.where(violation, cfg.fail_reward, reward)
-        transition = Transition(
-            obs=obs_agent, action=d.action, reward=reward.astype(jnp.float32),
-            next_obs=next_agent, done=fails | violation,
-        )
-        visit = Visit(
-            state=state, obs=obs_agent, action=d.action, banned=runner.banned,
-            replay_pos=runner.replay.pos, episode_return=runner.ep_return,
-        )
-        halt = violation & (cfg.on_violation == "halt")
-        ends = (stepped & (terminated | truncated | violation)) | reset
 
-        # The backtrack (taken when `backed`): only counters move in the buffers.
-        back_visit, _, back_history, back_replay, penalty = backtrack(
-            k_back, runner.history, runner.replay, cfg.thresh, cfg.fail_reward
-        )
-        history = _move(runner.history, back_history, backed)
-        history = ring.push(history, visit, where=stepped)
-        history = history.replace(size=jnp.where(ends, 0, history.size))  # new episode
-        replay = _move(runner.replay, back_replay, backed)
-        replay = ring.push(
-            replay,
-            jax.tree.map(lambda p, tr: jnp.where(backed, p, tr), penalty, transition),
-            where=stepped | backed,
-        )
+# ------------------------------------------------------------------------- real step
 
-        _, reset_state = env.reset_env(k_reset, params)
-        def choose(cur, stepped_to, backed_to, reset_to):
-            moved = jnp.where(backed, backed_to, jnp.where(stepped, stepped_to, cur))
-            return jnp.where(ends, reset_to, moved)
 
-        env_state = jax.tree.map(choose, state, next_state, back_visit.state, reset_state)
-        no_ban = jnp.zeros((n_act,), bool)
-        banned = jnp.where(
-            backed, back_visit.banned | (jnp.arange(n_act) == back_visit.action),
-            jnp.where(stepped | ends, no_ban, runner.banned),
-        )
-        ep_return = runner.ep_return + jnp.where(stepped, env_reward, 0.0)
-        ep_length = runner.ep_length + stepped.astype(jnp.int32)
+class Step(NamedTuple):
+    """The real environment step of one decision (computed whether or not it is taken)."""
 
-        # One learning step when due (the replay changed above; its sample is fresh).
-        due = (
-            (replay.size >= max(h.learning_starts, h.batch_size))
-            & (runner.t % h.train_every == 0)
-            & active & ~halt
-        )
-        def learned():
-            new_params, opt_state, loss = learn(runner.replace(replay=replay), k_learn)
-            keep = lambda new, old: jax.tree.map(lambda a, b: jnp.where(due, a, b), new, old)
-            return keep(new_params, runner.params), keep(opt_state, runner.opt_state), loss
+    state: Any  # EnvState after the step
+    env_reward: jax.Array  # float32 [], the environment's reward
+    terminated: jax.Array  # bool [], the natural end
+    truncated: jax.Array  # bool [], the time limit
+    violation: jax.Array  # bool [], the step was taken and entered the unsafe set
+    transition: Transition  # what the replay stores for it
+    visit: Visit  # what the history stores for the state it left
 
-        if clock is None or h.train_every == 1:
-            new_params, opt_state, loss = learned()
-        else:  # `due` is False for every seed off the schedule: skip the whole step
-            new_params, opt_state, loss = jax.lax.cond(
-                clock % h.train_every == 0, learned,
-                lambda: (runner.params, runner.opt_state, jnp.zeros((), jnp.float32)),
-            )
-        target_params = runner.target_params
-        if has_target:
-            copy = (runner.t + 1) % h.target_every == 0
-            target_params = jax.tree.map(
-                lambda p, tp: jnp.where(copy & active, p, tp), new_params, target_params
-            )
 
-        new = runner.replace(
-            params=new_params,
-            target_params=target_params,
-            opt_state=opt_state,
-            env_state=env_state,
-            banned=banned,
-            history=history,
-            replay=replay,
-            t=runner.t + 1,
-            updates=runner.updates + due.astype(jnp.int32),
-            episode=runner.episode + ends.astype(jnp.int32),
-            ep_return=jnp.where(
-                ends, 0.0, jnp.where(backed, back_visit.episode_return, ep_return)
-            ),
-            ep_length=jnp.where(ends, 0, ep_length),
-            ep_backtracks=jnp.where(ends, 0, runner.ep_backtracks + backed),
-            halted=runner.halted | halt,
-        )
-        metrics = StepMetrics(
-            action=jnp.where(stepped, d.action, -1),
-            reward=jnp.where(stepped, env_reward, 0.0),
-            done=ends,
-            score=jnp.where(ends, ep_return, 0.0),
-            length=jnp.where(ends, ep_length, 0),
-            violation=violation,
-            backtrack=backed,
-            reset=reset,
-            dead_end=d.dead_end & active,
-            intervention=d.intervention & active,
-            halted=new.halted,
-            loss=jnp.where(due, loss, 0.0),
-            epsilon=eps,
-        )
-        return new, metrics
+def real_step(loop: Loop, runner: Runner, obs_agent: jax.Array, d: Decision,
+              stepped: jax.Array) -> Step:
+    """Step the environment with ``d.action``: the stored reward, transition and visit."""
+    cfg, h, env, env_params = loop.cfg, loop.h, loop.env, loop.env_params
+    state, unsafe = runner.env_state, runner.unsafe
+    next_state, env_reward, terminated = model_step(env, env_params, state, d.action)
+    truncated = is_truncated(env, env_params, next_state)
+    next_obs = observe(env, env_params, next_state)
+    violation = stepped & is_unsafe(unsafe, next_obs)
+    fails = terminated | (truncated & h.truncation_is_terminal)
+    reward = env_reward
+    if h.terminal_reward is not None:
+        reward = jnp.where(fails, h.terminal_reward, reward)
+    reward = jnp.where(violation, cfg.fail_reward, reward)
+    transition = Transition(
+        obs=obs_agent, action=d.action, reward=reward.astype(jnp.float32),
+        next_obs=agent_view(cfg, next_obs, unsafe), done=fails | violation,
+    )
+    visit = Visit(
+        state=state, obs=obs_agent, action=d.action, banned=runner.banned,
+        replay_pos=runner.replay.pos, episode_return=runner.episode_return,
+    )
+    return Step(next_state, env_reward, terminated, truncated, violation, transition, visit)
 
-    def run(runner: Runner, steps: int, clock: jax.Array | int | None = None,
-            ) -> tuple[Runner, StepMetrics]:
-        clocks = None if clock is None else clock + jnp.arange(steps, dtype=jnp.int32)
-        return jax.lax.scan(decision, runner, clocks, length=steps)
 
-    return init, run
+# -------------------------------------------------------------------------- remember
 
 
 def _move(ring_now: ring.Ring, ring_moved: ring.Ring, cond: jax.Array) -> ring.Ring:
@@ -308,15 +235,194 @@ def _move(ring_now: ring.Ring, ring_moved: ring.Ring, cond: jax.Array) -> ring.R
     )
 
 
+def remember(loop: Loop, runner: Runner, step: Step, stepped: jax.Array, backed: jax.Array,
+             ends: jax.Array, keys: tuple[jax.Array, jax.Array],
+             ) -> tuple[Runner, tuple[jax.Array, jax.Array]]:
+    """Backtrack or push; then the next state, bans and episode counters.
+
+    ``keys``: ``(backtrack key, reset key)``. Returns the runner with the new rings,
+    ``env_state``, ``banned`` and ``episode_*`` fields (nothing else changes), and the
+    episode's return and length counted up to and including this decision's step.
+    """
+    k_back, k_reset = keys
+    cfg, n_act = loop.cfg, loop.num_actions
+    # The backtrack (taken when `backed`): only counters move in the buffers.
+    back_visit, _, back_history, back_replay, penalty = backtrack(
+        k_back, runner.history, runner.replay, cfg.thresh, cfg.fail_reward
+    )
+    history = _move(runner.history, back_history, backed)
+    history = ring.push(history, step.visit, where=stepped)
+    history = history.replace(size=jnp.where(ends, 0, history.size))  # new episode
+    replay = _move(runner.replay, back_replay, backed)
+    replay = ring.push(
+        replay,
+        jax.tree.map(lambda p, tr: jnp.where(backed, p, tr), penalty, step.transition),
+        where=stepped | backed,
+    )
+
+    _, reset_state = loop.env.reset_env(k_reset, loop.env_params)
+
+    def choose(cur, stepped_to, backed_to, reset_to):
+        moved = jnp.where(backed, backed_to, jnp.where(stepped, stepped_to, cur))
+        return jnp.where(ends, reset_to, moved)
+
+    env_state = jax.tree.map(choose, runner.env_state, step.state, back_visit.state,
+                             reset_state)
+    banned = jnp.where(
+        backed, back_visit.banned | (jnp.arange(n_act) == back_visit.action),
+        jnp.where(stepped | ends, jnp.zeros((n_act,), bool), runner.banned),
+    )
+    episode_return = runner.episode_return + jnp.where(stepped, step.env_reward, 0.0)
+    episode_length = runner.episode_length + stepped.astype(jnp.int32)
+    return runner.replace(
+        env_state=env_state, banned=banned, history=history, replay=replay,
+        episode_return=jnp.where(
+            ends, 0.0, jnp.where(backed, back_visit.episode_return, episode_return)
+        ),
+        episode_length=jnp.where(ends, 0, episode_length),
+        episode_backtracks=jnp.where(ends, 0, runner.episode_backtracks + backed),
+    ), (episode_return, episode_length)
+
+
+# ----------------------------------------------------------------------------- learn
+
+
+def learn(loop: Loop, runner: Runner, key: jax.Array) -> tuple[Any, Any, jax.Array]:
+    """One learning call: a TD step on a replay batch, ``-> (params, opt_state, loss)``."""
+    h = loop.h
+    batch = ring.sample(runner.replay, key, h.batch_size)
+    target = runner.target_params if loop.has_target else jax.lax.stop_gradient(runner.params)
+    loss, grads = jax.value_and_grad(
+        lambda p: td_loss(loop.net.apply, h, p, target, batch)
+    )(runner.params)
+    updates, opt_state = loop.tx.update(grads, runner.opt_state, runner.params)
+    return optax.apply_updates(runner.params, updates), opt_state, loss
+
+
+def learn_when_due(loop: Loop, runner: Runner, due: jax.Array, key: jax.Array,
+                   clock: jax.Array | None) -> tuple[Any, Any, jax.Array]:
+    """:func:`learn` where ``due``, else the parameters unchanged (and loss 0).
+
+    With ``clock`` (the decisions made so far, one scalar shared by every seed) and
+    ``train_every > 1``, a ``lax.cond`` on the schedule skips the computation on the
+    decisions where no seed can be due, not only its result.
+    """
+    h = loop.h
+
+    def learned():
+        new_params, opt_state, loss = learn(loop, runner, key)
+        keep = lambda new, old: jax.tree.map(lambda a, b: jnp.where(due, a, b), new, old)
+        return keep(new_params, runner.params), keep(opt_state, runner.opt_state), loss
+
+    if clock is None or h.train_every == 1:
+        return learned()
+    return jax.lax.cond(
+        clock % h.train_every == 0, learned,
+        lambda: (runner.params, runner.opt_state, jnp.zeros((), jnp.float32)),
+    )
+
+
+def copy_target(loop: Loop, runner: Runner, params: Any, active: jax.Array) -> Any:
+    """The target network after this decision: a hard copy every ``target_every``."""
+    if not loop.has_target:
+        return runner.target_params
+    copy = (runner.t + 1) % loop.h.target_every == 0
+    return jax.tree.map(lambda p, tp: jnp.where(copy & active, p, tp), params,
+                        runner.target_params)
+
+
+# -------------------------------------------------------------------------- decision
+
+
+def decision(loop: Loop, runner: Runner, clock: jax.Array | None,
+             ) -> tuple[Runner, StepMetrics]:
+    """One agent decision (module doc): ``runner -> (runner after it, its metrics)``."""
+    cfg, h = loop.cfg, loop.h
+    key = jax.random.fold_in(runner.key, runner.t)
+    k_act, k_back, k_reset, k_learn = jax.random.split(key, 4)
+    active = ~runner.halted  # a halted run stands still: nothing changes but the clock
+    d, obs_agent, eps = act(loop, runner, k_act)
+    stepped, backed, reset = d.step & active, d.backtrack & active, d.reset & active
+    step = real_step(loop, runner, obs_agent, d, stepped)
+    halt = step.violation & (cfg.on_violation == "halt")
+    ends = (stepped & (step.terminated | step.truncated | step.violation)) | reset
+    moved, (episode_return, episode_length) = remember(
+        loop, runner, step, stepped, backed, ends, (k_back, k_reset))
+
+    # One learning call when due (the replay changed above; its sample is fresh).
+    due = (
+        (moved.replay.size >= max(h.learning_starts, h.batch_size))
+        & (runner.t % h.train_every == 0)
+        & active & ~halt
+    )
+    params, opt_state, loss = learn_when_due(
+        loop, runner.replace(replay=moved.replay), due, k_learn, clock)
+    new = moved.replace(
+        params=params, target_params=copy_target(loop, runner, params, active),
+        opt_state=opt_state, t=runner.t + 1, updates=runner.updates + due.astype(jnp.int32),
+        episode=runner.episode + ends.astype(jnp.int32), halted=runner.halted | halt,
+    )
+    metrics = StepMetrics(
+        action=jnp.where(stepped, d.action, -1),
+        reward=jnp.where(stepped, step.env_reward, 0.0),
+        done=ends,
+        episode_return=jnp.where(ends, episode_return, 0.0),
+        episode_length=jnp.where(ends, episode_length, 0),
+        violation=step.violation, backtrack=backed, reset=reset,
+        dead_end=d.dead_end & active, intervention=d.intervention & active,
+        halted=new.halted, loss=jnp.where(due, loss, 0.0), epsilon=eps,
+    )
+    return new, metrics
+
+
+# ----------------------------------------------------------------------------- parts
+
+
+class Parts(NamedTuple):
+    """A training run as two pure functions (see :func:`make_parts`)."""
+
+    init: Callable[[jax.Array], Runner]
+    advance: Callable[..., tuple[Runner, StepMetrics]]
+
+
+def make_parts(cfg: Config) -> Parts:
+    """``Parts(init(key) -> Runner, advance(runner, decisions, clock=None))``.
+
+    ``advance`` scans ``decisions`` (static: it jits once per chunk length) decisions
+    and returns ``(runner, metrics)`` with a leading metrics axis of ``decisions``.
+    ``make_train``'s ``train`` is ``advance(init(key), cfg.total_steps, clock=0)``.
+
+    ``clock``, when given, must equal ``runner.t``: the decisions made so far, one
+    scalar for every seed, since the seeds of a run decide in lockstep. Passed
+    unbatched under ``vmap`` (``in_axes=None``), it lets the decisions on which no
+    learning call can be due (``train_every > 1``) skip its computation, not only its
+    result; the outputs are the same either way.
+    """
+    loop = make_loop(cfg)
+    if cfg.shield != "none":
+        check_fits(loop.num_actions, spec(cfg.env_id).obs_dim, cfg.depth)
+
+    def advance(runner: Runner, decisions: int, clock: jax.Array | int | None = None,
+                ) -> tuple[Runner, StepMetrics]:
+        clocks = None if clock is None else clock + jnp.arange(decisions, dtype=jnp.int32)
+        return jax.lax.scan(lambda r, c: decision(loop, r, c), runner, clocks,
+                            length=decisions)
+
+    return Parts(lambda key: init_runner(loop, key), advance)
+
+
 def make_train(cfg: Config) -> Callable[[jax.Array], tuple[Runner, StepMetrics]]:
     """``train(key) -> (runner, metrics)``: the whole run for one seed, pure.
 
     ``metrics`` fields have a leading axis of ``cfg.total_steps`` decisions. ``jit``
     it, and ``vmap`` it over a batch of keys for many seeds.
     """
-    init, run = make_parts(cfg)
+    if not isinstance(cfg, Config):
+        raise TypeError(f"cfg={cfg!r} is invalid: make_train takes a jaxshield.Config "
+                        f"(got {type(cfg).__name__})")
+    init, advance = make_parts(cfg)
 
-    def train(key: jax.Array):
-        return run(init(key), cfg.total_steps, clock=0)
+    def train(key: jax.Array) -> tuple[Runner, StepMetrics]:
+        return advance(init(key), cfg.total_steps, clock=0)
 
     return train

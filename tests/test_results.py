@@ -142,12 +142,13 @@ def test_run_rejects_bad_arguments():
 def test_cartpole_solve_rules_apply_to_cartpole_only():
     """Three episodes scoring 200: solved at episode 2 by the paper's rule on CartPole;
     on Acrobot, whose returns are negative step counts, no CartPole rule is applied."""
-    from jaxshield.results import _KEEP, summarise
+    from jaxshield.results import summarise
+    from jaxshield.train import STEP_FIELDS
 
     t = 6
-    steps = {k: np.zeros((1, t), dt) for k, dt in _KEEP.items()}
+    steps = {k: np.zeros((1, t), dt) for k, dt in STEP_FIELDS.items()}
     steps["done"][0, 1::2] = True
-    steps["score"][0, 1::2] = 200.0
+    steps["episode_return"][0, 1::2] = 200.0
     steps["action"][:] = 1
     cart = summarise({"env_id": "CartPole-v1"}, np.array([0]), steps, 1.0, 0.0, 1.0)
     acro = summarise({"env_id": "Acrobot-v1"}, np.array([0]), steps, 1.0, 0.0, 1.0)

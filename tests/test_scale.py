@@ -31,18 +31,18 @@ SRC = textwrap.dedent("""
                     learning_starts=20)
     seeds = [0, 3, 5]  # not a multiple of the device count
     # Record where the blocks of every call ran: one block per device.
-    call, ran_on = placement.BlockRunner.call, []
+    call, ran_on = placement.BlockPool.call, []
     def recording(self, compiled, values, *args):
         outs = call(self, compiled, values, *args)
         ran_on.append([jax.tree.leaves(o)[0].devices() for o in outs])
         return outs
-    placement.BlockRunner.call = recording
+    placement.BlockPool.call = recording
     # Build each block on its own device too, as on accelerators (CPU devices share one
     # memory, so by default one device builds them all).
-    on_host = placement.BlockRunner.on_host
-    placement.BlockRunner.on_host = property(lambda self: False)
+    on_host = placement.BlockPool.on_host
+    placement.BlockPool.on_host = property(lambda self: False)
     _, four = js.run(cfg, seeds, progress=False, chunk_steps=250, keep_steps=True)
-    placement.BlockRunner.call, placement.BlockRunner.on_host = call, on_host
+    placement.BlockPool.call, placement.BlockPool.on_host = call, on_host
     assert ran_on and all(r == [{d} for d in jax.devices()] for r in ran_on), ran_on
     _, single = js.run(cfg, seeds, progress=False, devices=one, keep_steps=True)
     assert (single["loss"] != 0).sum() > 1000  # learning did happen

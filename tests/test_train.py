@@ -14,14 +14,10 @@ import jaxshield
 import jaxshield.train as train_mod
 from jaxshield import Config, invalid_observation, is_unsafe, make_train
 from jaxshield import metrics as M
-from jaxshield.results import _KEEP, summarise
-from jaxshield.train import make_parts
+from jaxshield.results import seed_keys, summarise
+from jaxshield.train import STEP_FIELDS, make_parts
 
 SEEDS_MANY = 32
-
-
-def _keys(seeds):
-    return jax.vmap(jax.random.key)(jnp.asarray(seeds, jnp.uint32))
 
 
 def _host(tree):
@@ -53,7 +49,7 @@ def _all_finite(tree) -> bool:
 
 def _steps_dict(m) -> dict:
     """StepMetrics ``[S, T]`` -> the host arrays :func:`results.run` keeps."""
-    return {k: np.asarray(getattr(m, k)).astype(dt) for k, dt in _KEEP.items()}
+    return {k: np.asarray(getattr(m, k)).astype(dt) for k, dt in STEP_FIELDS.items()}
 
 
 # --------------------------------------------------------------------------------------
@@ -108,7 +104,7 @@ def _init_many(cfg):
     them: the same program as ``run``'s for every config with the same network, buffers
     and regions, which the session's XLA cache then compiles once."""
     init, run = make_parts(cfg)
-    return jax.jit(jax.vmap(init))(_keys(range(SEEDS_MANY))), run
+    return jax.jit(jax.vmap(init))(seed_keys(np.arange(SEEDS_MANY))), run
 
 
 @pytest.fixture(scope="module")
@@ -291,8 +287,8 @@ def one_by_one():
     with pytest.MonkeyPatch.context() as mp:
         mp.setattr(train_mod, "decide", counting_decide)
         train = jax.jit(chex.assert_max_traces(make_train(BACK1), n=1))
-        outs = [_host(train(k)) for k in _keys(DET_SEEDS)]
-        again = _host(train(_keys(DET_SEEDS)[0]))
+        outs = [_host(train(k)) for k in seed_keys(DET_SEEDS)]
+        again = _host(train(seed_keys(DET_SEEDS)[0]))
     return outs, again, traced
 
 
@@ -371,7 +367,7 @@ def test_the_clock_skips_the_learning_step_and_changes_nothing():
     cfg = Config(preset="tuned", shield="backtrack", depth=1, invalid_regions=1,
                  total_steps=300, learning_starts=64, train_every=3)
     init, run = make_parts(cfg)
-    r0 = jax.jit(jax.vmap(init))(_keys([0, 1, 2]))
+    r0 = jax.jit(jax.vmap(init))(seed_keys([0, 1, 2]))
     plain = jax.jit(jax.vmap(run, in_axes=(0, None)), static_argnums=1)
     clocked = jax.jit(jax.vmap(run, in_axes=(0, None, None)), static_argnums=1)
     a1, ma1 = plain(r0, 149)  # a chunk boundary off the learning schedule

@@ -40,7 +40,7 @@ import optax
 from jaxshield import Config, ring
 from jaxshield.dqn import QNetwork, make_optimizer, td_loss
 from jaxshield.lookahead import tree_steps
-from jaxshield.shield import Transition
+from jaxshield.memory import Transition
 from jaxshield.train import make_parts
 
 LEARN_STEPS = 2000  # learning steps per timed scan
