@@ -287,16 +287,23 @@ def remember(loop: Loop, runner: Runner, step: Step, stepped: jax.Array, backed:
 # ----------------------------------------------------------------------------- learn
 
 
-def learn(loop: Loop, runner: Runner, key: jax.Array) -> tuple[Any, Any, jax.Array]:
-    """One learning call: a TD step on a replay batch, ``-> (params, opt_state, loss)``."""
-    h = loop.h
-    batch = ring.sample(runner.replay, key, h.batch_size)
-    target = runner.target_params if loop.has_target else jax.lax.stop_gradient(runner.params)
+def fit(loop: Loop, params: Any, opt_state: Any, target_params: Any, batch: Transition,
+        ) -> tuple[Any, Any, jax.Array]:
+    """One TD gradient step on ``batch`` (``[B]`` transitions): ``-> (params, opt_state,
+    loss)``."""
     loss, grads = jax.value_and_grad(
-        lambda p: td_loss(loop.net.apply, h, p, target, batch)
-    )(runner.params)
-    updates, opt_state = loop.tx.update(grads, runner.opt_state, runner.params)
-    return optax.apply_updates(runner.params, updates), opt_state, loss
+        lambda p: td_loss(loop.net.apply, loop.h, p, target_params, batch)
+    )(params)
+    updates, opt_state = loop.tx.update(grads, opt_state, params)
+    return optax.apply_updates(params, updates), opt_state, loss
+
+
+def learn(loop: Loop, runner: Runner, key: jax.Array) -> tuple[Any, Any, jax.Array]:
+    """One learning call: sample a replay batch and :func:`fit` it, ``-> (params,
+    opt_state, loss)``."""
+    batch = ring.sample(runner.replay, key, loop.h.batch_size)
+    target = runner.target_params if loop.has_target else jax.lax.stop_gradient(runner.params)
+    return fit(loop, runner.params, runner.opt_state, target, batch)
 
 
 def learn_when_due(loop: Loop, runner: Runner, due: jax.Array, key: jax.Array,

@@ -1,4 +1,4 @@
-"""The training loop: DESIGN §2's invariants, halting, NaN hygiene, determinism, compile-once.
+"""The training loop: the method's invariants, halting, NaN hygiene, determinism, compile-once.
 
 Every module-scoped fixture compiles one training program and the tests read it from
 several angles; the configs are tiny (a few thousand decisions, depth <= 3).

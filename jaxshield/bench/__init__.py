@@ -1,4 +1,4 @@
-"""Benchmarks, measured as ratios inside one process (DESIGN §5), never as timed tests.
+"""Benchmarks, measured as ratios inside one process (ratios in one process), never as timed tests.
 
 ``jaxshield bench`` writes ``results/bench.json`` and ``results/bench.md`` with:
 

@@ -1,4 +1,4 @@
-"""Benchmark: shielded against unshielded training, per environment step (DESIGN §5).
+"""Benchmark: shielded against unshielded training, per environment step (ratios in one process).
 
 For each preset and seed count it compiles one chunk of training decisions
 (``jaxshield.train.make_parts``: ``jit(vmap(run))`` over seeds, as ``jaxshield.run`` does)
@@ -9,10 +9,10 @@ the replay). Runs of the variants alternate within each repeat, so load from oth
 processes lands on all of them alike; the shield's cost is the median over repeats of
 the paired ratio ``shielded time / unshielded time`` (target: <= 1.3x at depth 8).
 
-It also times one DQN learning step (the computation of ``make_parts``'s ``learn``:
-``ring.sample`` -> ``td_loss`` with its gradient -> the preset's optimiser) beside the
+It also times one DQN learning call (:func:`jaxshield.train.learn`: ``ring.sample`` ->
+``td_loss`` with its gradient -> the preset's optimiser) beside the
 floor: a bare jitted ``optax.adam`` update of the same ``QNetwork`` on a fixed batch with
-fixed targets (and, between the two, ``learn`` on a fixed batch: the TD step without the
+fixed targets (and, between the two, ``train.fit`` on a fixed batch: the TD step without the
 replay sample). All run as a ``lax.scan`` of many steps so that dispatch is not timed.
 
     python experiments/bench_train.py [--seeds 1 8 32] [--steps 1000] [--depths 4 8 10]
@@ -25,7 +25,6 @@ replay sample). All run as a ``lax.scan`` of many steps so that dispatch is not 
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import platform
 import statistics
@@ -38,16 +37,14 @@ import numpy as np
 import optax
 
 from jaxshield import Config, ring
-from jaxshield.dqn import QNetwork, make_optimizer, td_loss
+from jaxshield.envs import spec
+from jaxshield.files import write_json
 from jaxshield.lookahead import tree_steps
 from jaxshield.memory import Transition
-from jaxshield.train import make_parts
+from jaxshield.results import seed_keys
+from jaxshield.train import fit, init_runner, learn, make_loop, make_parts
 
 LEARN_STEPS = 2000  # learning steps per timed scan
-
-
-def _keys(n: int) -> jax.Array:
-    return jax.vmap(jax.random.key)(jnp.arange(n, dtype=jnp.uint32))
 
 
 class _Chunk:
@@ -56,7 +53,7 @@ class _Chunk:
 
     def __init__(self, cfg: Config, n_seeds: int, steps: int):
         init, run = make_parts(cfg)
-        self.runner = jax.jit(jax.vmap(init))(_keys(n_seeds))
+        self.runner = jax.jit(jax.vmap(init))(seed_keys(np.arange(n_seeds)))
         self.steps, self.clock = steps, 0  # the clock: decisions so far, as `run` takes it
         chunk = jax.jit(jax.vmap(run, in_axes=(0, None, None)), static_argnums=1,
                         donate_argnums=0)
@@ -94,7 +91,7 @@ def bench_throughput(preset: str, n_seeds: int, steps: int, depths, repeats: int
         ratio = statistics.median(a / b for a, b in zip(times[i], times[0], strict=True))
         rows.append({
             "preset": preset, "seeds": n_seeds, "shield": name, "depth": d,
-            "tree_steps": tree_steps(2, d) if d else 0,
+            "tree_steps": tree_steps(spec(base_cfg.env_id).num_actions, d) if d else 0,
             "steps_per_second": n_seeds * steps / t,
             "us_per_decision": 1e6 * t / (n_seeds * steps),
             "ratio_vs_unshielded": ratio,
@@ -105,46 +102,38 @@ def bench_throughput(preset: str, n_seeds: int, steps: int, depths, repeats: int
 
 
 def bench_learn(preset: str, repeats: int) -> dict:
-    """One learning step of ``make_parts``'s ``learn`` against a bare adam update."""
+    """One learning call (:func:`jaxshield.train.learn`) against a bare adam update."""
     cfg = Config(preset=preset)
-    h = cfg.hyper()
-    net = QNetwork(hidden=h.hidden, num_actions=2)
-    tx = make_optimizer(h, max(cfg.total_steps // h.train_every, 1))
-    has_target = h.target_every > 0
-    key = jax.random.key(0)
-    k_net, k_data, k_learn = jax.random.split(key, 3)
-    params = net.init(k_net, jnp.zeros(4))
+    loop = make_loop(cfg)
+    h, net, n_act, obs_dim = loop.h, loop.net, loop.num_actions, spec(cfg.env_id).obs_dim
+    k_init, k_data, k_learn = jax.random.split(jax.random.key(0), 3)
 
     # A replay ring holding 1000 random transitions (capacity as in the preset).
     n = 1000
     kd = jax.random.split(k_data, 4)
     data = Transition(
-        obs=jax.random.normal(kd[0], (n, 4)), action=jax.random.randint(kd[1], (n,), 0, 2),
-        reward=jnp.ones((n,)), next_obs=jax.random.normal(kd[2], (n, 4)),
+        obs=jax.random.normal(kd[0], (n, obs_dim)),
+        action=jax.random.randint(kd[1], (n,), 0, n_act),
+        reward=jnp.ones((n,)), next_obs=jax.random.normal(kd[2], (n, obs_dim)),
         done=jax.random.bernoulli(kd[3], 0.05, (n,)),
     )
-    example = jax.tree.map(lambda x: x[0], data)
-    replay = ring.init(example, h.buffer_size)
+    runner = init_runner(loop, k_init)
     replay = jax.lax.fori_loop(
-        0, n, lambda i, r: ring.push(r, jax.tree.map(lambda x: x[i], data)), replay
+        0, n, lambda i, r: ring.push(r, jax.tree.map(lambda x: x[i], data)), runner.replay
     )
+    runner = runner.replace(replay=replay)
+    params = runner.params
 
-    def learn(carry, k):  # train.make_parts' learn, step for step
-        p, target_p, opt_state = carry
-        batch = ring.sample(replay, k, h.batch_size)
-        target = target_p if has_target else jax.lax.stop_gradient(p)
-        loss, grads = jax.value_and_grad(lambda q: td_loss(net.apply, h, q, target, batch))(p)
-        updates, opt_state = tx.update(grads, opt_state, p)
-        return (optax.apply_updates(p, updates), target_p, opt_state), loss
+    def learned(r, k):  # the training loop's learning call
+        p, opt_state, loss = learn(loop, r, k)
+        return r.replace(params=p, opt_state=opt_state), loss
 
     fixed = jax.tree.map(lambda x: x[: h.batch_size], data)
 
-    def learn_fixed(carry, _):  # learn without the replay sample: the TD step alone
-        p, target_p, opt_state = carry
-        target = target_p if has_target else jax.lax.stop_gradient(p)
-        loss, grads = jax.value_and_grad(lambda q: td_loss(net.apply, h, q, target, fixed))(p)
-        updates, opt_state = tx.update(grads, opt_state, p)
-        return (optax.apply_updates(p, updates), target_p, opt_state), loss
+    def fitted(r, _):  # the learning call without the replay sample: the TD step alone
+        target = r.target_params if loop.has_target else jax.lax.stop_gradient(r.params)
+        p, opt_state, loss = fit(loop, r.params, r.opt_state, target, fixed)
+        return r.replace(params=p, opt_state=opt_state), loss
 
     y = jnp.ones((h.batch_size,))
     bare_tx = optax.adam(h.lr)
@@ -161,10 +150,10 @@ def bench_learn(preset: str, repeats: int) -> dict:
         return (optax.apply_updates(p, updates), opt_state), loss
 
     keys = jax.random.split(k_learn, LEARN_STEPS)
-    learn_fn = jax.jit(lambda c: jax.lax.scan(learn, c, keys))
-    fixed_fn = jax.jit(lambda c: jax.lax.scan(learn_fixed, c, None, length=LEARN_STEPS))
+    learn_fn = jax.jit(lambda c: jax.lax.scan(learned, c, keys))
+    fixed_fn = jax.jit(lambda c: jax.lax.scan(fitted, c, None, length=LEARN_STEPS))
     bare_fn = jax.jit(lambda c: jax.lax.scan(bare, c, None, length=LEARN_STEPS))
-    learn_in = (params, params, tx.init(params))
+    learn_in = runner
     bare_in = (params, bare_tx.init(params))
     for fn, x in ((learn_fn, learn_in), (fixed_fn, learn_in), (bare_fn, bare_in)):
         jax.block_until_ready(fn(x))
@@ -234,7 +223,7 @@ def main(argv=None) -> int:
         "meta": {
             "jax": jax.__version__, "device": str(jax.devices()[0]),
             "platform": platform.platform(), "cpu_count": os.cpu_count(),
-            "steps": args.steps, "repeats": args.repeats, "env_id": "CartPole-v1",
+            "steps": args.steps, "repeats": args.repeats, "env_id": Config().env_id,
             "invalid_regions": 1, "wall_s": time.perf_counter() - start,
             "ratio": "median over repeats of shielded/unshielded chunk time, runs alternating",
         },
@@ -248,7 +237,7 @@ def main(argv=None) -> int:
         "markdown": table,
     }
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-    Path(args.out).write_text(json.dumps(out, indent=2, allow_nan=False))
+    write_json(args.out, out, indent=2, allow_nan=False)
     print(table)
     print(f"\nwrote {args.out} in {time.perf_counter() - start:.0f} s")
     return 0
