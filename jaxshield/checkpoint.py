@@ -18,39 +18,35 @@ records the configuration and seeds it belongs to and is refused for any other.
 from __future__ import annotations
 
 import json
-import os
-import tempfile
 from typing import Any
 
 import jax
 import numpy as np
 
+from jaxshield.files import write_atomic
 
-def _is_key(x) -> bool:
+
+def is_key(x: Any) -> bool:
+    """Whether ``x`` is an array of typed PRNG keys."""
     return isinstance(x, jax.Array) and jax.dtypes.issubdtype(x.dtype, jax.dtypes.prng_key)
+
+
+def host_array(x: Any) -> np.ndarray:
+    """A leaf as a NumPy array (a key array as its raw key data)."""
+    return np.asarray(jax.random.key_data(x) if is_key(x) else x)
+
+
+def like_leaf(ref: Any, x: Any) -> Any:
+    """``x`` (from :func:`host_array`) as a leaf like ``ref``: key data becomes keys."""
+    return jax.random.wrap_key_data(x, impl=jax.random.key_impl(ref)) if is_key(ref) else x
 
 
 def save(path: str, state: Any, steps: dict[str, np.ndarray], meta: dict) -> None:
     """Write ``state`` (a pytree), per-decision ``steps`` and ``meta`` atomically."""
-    leaves = jax.tree.leaves(state)
-    arrays = {}
-    for i, leaf in enumerate(leaves):
-        arrays[f"leaf{i}"] = np.asarray(jax.random.key_data(leaf) if _is_key(leaf) else leaf)
+    arrays = {f"leaf{i}": host_array(leaf) for i, leaf in enumerate(jax.tree.leaves(state))}
     for k, v in steps.items():
         arrays[f"step_{k}"] = np.asarray(v)
-    folder = os.path.dirname(os.path.abspath(path))
-    os.makedirs(folder, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=folder, suffix=".partial")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            np.savez(f, __meta__=np.array(json.dumps(meta)), **arrays)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.remove(tmp)
-        raise
+    write_atomic(path, lambda f: np.savez(f, __meta__=np.array(json.dumps(meta)), **arrays))
 
 
 def restore(path: str, template: Any) -> tuple[Any, dict[str, np.ndarray], dict]:
@@ -71,11 +67,8 @@ def restore(path: str, template: Any) -> tuple[Any, dict[str, np.ndarray], dict]
         raise ValueError(f"checkpoint {path!r} holds {len(stored)} arrays, expected {len(leaves)}")
     restored = []
     for ref, arr in zip(leaves, stored, strict=True):
-        if _is_key(ref):
-            restored.append(jax.random.wrap_key_data(arr, impl=jax.random.key_impl(ref)))
-        else:
-            if arr.shape != np.shape(ref):
-                raise ValueError(f"checkpoint {path!r} has an array of shape {arr.shape}, "
-                                 f"expected {np.shape(ref)}")
-            restored.append(arr)
+        if not is_key(ref) and arr.shape != np.shape(ref):
+            raise ValueError(f"checkpoint {path!r} has an array of shape {arr.shape}, "
+                             f"expected {np.shape(ref)}")
+        restored.append(like_leaf(ref, arr))
     return jax.tree.unflatten(treedef, restored), steps, meta

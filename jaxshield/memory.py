@@ -26,6 +26,7 @@ touches no storage.
 
 from __future__ import annotations
 
+import functools
 from typing import Any
 
 import jax
@@ -63,6 +64,7 @@ def backtrack_age(key: jax.Array, size: jax.Array, thresh: int) -> jax.Array:
     return jax.random.randint(key, (), thresh, jnp.maximum(size, thresh) + 1)
 
 
+@functools.partial(jax.jit, static_argnames="thresh")
 def backtrack(
     key: jax.Array, history: ring.Ring, replay: ring.Ring, thresh: int, fail_reward
 ) -> tuple[Visit, jax.Array, ring.Ring, ring.Ring, Transition]:

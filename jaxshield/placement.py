@@ -33,6 +33,8 @@ import jax
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
+from jaxshield.checkpoint import host_array, like_leaf
+
 
 def seed_mesh(devices: Sequence[jax.Device] | None = None) -> Mesh:
     """A 1-D mesh named ``"seeds"`` over ``devices`` (default: every visible device)."""
@@ -134,7 +136,7 @@ class BlockPool:
         returns for its PRNG key leaves becomes key arrays again.
         """
         if like is not None:
-            tree = jax.tree.map(_as_key_like, like, tree)
+            tree = jax.tree.map(like_leaf, like, tree)
         rows = [s.stop - s.start for _, s in self.layout.blocks]
         cuts = [slice(end - n, end) for n, end in zip(rows, np.cumsum(rows), strict=True)]
         return [jax.device_put(jax.tree.map(lambda x, c=cut: x[c], tree), dev)
@@ -145,17 +147,5 @@ class BlockPool:
 
         PRNG key arrays come back as their key data (``jax.random.key_data``).
         """
-        hosts = self.map(lambda i, d, v: jax.tree.map(_to_host, v), values)
+        hosts = self.map(lambda i, d, v: jax.tree.map(host_array, v), values)
         return jax.tree.map(lambda *xs: np.concatenate(xs), *hosts)
-
-
-def _is_key(x: Any) -> bool:
-    return isinstance(x, jax.Array) and jax.dtypes.issubdtype(x.dtype, jax.dtypes.prng_key)
-
-
-def _to_host(x: Any) -> np.ndarray:
-    return np.asarray(jax.random.key_data(x) if _is_key(x) else x)
-
-
-def _as_key_like(ref: Any, x: Any) -> Any:
-    return jax.random.wrap_key_data(x, impl=jax.random.key_impl(ref)) if _is_key(ref) else x

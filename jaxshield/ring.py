@@ -7,6 +7,9 @@ of the next write is ``pos % capacity``; the entry of age ``k`` (``k = 1`` is th
 newest) sits in slot ``(pos - k) % capacity``. Rewinding ``k`` entries moves ``pos``
 back by ``k`` in O(1): the dropped entries are simply overwritten later.
 
+Every function is jitted (sizes static), so each is fast when called eagerly and is
+inlined into an enclosing ``jit``/``scan``/``vmap``.
+
 >>> import jax, jax.numpy as jnp
 >>> ring = init(jnp.zeros(()), capacity=3)
 >>> for x in range(5):
@@ -19,8 +22,10 @@ back by ``k`` in O(1): the dropped entries are simply overwritten later.
 
 from __future__ import annotations
 
+import functools
 from typing import Any
 
+import chex
 import jax
 import jax.numpy as jnp
 from flax import struct
@@ -49,6 +54,7 @@ def init(example: Any, capacity: int) -> Ring:
     return Ring(data=data, pos=jnp.zeros((), jnp.int32), size=jnp.zeros((), jnp.int32))
 
 
+@jax.jit
 def push(ring: Ring, item: Any, where: jax.Array | bool = True) -> Ring:
     """Write ``item`` as the newest entry, overwriting the oldest when full.
 
@@ -57,6 +63,8 @@ def push(ring: Ring, item: Any, where: jax.Array | bool = True) -> Ring:
     ``push(ring, item, cond)`` over ``jnp.where(cond, push(ring, item), ring)``, which
     selects between two whole buffers.
     """
+    chex.assert_trees_all_equal_structs(ring.data, item)
+    jax.tree.map(lambda buf, x: chex.assert_shape(x, buf.shape[1:]), ring.data, item)
     where = jnp.asarray(where, bool)
     slot = ring.pos % ring.capacity
     data = jax.tree.map(
@@ -68,12 +76,14 @@ def push(ring: Ring, item: Any, where: jax.Array | bool = True) -> Ring:
     )
 
 
+@jax.jit
 def get(ring: Ring, age: jax.Array) -> Any:
     """The entry of ``age`` ``(1 = newest … size)``; ages outside that are undefined."""
     slot = (ring.pos - age) % ring.capacity
     return jax.tree.map(lambda buf: buf[slot], ring.data)
 
 
+@jax.jit
 def rewind(ring: Ring, k: jax.Array) -> Ring:
     """Drop the ``k`` newest entries (clamped to ``[0, size]``) by moving ``pos`` back."""
     k = jnp.clip(jnp.asarray(k, jnp.int32), 0, ring.size)
@@ -85,6 +95,7 @@ def clear(ring: Ring) -> Ring:
     return rewind(ring, ring.size)
 
 
+@functools.partial(jax.jit, static_argnames="batch")
 def sample(ring: Ring, key: jax.Array, batch: int) -> Any:
     """``batch`` entries drawn uniformly with replacement from the stored ones.
 

@@ -15,6 +15,7 @@ user's ``jnp`` function, and :func:`union` combines any of them.
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Callable
 
 import jax
@@ -198,6 +199,14 @@ def random_boxes(
         raise ValueError(f"random_boxes: k must be >= 0, got {k}")
     if not isinstance(bounded, jax.core.Tracer) and not np.asarray(bounded, bool).any():
         raise ValueError("random_boxes: at least one dimension must be bounded")
+    return _draw_boxes(key, k, obs_low, obs_high, keepout_low, keepout_high, bounded,
+                       min_width, max_width)
+
+
+@functools.partial(jax.jit, static_argnames="k")
+def _draw_boxes(key, k, obs_low, obs_high, keepout_low, keepout_high, bounded, min_width,
+                max_width) -> Boxes:
+    """:func:`random_boxes` once its arguments are checked (jitted: fast when eager)."""
     obs_low, obs_high = jnp.asarray(obs_low, float), jnp.asarray(obs_high, float)
     keepout_low, keepout_high = jnp.asarray(keepout_low, float), jnp.asarray(keepout_high, float)
     bounded = jnp.asarray(bounded, bool)

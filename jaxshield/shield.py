@@ -23,6 +23,9 @@ takes exactly the actions of ``"none"``.
 
 from __future__ import annotations
 
+import functools
+
+import chex
 import jax
 import jax.numpy as jnp
 from flax import struct
@@ -42,12 +45,16 @@ class Decision:
     intervention: jax.Array  # bool, the shield changed the agent's choice
 
 
+@jax.jit
 def epsilon_greedy(key: jax.Array, q: jax.Array, allowed: jax.Array, epsilon) -> jax.Array:
     """ε-greedy over the ``allowed`` actions: ``q [A], allowed bool [A] -> int32 []``.
 
     With probability ε a uniform allowed action, else the allowed argmax of ``q``. With
     every action allowed it is the plain ε-greedy choice, for the same key.
     """
+    chex.assert_rank([q, allowed], 1)
+    chex.assert_equal_shape([q, allowed])
+    chex.assert_type(allowed, bool)
     k_explore, k_pick = jax.random.split(key)
     greedy = jnp.argmax(jnp.where(allowed, q, -jnp.inf))
     logits = jnp.where(allowed, 0.0, -jnp.inf)
@@ -56,6 +63,7 @@ def epsilon_greedy(key: jax.Array, q: jax.Array, allowed: jax.Array, epsilon) ->
     return jnp.where(explore, uniform, greedy).astype(jnp.int32)
 
 
+@functools.partial(jax.jit, static_argnames="mode")
 def decide(
     mode: str,
     key: jax.Array,
@@ -79,6 +87,9 @@ def decide(
     """
     if mode not in SHIELD_MODES:
         raise ValueError(f"shield mode {mode!r} unknown; allowed: {', '.join(SHIELD_MODES)}")
+    chex.assert_rank([q, admissible, banned], 1)
+    chex.assert_equal_shape([q, admissible, banned])
+    chex.assert_type([admissible, banned], bool)
     everything = jnp.ones_like(admissible, bool)
     free = epsilon_greedy(key, q, everything, epsilon)
     no = jnp.zeros((), bool)
