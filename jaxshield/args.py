@@ -50,9 +50,12 @@ def nonnegative_int(text: str) -> int:
 
 
 def int_list(text: str) -> list[int]:
-    """Comma-separated integers."""
+    """Comma-separated integers, none of them empty."""
+    items = [x.strip() for x in text.split(",")]
     try:
-        return [int(x) for x in text.split(",") if x.strip()]
+        if "" in items:
+            raise ValueError
+        return [int(x) for x in items]
     except ValueError:
         raise argparse.ArgumentTypeError(
             f"expected comma-separated integers, got {text!r}") from None
@@ -61,11 +64,12 @@ def int_list(text: str) -> list[int]:
 def str_list(choices: Sequence[str]) -> Callable[[str], list[str]]:
     """A parser of comma-separated names, each one of ``choices``."""
     def parse(text: str) -> list[str]:
-        items = [x.strip() for x in text.split(",") if x.strip()]
+        items = [x.strip() for x in text.split(",")]
         bad = [x for x in items if x not in choices]
         if bad or not items:
             raise argparse.ArgumentTypeError(
-                f"invalid choice {', '.join(bad) or text!r} (choose from {', '.join(choices)})")
+                f"invalid choice {', '.join(map(repr, bad)) or repr(text)} (choose from "
+                f"{', '.join(choices)})")
         return items
     return parse
 
@@ -79,3 +83,11 @@ def writable_folder(path: str, prog: str = "jaxshield") -> str:
     except OSError as e:
         raise UsageError(f"{prog}: error: cannot write to {path!r}: {e.strerror or e}") from None
     return path
+
+
+def host_port(text: str) -> str:
+    """``HOST:PORT`` with a port in ``[1, 65535]``."""
+    host, _, port = text.rpartition(":")
+    if not host or not port.isdigit() or not 1 <= int(port) <= 65535:
+        raise argparse.ArgumentTypeError(f"expected HOST:PORT (a port in 1-65535), got {text!r}")
+    return text

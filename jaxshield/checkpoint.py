@@ -23,7 +23,7 @@ from typing import Any
 import jax
 import numpy as np
 
-from jaxshield.files import write_atomic
+from jaxshield.files import read_npz, write_atomic
 
 
 def is_key(x: Any) -> bool:
@@ -56,13 +56,14 @@ def restore(path: str, template: Any) -> tuple[Any, dict[str, np.ndarray], dict]
       ``(state, steps, meta)``.
 
     Raises:
-      ValueError: the file does not match the template's structure.
+      FileNotFoundError: no file at ``path``.
+      ValueError: the file is unreadable (truncated, empty, not ours) or does not match
+        the template's structure, in one line.
     """
     leaves, treedef = jax.tree.flatten(template)
-    with np.load(path, allow_pickle=False) as data:
-        meta = json.loads(str(data["__meta__"]))
-        stored = [data[f"leaf{i}"] for i in range(sum(k.startswith("leaf") for k in data.files))]
-        steps = {k[5:]: data[k] for k in data.files if k.startswith("step_")}
+    meta, data = read_npz(path, "checkpoint")
+    stored = [data[f"leaf{i}"] for i in range(sum(k.startswith("leaf") for k in data))]
+    steps = {k[5:]: data[k] for k in data if k.startswith("step_")}
     if len(stored) != len(leaves):
         raise ValueError(f"checkpoint {path!r} holds {len(stored)} arrays, expected {len(leaves)}")
     restored = []

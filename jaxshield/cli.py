@@ -13,15 +13,17 @@ traceback.
 from __future__ import annotations
 
 import argparse
-import csv
+import json
 import os
 import sys
+import tempfile
 
 import numpy as np
 
 from jaxshield.args import (
     Parser,
     UsageError,
+    host_port,
     int_list,
     nonnegative_int,
     positive_int,
@@ -30,6 +32,7 @@ from jaxshield.args import (
 )
 from jaxshield.config import PRESETS, VIOLATION_MODES, Config
 from jaxshield.envs import SUPPORTED_ENVS
+from jaxshield.files import csv_text, write_atomic, written_by_us
 from jaxshield.shield import SHIELD_MODES
 
 
@@ -61,7 +64,7 @@ def _add_config_args(p: argparse.ArgumentParser, many: bool = False) -> None:
     g = p.add_argument_group(
         "several hosts", "start the same command on every host; each writes its own seeds' "
         "results (train: a .processN suffix on --out; sweep: a processN/ subfolder)")
-    g.add_argument("--coordinator", metavar="HOST:PORT",
+    g.add_argument("--coordinator", metavar="HOST:PORT", type=host_port,
                    help="address of process 0 (jax.distributed.initialize)")
     g.add_argument("--num-processes", type=positive_int, metavar="N",
                    help="number of processes in all")
@@ -139,39 +142,115 @@ def _summary_line(name: str, res) -> str:
             f"halted {int(res.halted.sum())}, {res.steps_per_second:,.0f} decisions/s")
 
 
+def check_output_file(path: str, force: bool, flag: str = "--out") -> str:
+    """Refuse, before any work, an output path that would fail or destroy a user's file.
+
+    A folder, or an existing file this package did not write (unless ``force``), is a
+    :class:`UsageError`; the folder it goes in must be writable.
+    """
+    if os.path.isdir(path):
+        raise UsageError(f"jaxshield: error: {flag} {path!r} is a folder; give a file "
+                         "path such as run.npz")
+    if os.path.exists(path) and not force and not written_by_us(path):
+        raise UsageError(f"jaxshield: error: {flag} {path!r} exists and is not a results "
+                         "file of jaxshield; choose another path or pass --force to "
+                         "replace it")
+    writable_folder(os.path.dirname(os.path.abspath(path)))
+    return path
+
+
+def save_or_rescue(res, path: str) -> str:
+    """``res.save(path)``; if that fails now, save to a fresh file in the temporary
+    folder instead and say where, so that nothing computed is lost."""
+    try:
+        res.save(path)
+        return path
+    except OSError as e:
+        fd, rescue = tempfile.mkstemp(prefix="jaxshield-rescued-", suffix=".npz")
+        os.close(fd)
+        res.save(rescue)
+        sys.stderr.write(f"jaxshield: could not write {path!r} ({e.strerror or e}); the "
+                         f"results are saved in {rescue!r}\n")
+        return rescue
+
+
 def cmd_train(args) -> int:
     from jaxshield.results import run
 
     devices, process = start_jax(args)  # first: a configuration already starts JAX
     cfg = _config(args, args.shield, args.depth, args.regions)
-    out = _per_process(args.out, process)
-    writable_folder(os.path.dirname(os.path.abspath(out)))
+    out = check_output_file(_per_process(args.out, process), args.force)
     res = run(cfg, args.seeds, chunk_steps=args.chunk, progress=not args.quiet,
               checkpoint=out + ".ckpt", resume=args.resume, devices=devices)
-    if res.num_seeds:
-        res.save(out)
+    if res.num_seeds and save_or_rescue(res, out) != out:
+        return 1
     print(_summary_line(os.path.basename(out), res))
     return 0
 
 
 def sweep_name(shield: str, depth: int, regions: int) -> str:
-    return f"{shield}-depth{depth}-regions{regions}"
+    """A sweep point's name; the unshielded point never looks ahead, so its depth is 0."""
+    return f"{shield}-depth{0 if shield == 'none' else depth}-regions{regions}"
+
+
+def _sweep_grid(args) -> dict[str, Config]:
+    """Every point of the sweep, validated before any runs (names match the configs)."""
+    grid = {}
+    for s in args.shield:
+        for d in args.depth:
+            for k in args.regions:
+                depth = 0 if s == "none" else d
+                grid[sweep_name(s, depth, k)] = _config(args, s, depth, k)
+    return grid
+
+
+def stored_difference(res, cfg: Config, seeds) -> str | None:
+    """What differs between a stored sweep point and the one requested (None: nothing)."""
+    want = json.loads(json.dumps(cfg.to_dict()))
+    have = res.config
+    fields = sorted(k for k in set(want) | set(have) if want.get(k) != have.get(k))
+    if fields:
+        return "; ".join(f"{k} {have.get(k)!r} there, {want.get(k)!r} asked" for k in fields)
+    if seeds is not None and sorted(res.seeds.tolist()) != sorted(seeds):
+        return f"seeds {res.seeds.tolist()} there, {list(seeds)} asked"
+    return None
+
+
+def _sweep_row(name: str, cfg: Config, res) -> dict:
+    solved = ~np.isnan(res.solved_at)
+    return {"name": name, "shield": cfg.shield, "depth": cfg.depth,
+            "regions": cfg.invalid_regions, "seeds": res.num_seeds,
+            "solved_fraction": float(np.mean(solved)),
+            "solved_median": float(np.nanmedian(res.solved_at)) if solved.any()
+            else float("nan"),
+            "violations": int(res.violations.sum()),
+            "backtracks": int(res.backtracks.sum()), "resets": int(res.resets.sum()),
+            "halted": int(res.halted.sum()), "decisions_per_second": res.steps_per_second}
 
 
 def cmd_sweep(args) -> int:
-    from jaxshield.results import load, run
+    from jaxshield.results import load, resolve_seeds, run
 
     devices, process = start_jax(args)  # first: a configuration already starts JAX
-    grid = [(s, d, k) for s in args.shield for d in args.depth for k in args.regions]
-    configs = {sweep_name(s, d if s != "none" else 0, k): _config(args, s, d, k)
-               for s, d, k in grid}  # validate every point before running any
+    configs = _sweep_grid(args)
     out = writable_folder(_per_process(args.out, process, folder=True))
-    rows = []
-    for name, cfg in configs.items():
+    seeds = resolve_seeds(args.seeds).tolist() if process is None else None
+    stored = {}
+    for name, cfg in configs.items():  # every stored point is checked before any runs
         path = os.path.join(out, f"{name}.npz")
         if os.path.exists(path):
-            print(f"{name}: done, skipped")
             res = load(path)
+            why = stored_difference(res, cfg, seeds)
+            if why is None:
+                stored[name] = res
+            elif not args.recompute:
+                raise UsageError(f"jaxshield: error: {path!r} holds another run ({why}); "
+                                 "use another --out, or --recompute to replace it")
+    rows = []
+    for name, cfg in configs.items():
+        if name in stored:
+            print(f"{name}: done, skipped (same configuration and seeds)")
+            res = stored[name]
         else:
             res = run(cfg, args.seeds, chunk_steps=args.chunk, progress=not args.quiet,
                       label=name, checkpoint=os.path.join(out, f"{name}.ckpt.npz"),
@@ -179,24 +258,11 @@ def cmd_sweep(args) -> int:
             print(_summary_line(name, res))
             if not res.num_seeds:
                 continue
-            res.save(path)
-        rows.append({"name": name, "shield": cfg.shield, "depth": cfg.depth,
-                     "regions": cfg.invalid_regions, "seeds": res.num_seeds,
-                     "solved_fraction": float(np.mean(~np.isnan(res.solved_at))),
-                     "solved_median": float(np.nanmedian(res.solved_at))
-                     if (~np.isnan(res.solved_at)).any() else float("nan"),
-                     "violations": int(res.violations.sum()),
-                     "backtracks": int(res.backtracks.sum()), "resets": int(res.resets.sum()),
-                     "halted": int(res.halted.sum()),
-                     "decisions_per_second": res.steps_per_second})
+            save_or_rescue(res, os.path.join(out, f"{name}.npz"))
+        rows.append(_sweep_row(name, cfg, res))
     if not rows:
         return 0
-    tmp = os.path.join(out, "sweep.csv.tmp")
-    with open(tmp, "w", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=list(rows[0]))
-        w.writeheader()
-        w.writerows(rows)
-    os.replace(tmp, os.path.join(out, "sweep.csv"))
+    write_atomic(os.path.join(out, "sweep.csv"), csv_text(rows, list(rows[0])))
     print(f"wrote {os.path.join(out, 'sweep.csv')}")
     return 0
 
@@ -220,9 +286,14 @@ def parser() -> argparse.ArgumentParser:
     t = sub.add_parser("train", help="train one configuration over seeds")
     _add_config_args(t)
     t.add_argument("--out", default="results/train.npz", help="results file (.npz)")
+    t.add_argument("--force", action="store_true",
+                   help="replace --out even if it is not a jaxshield results file")
     s = sub.add_parser("sweep", help="train a grid of configurations, skipping finished ones")
     _add_config_args(s, many=True)
     s.add_argument("--out", default="results/sweep", help="output folder")
+    s.add_argument("--recompute", action="store_true",
+                   help="recompute a stored point whose configuration or seeds differ "
+                        "(default: stop with an error naming the difference)")
     sub.add_parser("reproduce", help="reproduce the paper's figures (see --help)",
                    add_help=False)
     b = sub.add_parser("bench", help="benchmarks: look-ahead cost, training speed, scaling")

@@ -25,7 +25,8 @@ from jaxshield.envs import SUPPORTED_ENVS, spec
 from jaxshield.safety import Boxes, NonFinite, Predicate, Union
 from jaxshield.shield import SHIELD_MODES
 
-PRESETS = ("paper", "tuned")
+PRESETS = ("paper", "batched", "tuned")
+REWARDS = ("step", "cumulative")
 VIOLATION_MODES = ("halt", "end_episode")
 LOSSES = ("mse", "huber", "mse_outputs")
 KERNEL_INITS = ("lecun_normal", "glorot_uniform")
@@ -75,8 +76,22 @@ class Hyper:
 
 
 PRESET_HYPER: dict[str, Hyper] = {
-    # The published code's DQN (docs/design.md).
+    # The published code's learner, exactly (docs/design.md): per decision that did not
+    # end the episode, 20 distinct transitions fitted one at a time, each one Adam step
+    # of batch size 1 on Keras's MSE over both outputs; Keras initialisers and Adam.
     "paper": Hyper(
+        hidden=(36, 36), lr=1e-3, lr_end=1e-3, gamma=0.95, buffer_size=100_000,
+        batch_size=1, learning_starts=20, train_every=1, target_every=0, double=False,
+        loss="mse_outputs", max_grad_norm=math.inf, eps_start=1.0, eps_end=0.01,
+        eps_schedule="exp", eps_decay=0.995, eps_steps=1, terminal_reward=-1.0,
+        truncation_is_terminal=True, gradient_steps=20, sample_distinct=True,
+        learn_on_terminal=False, kernel_init="glorot_uniform", optimizer="keras_adam",
+        adam_eps=1e-7,
+    ),
+    # The published network and schedule with one optax Adam step on a batch of 20 per
+    # decision (sampled with replacement, learning on every decision): a cheaper learner
+    # of the same size, used by the studies.
+    "batched": Hyper(
         hidden=(36, 36), lr=1e-3, lr_end=1e-3, gamma=0.95, buffer_size=100_000,
         batch_size=20, learning_starts=20, train_every=1, target_every=0, double=False,
         loss="mse", max_grad_norm=math.inf, eps_start=1.0, eps_end=0.01,
@@ -106,7 +121,11 @@ class Config:
     when ``realise_unsafe`` the environment shows the agent a NaN in element
     ``nan_index`` of the observation while the true state is unsafe. ``on_violation``:
     ``"halt"`` stops the run at the first violation, ``"end_episode"`` ends the episode
-    with ``fail_reward``.
+    with ``fail_reward``. ``reward``: what the replay stores for a real step,
+    ``"step"`` (the environment's reward, with the preset's ``terminal_reward``) or
+    ``"cumulative"`` (the episode's return so far, this step included, as the paper's
+    published "proposed" code stores it; never the terminal reward). A violation stores
+    ``fail_reward`` either way.
     """
 
     preset: str = "paper"
@@ -122,6 +141,7 @@ class Config:
     nan_index: int = 0
     on_violation: str = "end_episode"
     fail_reward: float = -1.0
+    reward: str = "step"
     total_steps: int = 20_000
     # DQN overrides (None: the preset's value; see Hyper for meanings)
     hidden: tuple[int, ...] | None = None
@@ -232,6 +252,7 @@ def _validate(cfg: Config) -> None:
         _fail("env_id", cfg.env_id, f"supported: {', '.join(SUPPORTED_ENVS)}")
     _choice(cfg, "shield", SHIELD_MODES)
     _choice(cfg, "on_violation", VIOLATION_MODES)
+    _choice(cfg, "reward", REWARDS)
     _int(cfg, "depth", 0)
     _int(cfg, "memory", 1)
     _int(cfg, "thresh", 1)
@@ -261,6 +282,9 @@ def _validate(cfg: Config) -> None:
         _int(h, name, lo)
     if h.batch_size > h.buffer_size:
         _fail("batch_size", h.batch_size, f"must be <= buffer_size ({h.buffer_size})")
+    if h.sample_distinct and h.batch_size * h.gradient_steps > h.buffer_size:
+        _fail("gradient_steps", h.gradient_steps, f"gradient_steps × batch_size distinct "
+              f"transitions must fit in buffer_size ({h.buffer_size})")
     _real(h, "lr", 0.0)
     if h.lr <= 0:
         _fail("lr", h.lr, "must be > 0")

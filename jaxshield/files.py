@@ -76,3 +76,47 @@ def save_figure(fig: Any, path: str | os.PathLike, dpi: int = 110) -> None:
         write_atomic(path, lambda f: fig.savefig(f, format="png", dpi=dpi))
     finally:
         plt.close(fig)
+
+
+class UnreadableFile(ValueError):
+    """A file that is not (or no longer) one the package wrote: truncated, empty, foreign."""
+
+
+def read_npz(path: str | os.PathLike, what: str) -> tuple[dict, dict]:
+    """``(meta, arrays)`` of an ``.npz`` this package wrote (its JSON ``__meta__`` and
+    the other arrays), never unpickling anything.
+
+    Raises:
+      FileNotFoundError: no file at ``path``.
+      UnreadableFile: anything else, in one line naming ``what`` and ``path``.
+    """
+    import zipfile
+
+    import numpy as np
+
+    path = os.fspath(path)
+    if not os.path.exists(path):
+        raise FileNotFoundError(f"{what} {path!r} does not exist")
+    try:
+        with np.load(path, allow_pickle=False) as data:
+            meta = json.loads(str(data["__meta__"]))
+            arrays = {k: data[k] for k in data.files if k != "__meta__"}
+        if not isinstance(meta, dict):
+            raise ValueError("its metadata is not a JSON object")
+    except (zipfile.BadZipFile, EOFError, OSError, KeyError, ValueError, TypeError) as e:
+        reason = "no metadata" if isinstance(e, KeyError) else (
+            str(e).splitlines()[0] if str(e) else type(e).__name__)
+        if "allow_pickle" in reason or "pickled" in reason:
+            reason = "it holds Python objects, which jaxshield never writes"
+        raise UnreadableFile(f"{what} {path!r} is not a file jaxshield wrote, or it is "
+                             f"truncated or corrupt ({reason})") from None
+    return meta, arrays
+
+
+def written_by_us(path: str | os.PathLike) -> bool:
+    """Whether ``path`` is an ``.npz`` this package wrote (results or a checkpoint)."""
+    try:
+        meta, _ = read_npz(path, "file")
+    except (UnreadableFile, FileNotFoundError):
+        return False
+    return "config" in meta or "identity" in meta

@@ -31,7 +31,7 @@ from jaxshield import metrics as M
 from jaxshield import placement
 from jaxshield.config import Config
 from jaxshield.envs import SolveRules, spec
-from jaxshield.files import write_atomic
+from jaxshield.files import UnreadableFile, read_npz, write_atomic
 from jaxshield.lookahead import check_fits
 from jaxshield.train import STEP_FIELDS, make_parts
 
@@ -107,11 +107,21 @@ class Results:
 
 
 def load(path: str | os.PathLike) -> Results:
-    """Read a :class:`Results` written by :meth:`Results.save`."""
-    with np.load(path, allow_pickle=False) as data:
-        meta = json.loads(str(data["__meta__"]))
-        arrays = {k: data[k] for k in data.files if k != "__meta__"}
-    return Results(config=meta["config"], **arrays, **meta["scalars"])
+    """Read a :class:`Results` written by :meth:`Results.save`.
+
+    Raises:
+      FileNotFoundError: no file at ``path``.
+      ValueError: the file is not a results file of this package (one line).
+    """
+    meta, arrays = read_npz(path, "results file")
+    names = {f.name for f in dataclasses.fields(Results)}
+    try:
+        return Results(config=meta["config"], **arrays, **meta["scalars"])
+    except (KeyError, TypeError):
+        missing = sorted(names - set(arrays) - set(meta.get("scalars", {})) - {"config"})
+        raise UnreadableFile(f"results file {os.fspath(path)!r} is not a results file of "
+                             f"this version of jaxshield (missing: {', '.join(missing) or '?'})"
+                             ) from None
 
 
 def seed_keys(seeds: Sequence[int] | np.ndarray) -> jax.Array:
@@ -211,6 +221,43 @@ def _join(pieces: list[dict], n_real: int, total: int) -> dict[str, np.ndarray]:
     return {k: np.concatenate([p[k] for p in pieces], axis=1) for k in STEP_FIELDS}
 
 
+def _train(blocks: placement.BlockPool, fns: tuple, total: int, chunk: int, clock: _Clock,
+           bar, resume_from: str | None, checkpoint: str | None, identity: dict,
+           ) -> list[dict]:
+    """Every chunk of the run on every block: ``-> per-decision outputs of each chunk``.
+
+    A process whose devices hold only padding has nothing to do (there are no
+    collectives, so the others do not wait for it).
+    """
+    init_fn, chunk_fn = fns
+    n_real = blocks.layout.local_seeds.size
+    if not n_real:
+        return []
+    runner, decided, pieces = _start(blocks, init_fn, clock), 0, []
+    if resume_from is not None and os.path.exists(resume_from):
+        runner, decided, so_far = _resume(blocks, runner, resume_from, identity)
+        pieces = [so_far]
+        bar.update(decided)
+    compiled: dict[int, list] = {}
+    while decided < total:
+        n = min(chunk, total - decided)
+        if n not in compiled:
+            compiled[n] = clock.timed("compile", blocks.compile, chunk_fn, runner, n,
+                                      np.int32(decided))
+        outs = clock.timed("run", blocks.call, compiled[n], runner, np.int32(decided))
+        runner = [r for r, _ in outs]
+        m = blocks.gather([{k: getattr(mk, k) for k in STEP_FIELDS} for _, mk in outs])
+        pieces.append({k: m[k][:n_real].astype(dt) for k, dt in STEP_FIELDS.items()})
+        decided += n
+        if checkpoint is not None and decided < total:
+            pieces = [_join(pieces, n_real, total)]
+            state = jax.tree.map(lambda x: x[:n_real], blocks.gather(runner))
+            ckpt.save(checkpoint, state, pieces[0],
+                      {"identity": _jsonable(identity), "done_steps": decided})
+        bar.update(n)
+    return pieces
+
+
 def run(
     cfg: Config,
     seeds: int | Sequence[int] = 8,
@@ -267,35 +314,10 @@ def run(
     path = None if checkpoint is None else os.fspath(checkpoint)
 
     clock = _Clock()
-    pieces: list[dict] = []  # per-decision outputs [n_real, decisions] of each chunk
-    # A process whose devices hold only padding has nothing to do (there are no
-    # collectives, so the others do not wait for it).
-    decided = 0 if n_real else total
     with placement.BlockPool(lay) as blocks, \
             progress_bar(total, label or cfg.shield, progress and n_real > 0) as bar:
-        if n_real:
-            runner = _start(blocks, init_fn, clock)
-        if n_real and path is not None and resume and os.path.exists(path):
-            runner, decided, so_far = _resume(blocks, runner, path, identity)
-            pieces = [so_far]
-            bar.update(decided)
-        compiled: dict[int, list] = {}
-        while decided < total:
-            n = min(chunk, total - decided)
-            if n not in compiled:
-                compiled[n] = clock.timed("compile", blocks.compile, chunk_fn, runner, n,
-                                          np.int32(decided))
-            outs = clock.timed("run", blocks.call, compiled[n], runner, np.int32(decided))
-            runner = [r for r, _ in outs]
-            m = blocks.gather([{k: getattr(mk, k) for k in STEP_FIELDS} for _, mk in outs])
-            pieces.append({k: m[k][:n_real].astype(dt) for k, dt in STEP_FIELDS.items()})
-            decided += n
-            if path is not None and decided < total:
-                pieces = [_join(pieces, n_real, total)]
-                state = jax.tree.map(lambda x: x[:n_real], blocks.gather(runner))
-                ckpt.save(path, state, pieces[0],
-                          {"identity": _jsonable(identity), "done_steps": decided})
-            bar.update(n)
+        pieces = _train(blocks, (init_fn, chunk_fn), cfg.total_steps, chunk, clock, bar,
+                        path if resume else None, path, identity)
     per_decision = _join(pieces, n_real, total)
     results = summarise(cfg.to_dict(), lay.local_seeds, per_decision,
                         time.perf_counter() - clock.start, clock.compile,

@@ -133,6 +133,9 @@ def union(*sets: UnsafeSet | None) -> UnsafeSet:
     for s in sets:
         if s is None:
             continue
+        if not isinstance(s, Boxes | NonFinite | Predicate | Union):
+            raise TypeError(f"union: {s!r} is not an unsafe set; allowed: None, Boxes, "
+                            "NonFinite, Predicate, or a union of them")
         flat.extend(s.sets if isinstance(s, Union) else [s])
     boxes = [s for s in flat if isinstance(s, Boxes)]
     others = [s for s in flat if not isinstance(s, Boxes)]

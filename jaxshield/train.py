@@ -6,7 +6,7 @@ agent decision, composed of the small pure functions below, in this order::
 
     act: look-ahead -> mask -> shield decision (ε-greedy over the allowed actions)
     real_step: the environment step, the reward stored, the transition and the visit
-    remember: backtrack | push on history and replay; the next state, bans, episode
+    remember: push on replay (and history) | rewind both; the next state, bans, episode
     learn (when due) -> copy_target -> the decision's metrics
 
 Each takes the :class:`Loop` (everything static: the config, the resolved
@@ -36,7 +36,7 @@ from flax import struct
 
 from jaxshield import ring
 from jaxshield.config import Config, Hyper
-from jaxshield.dqn import QNetwork, epsilon, make_optimizer, td_loss
+from jaxshield.dqn import QNetwork, epsilon, fit_sequence, make_optimizer, sample_batches
 from jaxshield.envs import invalid_observation, is_truncated, make_env, model_step, observe, spec
 from jaxshield.lookahead import admissible, check_fits
 from jaxshield.memory import Transition, Visit, backtrack
@@ -117,7 +117,7 @@ def make_loop(cfg: Config) -> Loop:
     """Resolve ``cfg`` into its :class:`Loop`: environment, network and optimiser."""
     h = cfg.hyper()
     env, env_params = make_env(cfg.env_id)
-    net = QNetwork(hidden=h.hidden, num_actions=int(env.num_actions))
+    net = QNetwork(hidden=h.hidden, num_actions=int(env.num_actions), kernel_init=h.kernel_init)
     tx = make_optimizer(h, max(cfg.total_steps // h.train_every, 1))
     return Loop(cfg=cfg, h=h, env=env, env_params=env_params, net=net, tx=tx)
 
@@ -162,8 +162,12 @@ def init_runner(loop: Loop, key: jax.Array) -> Runner:
 
 
 def agent_view(cfg: Config, obs: jax.Array, unsafe: Any) -> jax.Array:
-    """What the agent sees (NaN inside U when realised), made finite for the network."""
-    seen = invalid_observation(obs, unsafe, cfg.nan_index) if cfg.realise_unsafe else obs
+    """What the agent sees (NaN inside U when realised), made finite for the network.
+
+    With nothing unsafe (no fixed set, no random regions) the NaN test is left out.
+    """
+    realised = cfg.realise_unsafe and (cfg.unsafe is not None or cfg.invalid_regions > 0)
+    seen = invalid_observation(obs, unsafe, cfg.nan_index) if realised else obs
     return jnp.where(jnp.isfinite(seen), seen, 0.0)
 
 
@@ -210,7 +214,9 @@ def real_step(loop: Loop, runner: Runner, obs_agent: jax.Array, d: Decision,
     violation = stepped & is_unsafe(unsafe, next_obs)
     fails = terminated | (truncated & h.truncation_is_terminal)
     reward = env_reward
-    if h.terminal_reward is not None:
+    if cfg.reward == "cumulative":  # the episode's return so far, this step included
+        reward = runner.episode_return + env_reward
+    elif h.terminal_reward is not None:
         reward = jnp.where(fails, h.terminal_reward, reward)
     reward = jnp.where(violation, cfg.fail_reward, reward)
     transition = Transition(
@@ -235,20 +241,17 @@ def _move(ring_now: ring.Ring, ring_moved: ring.Ring, cond: jax.Array) -> ring.R
     )
 
 
-def remember(loop: Loop, runner: Runner, step: Step, stepped: jax.Array, backed: jax.Array,
-             ends: jax.Array, keys: tuple[jax.Array, jax.Array],
-             ) -> tuple[Runner, tuple[jax.Array, jax.Array]]:
-    """Backtrack or push; then the next state, bans and episode counters.
+def rewind(loop: Loop, runner: Runner, step: Step, stepped: jax.Array, backed: jax.Array,
+           ends: jax.Array, key: jax.Array) -> tuple[ring.Ring, ring.Ring, Any]:
+    """The rings after this decision in ``backtrack`` mode, and the visit returned to.
 
-    ``keys``: ``(backtrack key, reset key)``. Returns the runner with the new rings,
-    ``env_state``, ``banned`` and ``episode_*`` fields (nothing else changes), and the
-    episode's return and length counted up to and including this decision's step.
+    A backtrack (when ``backed``) only moves the rings' counters and pushes its penalty
+    transition; a real step pushes its visit and transition; an episode end empties the
+    history. ``-> (history, replay, visit returned to)``.
     """
-    k_back, k_reset = keys
-    cfg, n_act = loop.cfg, loop.num_actions
-    # The backtrack (taken when `backed`): only counters move in the buffers.
+    cfg = loop.cfg
     back_visit, _, back_history, back_replay, penalty = backtrack(
-        k_back, runner.history, runner.replay, cfg.thresh, cfg.fail_reward
+        key, runner.history, runner.replay, cfg.thresh, cfg.fail_reward
     )
     history = _move(runner.history, back_history, backed)
     history = ring.push(history, step.visit, where=stepped)
@@ -259,25 +262,50 @@ def remember(loop: Loop, runner: Runner, step: Step, stepped: jax.Array, backed:
         jax.tree.map(lambda p, tr: jnp.where(backed, p, tr), penalty, step.transition),
         where=stepped | backed,
     )
+    return history, replay, back_visit
 
+
+def remember(loop: Loop, runner: Runner, step: Step, stepped: jax.Array, backed: jax.Array,
+             ends: jax.Array, keys: tuple[jax.Array, jax.Array],
+             ) -> tuple[Runner, tuple[jax.Array, jax.Array]]:
+    """Push (or backtrack); then the next state, bans and episode counters.
+
+    ``keys``: ``(backtrack key, reset key)``. Returns the runner with the new rings,
+    ``env_state``, ``banned`` and ``episode_*`` fields (nothing else changes), and the
+    episode's return and length counted up to and including this decision's step.
+    Only the ``backtrack`` mode keeps a history: the other modes never touch it, and
+    never compute a backtrack (their ``backed`` is always false).
+    """
+    k_back, k_reset = keys
+    n_act = loop.num_actions
     _, reset_state = loop.env.reset_env(k_reset, loop.env_params)
+    episode_return = runner.episode_return + jnp.where(stepped, step.env_reward, 0.0)
+    episode_length = runner.episode_length + stepped.astype(jnp.int32)
+    no_ban = jnp.zeros((n_act,), bool)
+    if loop.cfg.shield != "backtrack":
+        replay = ring.push(runner.replay, step.transition, where=stepped)
+        moved = jax.tree.map(lambda to, cur: jnp.where(stepped, to, cur), step.state,
+                             runner.env_state)
+        return runner.replace(
+            env_state=jax.tree.map(lambda r, m: jnp.where(ends, r, m), reset_state, moved),
+            banned=jnp.where(stepped | ends, no_ban, runner.banned), replay=replay,
+            episode_return=jnp.where(ends, 0.0, episode_return),
+            episode_length=jnp.where(ends, 0, episode_length),
+        ), (episode_return, episode_length)
+
+    history, replay, back = rewind(loop, runner, step, stepped, backed, ends, k_back)
 
     def choose(cur, stepped_to, backed_to, reset_to):
         moved = jnp.where(backed, backed_to, jnp.where(stepped, stepped_to, cur))
         return jnp.where(ends, reset_to, moved)
 
-    env_state = jax.tree.map(choose, runner.env_state, step.state, back_visit.state,
-                             reset_state)
-    banned = jnp.where(
-        backed, back_visit.banned | (jnp.arange(n_act) == back_visit.action),
-        jnp.where(stepped | ends, jnp.zeros((n_act,), bool), runner.banned),
-    )
-    episode_return = runner.episode_return + jnp.where(stepped, step.env_reward, 0.0)
-    episode_length = runner.episode_length + stepped.astype(jnp.int32)
     return runner.replace(
-        env_state=env_state, banned=banned, history=history, replay=replay,
+        env_state=jax.tree.map(choose, runner.env_state, step.state, back.state, reset_state),
+        banned=jnp.where(backed, back.banned | (jnp.arange(n_act) == back.action),
+                         jnp.where(stepped | ends, no_ban, runner.banned)),
+        history=history, replay=replay,
         episode_return=jnp.where(
-            ends, 0.0, jnp.where(backed, back_visit.episode_return, episode_return)
+            ends, 0.0, jnp.where(backed, back.episode_return, episode_return)
         ),
         episode_length=jnp.where(ends, 0, episode_length),
         episode_backtracks=jnp.where(ends, 0, runner.episode_backtracks + backed),
@@ -287,23 +315,15 @@ def remember(loop: Loop, runner: Runner, step: Step, stepped: jax.Array, backed:
 # ----------------------------------------------------------------------------- learn
 
 
-def fit(loop: Loop, params: Any, opt_state: Any, target_params: Any, batch: Transition,
-        ) -> tuple[Any, Any, jax.Array]:
-    """One TD gradient step on ``batch`` (``[B]`` transitions): ``-> (params, opt_state,
-    loss)``."""
-    loss, grads = jax.value_and_grad(
-        lambda p: td_loss(loop.net.apply, loop.h, p, target_params, batch)
-    )(params)
-    updates, opt_state = loop.tx.update(grads, opt_state, params)
-    return optax.apply_updates(params, updates), opt_state, loss
-
-
 def learn(loop: Loop, runner: Runner, key: jax.Array) -> tuple[Any, Any, jax.Array]:
-    """One learning call: sample a replay batch and :func:`fit` it, ``-> (params,
-    opt_state, loss)``."""
-    batch = ring.sample(runner.replay, key, loop.h.batch_size)
-    target = runner.target_params if loop.has_target else jax.lax.stop_gradient(runner.params)
-    return fit(loop, runner.params, runner.opt_state, target, batch)
+    """One learning call, ``-> (params, opt_state, loss)``: the preset's
+    ``gradient_steps`` batches drawn from the replay (:func:`jaxshield.dqn.sample_batches`)
+    and fitted one after the other (:func:`jaxshield.dqn.fit_sequence`)."""
+    h = loop.h
+    batches = sample_batches(h, runner.replay, key)
+    target = runner.target_params if loop.has_target else None
+    return fit_sequence(loop.net.apply, h, loop.tx, runner.params, runner.opt_state, target,
+                        batches)
 
 
 def learn_when_due(loop: Loop, runner: Runner, due: jax.Array, key: jax.Array,
@@ -357,11 +377,14 @@ def decision(loop: Loop, runner: Runner, clock: jax.Array | None,
         loop, runner, step, stepped, backed, ends, (k_back, k_reset))
 
     # One learning call when due (the replay changed above; its sample is fresh).
+    drawn = h.batch_size * (h.gradient_steps if h.sample_distinct else 1)  # distinct ones
     due = (
-        (moved.replay.size >= max(h.learning_starts, h.batch_size))
+        (moved.replay.size >= max(h.learning_starts, drawn))
         & (runner.t % h.train_every == 0)
         & active & ~halt
     )
+    if not h.learn_on_terminal:  # the published learner: none on the episode's last step
+        due = due & ~ends
     params, opt_state, loss = learn_when_due(
         loop, runner.replace(replay=moved.replay), due, k_learn, clock)
     new = moved.replace(

@@ -36,11 +36,21 @@ BAD = [
     ({"batch_size": True}, "batch_size", "True", "int"),
     ({"buffer_size": 0}, "buffer_size", "0", ">= 1"),
     ({"train_every": 0}, "train_every", "0", ">= 1"),
-    ({"preset": "fancy"}, "preset", "'fancy'", "'paper', 'tuned'"),
+    ({"preset": "fancy"}, "preset", "'fancy'", "'paper', 'batched', 'tuned'"),
     ({"shield": "wall"}, "shield", "'wall'", "'none', 'mask', 'reset', 'backtrack'"),
     ({"env_id": "Pong-v0"}, "env_id", "'Pong-v0'", "CartPole-v1"),
     ({"on_violation": "ignore"}, "on_violation", "'ignore'", "'halt', 'end_episode'"),
-    ({"loss": "l1"}, "loss", "'l1'", "'mse', 'huber'"),
+    ({"loss": "l1"}, "loss", "'l1'", "'mse', 'huber', 'mse_outputs'"),
+    ({"reward": "total"}, "reward", "'total'", "'step', 'cumulative'"),
+    ({"gradient_steps": 0}, "gradient_steps", "0", "in [1, 1000]"),
+    ({"gradient_steps": 2.0}, "gradient_steps", "2.0", "int"),
+    ({"kernel_init": "zeros"}, "kernel_init", "'zeros'", "'lecun_normal', 'glorot_uniform'"),
+    ({"optimizer": "sgd"}, "optimizer", "'sgd'", "'adam', 'keras_adam'"),
+    ({"adam_eps": -1e-7}, "adam_eps", "-1e-07", "in [0.0, inf]"),
+    ({"sample_distinct": 1}, "sample_distinct", "1", "bool"),
+    ({"learn_on_terminal": "no"}, "learn_on_terminal", "'no'", "bool"),
+    ({"buffer_size": 30, "gradient_steps": 40, "batch_size": 1, "sample_distinct": True},
+     "gradient_steps", "40", "must fit in buffer_size (30)"),
     ({"eps_schedule": "cosine"}, "eps_schedule", "'cosine'", "'exp', 'linear'"),
     ({"lr": math.nan}, "lr", "nan", "finite"),
     ({"lr": math.inf}, "lr", "inf", "finite"),
@@ -111,19 +121,34 @@ def test_replace_validates_again():
 def test_paper_preset_is_the_published_dqn():
     h = Config(preset="paper").hyper()
     assert h.hidden == (36, 36)
+    assert h.kernel_init == "glorot_uniform"  # Keras's default initialiser
     assert h.lr == 1e-3 and h.lr_end == 1e-3  # constant learning rate
+    assert (h.optimizer, h.adam_eps) == ("keras_adam", 1e-7)
     assert h.gamma == 0.95
     assert h.buffer_size == 100_000
-    assert h.batch_size == 20
+    # 20 distinct transitions per learning call, fitted one at a time
+    assert (h.batch_size, h.gradient_steps, h.sample_distinct) == (1, 20, True)
+    assert h.learn_on_terminal is False  # no learning on the step that ends an episode
     assert h.target_every == 0  # no target network
     assert h.double is False
-    assert h.loss == "mse"
+    assert h.loss == "mse_outputs"  # Keras's MSE over both action outputs
     assert math.isinf(h.max_grad_norm)  # no clipping
     assert (h.eps_schedule, h.eps_decay, h.eps_start, h.eps_end) == ("exp", 0.995, 1.0, 0.01)
     assert h.learning_starts == 20
     assert h.train_every == 1
     assert h.terminal_reward == -1.0
     assert h.truncation_is_terminal is True
+    assert Config().reward == "step"  # the baseline's reward; "cumulative" is the other
+
+
+def test_batched_preset_is_the_published_network_with_one_batch_step():
+    paper, h = Config(preset="paper").hyper(), Config(preset="batched").hyper()
+    assert (h.batch_size, h.gradient_steps, h.sample_distinct) == (20, 1, False)
+    assert (h.loss, h.optimizer, h.kernel_init, h.learn_on_terminal) == (
+        "mse", "adam", "lecun_normal", True)
+    same = ("hidden", "lr", "gamma", "buffer_size", "learning_starts", "target_every",
+            "eps_schedule", "eps_decay", "terminal_reward", "truncation_is_terminal")
+    assert all(getattr(h, f) == getattr(paper, f) for f in same)
 
 
 def test_tuned_preset():
@@ -138,7 +163,7 @@ def test_tuned_preset():
     assert h != PRESET_HYPER["paper"]
 
 
-@pytest.mark.parametrize("preset", ["paper", "tuned"])
+@pytest.mark.parametrize("preset", ["paper", "batched", "tuned"])
 def test_overrides_apply_and_leave_the_rest(preset):
     cfg = Config(preset=preset, lr=5e-4, hidden=[8, 8], gamma=0.9, terminal_reward=-5.0)
     h, base = cfg.hyper(), PRESET_HYPER[preset]

@@ -10,7 +10,7 @@ import jaxshield
 from jaxshield import Config, Results, load
 from jaxshield.results import EPISODE_COLUMNS, EVENT_FIELDS, resolve_seeds
 
-CFG = Config(preset="paper", shield="backtrack", depth=1, invalid_regions=1, total_steps=800)
+CFG = Config(preset="batched", shield="backtrack", depth=1, invalid_regions=1, total_steps=800)
 
 
 @pytest.fixture(scope="module")

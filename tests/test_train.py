@@ -55,7 +55,7 @@ def _steps_dict(m) -> dict:
 # --------------------------------------------------------------------------------------
 # With nothing unsafe, every shield mode is the unshielded DQN, action for action.
 
-EMPTY = Config(preset="paper", shield="none", depth=3, total_steps=2000)
+EMPTY = Config(preset="batched", shield="none", depth=3, total_steps=2000)
 
 
 @pytest.fixture(scope="module")
@@ -82,7 +82,7 @@ def test_empty_unsafe_set_takes_the_actions_of_none(empty_runs, mode):
 # --------------------------------------------------------------------------------------
 # Random invalid regions, the exact model: the shield never lets the agent in.
 
-REGIONS = Config(preset="paper", invalid_regions=1, on_violation="end_episode",
+REGIONS = Config(preset="batched", invalid_regions=1, on_violation="end_episode",
                  total_steps=1500)
 BACK1 = REGIONS.replace(shield="backtrack", depth=1)
 
@@ -352,7 +352,7 @@ def test_paper_preset_solves_by_the_papers_rule():
 def test_default_regions_are_entered_by_the_unshielded_learner():
     """The region recipe tests something: within its first 30 episodes the unshielded
     paper DQN enters its random region in at least 80 % of seeds (never at the start)."""
-    cfg = Config(preset="paper", shield="none", invalid_regions=1, on_violation="halt",
+    cfg = Config(preset="batched", shield="none", invalid_regions=1, on_violation="halt",
                  total_steps=3000)
     res = jaxshield.run(cfg, seeds=64, progress=False)
     entered_early = np.nan_to_num(res.halted_at_episode, nan=np.inf) <= 30
@@ -398,3 +398,58 @@ def _count(jaxpr, primitive: str) -> int:
     return sum((eqn.primitive.name == primitive)
                + sum(_count(sub, primitive) for v in eqn.params.values() for sub in subs(v))
                for eqn in jaxpr.eqns)
+
+
+# --------------------------------------------------------------------------------------
+# The published learner inside the loop: when it learns, how ε decays, what it stores.
+
+PUBLISHED = Config(preset="paper", shield="none", total_steps=400)
+
+
+@pytest.fixture(scope="module")
+def published_run():
+    runner, m = jax.jit(make_train(PUBLISHED))(jax.random.key(3))
+    return _host(runner), _host(m)
+
+
+def test_published_learner_never_learns_on_an_episode_end_nor_before_20(published_run):
+    runner, m = published_run
+    t = np.arange(PUBLISHED.total_steps)
+    # Unshielded, every decision is a real step pushed on the replay: after decision t
+    # it holds t + 1 transitions; a learning call needs 20 and an episode still going.
+    due = (t + 1 >= 20) & ~m.done
+    assert m.done.sum() >= 5  # several episodes ended inside the run
+    assert int(runner.updates) == due.sum()
+    assert (m.loss[~due] == 0).all() and (m.loss[due] > 0).all()
+
+
+def test_published_epsilon_decays_once_per_learning_call(published_run):
+    _, m = published_run
+    t = np.arange(PUBLISHED.total_steps)
+    due = (t + 1 >= 20) & ~m.done
+    calls_before = np.concatenate([[0], np.cumsum(due)[:-1]])
+    expected = np.maximum(0.01, 0.995 ** calls_before)
+    np.testing.assert_allclose(m.epsilon, expected, rtol=1e-5)  # float32 powers
+    assert (m.epsilon[:20] == 1.0).all()  # nothing decays before 20 transitions
+
+
+@pytest.mark.parametrize("reward", ["step", "cumulative"])
+def test_the_stored_reward(reward):
+    """``step``: +1, and -1 on the terminal step; ``cumulative``: the episode's return so
+    far after the step (1, 2, 3, …), never -1."""
+    cfg = Config(preset="batched", shield="none", reward=reward, total_steps=300)
+    runner, m = jax.jit(make_train(cfg))(jax.random.key(4))
+    replay, m = _host(runner).replay, _host(m)
+    stored = replay.data.reward[: cfg.total_steps]  # in order: no wrap-around
+    ends = m.done
+    assert ends.sum() >= 3
+    if reward == "step":
+        np.testing.assert_array_equal(stored, np.where(ends, -1.0, 1.0))
+    else:
+        count, running = [], 0
+        for end in ends:
+            running += 1
+            count.append(running)
+            running = 0 if end else running
+        np.testing.assert_array_equal(stored, np.array(count, np.float32))
+        assert (stored > 0).all()

@@ -12,7 +12,7 @@ the paired ratio ``shielded time / unshielded time`` (target: <= 1.3x at depth 8
 It also times one DQN learning call (:func:`jaxshield.train.learn`: ``ring.sample`` ->
 ``td_loss`` with its gradient -> the preset's optimiser) beside the
 floor: a bare jitted ``optax.adam`` update of the same ``QNetwork`` on a fixed batch with
-fixed targets (and, between the two, ``train.fit`` on a fixed batch: the TD step without the
+fixed targets (and, between the two, ``dqn.fit_sequence`` on a fixed batch: the TD step without the
 replay sample). All run as a ``lax.scan`` of many steps so that dispatch is not timed.
 
     python experiments/bench_train.py [--seeds 1 8 32] [--steps 1000] [--depths 4 8 10]
@@ -37,12 +37,13 @@ import numpy as np
 import optax
 
 from jaxshield import Config, ring
+from jaxshield.dqn import fit_sequence
 from jaxshield.envs import spec
 from jaxshield.files import write_json
 from jaxshield.lookahead import tree_steps
 from jaxshield.memory import Transition
 from jaxshield.results import seed_keys
-from jaxshield.train import fit, init_runner, learn, make_loop, make_parts
+from jaxshield.train import init_runner, learn, make_loop, make_parts
 
 LEARN_STEPS = 2000  # learning steps per timed scan
 
@@ -131,8 +132,9 @@ def bench_learn(preset: str, repeats: int) -> dict:
     fixed = jax.tree.map(lambda x: x[: h.batch_size], data)
 
     def fitted(r, _):  # the learning call without the replay sample: the TD step alone
-        target = r.target_params if loop.has_target else jax.lax.stop_gradient(r.params)
-        p, opt_state, loss = fit(loop, r.params, r.opt_state, target, fixed)
+        target = r.target_params if loop.has_target else None
+        p, opt_state, loss = fit_sequence(net.apply, h, loop.tx, r.params, r.opt_state,
+                                          target, jax.tree.map(lambda x: x[None], fixed))
         return r.replace(params=p, opt_state=opt_state), loss
 
     y = jnp.ones((h.batch_size,))
