@@ -1,4 +1,10 @@
-"""The DQN: a Flax MLP Q-network, its TD loss, optimiser and exploration schedule.
+"""The DQN: a Flax MLP Q-network, its TD loss, optimiser and exploration schedule, and
+one learning call (:func:`sample_batches`, then :func:`fit_sequence`).
+
+A learning call takes ``h.gradient_steps`` sequential gradient steps, each on its own
+batch. The published learner is the case ``batch_size=1, gradient_steps=20,
+sample_distinct=True`` with Keras's pieces: ``kernel_init="glorot_uniform"``,
+``loss="mse_outputs"``, ``optimizer="keras_adam"``, ``adam_eps=1e-7``.
 
 Targets never see a NaN: a terminal transition's target is its reward, chosen with
 ``jnp.where`` (``0 · NaN`` would still be NaN), and observations are finite by the time
@@ -14,34 +20,107 @@ they reach the replay.
 from __future__ import annotations
 
 import math
+from typing import NamedTuple
 
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
 import optax
 
+from jaxshield import ring
 from jaxshield.config import Hyper
 from jaxshield.shield import Transition
 
+KERNEL_INITIALIZERS = {
+    "lecun_normal": nn.initializers.lecun_normal(),  # Flax's default
+    "glorot_uniform": nn.initializers.glorot_uniform(),  # Keras's default
+}
+
 
 class QNetwork(nn.Module):
-    """MLP ``obs [..., obs_dim] -> Q [..., num_actions]``: ReLU layers, linear head."""
+    """MLP ``obs [..., obs_dim] -> Q [..., num_actions]``: ReLU layers, linear head.
+
+    Kernels drawn by ``kernel_init`` (a key of :data:`KERNEL_INITIALIZERS`), biases zero.
+    ``"glorot_uniform"`` is Keras's ``Dense`` default: ``U(-l, l)``, ``l = √(6 / (fan_in +
+    fan_out))``.
+    """
 
     hidden: tuple[int, ...]
     num_actions: int
+    kernel_init: str = "lecun_normal"
 
     @nn.compact
     def __call__(self, obs: jax.Array) -> jax.Array:
+        if self.kernel_init not in KERNEL_INITIALIZERS:
+            raise ValueError(f"kernel_init {self.kernel_init!r} unknown; allowed: "
+                             f"{', '.join(KERNEL_INITIALIZERS)}")
+        init = KERNEL_INITIALIZERS[self.kernel_init]
         x = obs
         for width in self.hidden:
-            x = nn.relu(nn.Dense(width)(x))
-        return nn.Dense(self.num_actions)(x)
+            x = nn.relu(nn.Dense(width, kernel_init=init)(x))
+        return nn.Dense(self.num_actions, kernel_init=init)(x)
+
+
+class KerasAdamState(NamedTuple):
+    """State of :func:`keras_adam`: steps taken and the two moment estimates."""
+
+    count: jax.Array  # int32 [], gradient steps taken
+    mu: optax.Updates  # first moment, like the parameters
+    nu: optax.Updates  # second moment, like the parameters
+
+
+def keras_adam(
+    learning_rate: float | optax.Schedule, b1: float = 0.9, b2: float = 0.999, eps: float = 1e-7
+) -> optax.GradientTransformation:
+    """Adam as Keras 2 computes it, ε added to ``√v`` before the bias correction.
+
+    With ``t`` the step (1 for the first)::
+
+        m ← b1·m + (1 − b1)·g;   v ← b2·v + (1 − b2)·g²
+        lr_t = lr · √(1 − b2ᵗ) / (1 − b1ᵗ);   p ← p − lr_t · m / (√v + ε)
+
+    whereas ``optax.adam`` takes ``p ← p − lr · m̂ / (√v̂ + ε)`` with ``m̂ = m / (1 − b1ᵗ)``,
+    ``v̂ = v / (1 − b2ᵗ)``: the same but for ε, which acts here as optax's
+    ``ε / √(1 − b2ᵗ)`` (≈ 32 ε on the first step, tending to ε). A schedule is called
+    with the steps taken before this one, as optax does. Works on any pytree of float
+    arrays; the bias terms are computed in the moments' dtype.
+    """
+
+    def init(params):
+        zeros = jax.tree.map(jnp.zeros_like, params)
+        return KerasAdamState(count=jnp.zeros((), jnp.int32), mu=zeros, nu=zeros)
+
+    def update(grads, state, params=None):
+        del params
+        mu = jax.tree.map(lambda m, g: b1 * m + (1.0 - b1) * g, state.mu, grads)
+        nu = jax.tree.map(lambda v, g: b2 * v + (1.0 - b2) * jnp.square(g), state.nu, grads)
+        dtype = jnp.result_type(*jax.tree.leaves(mu))
+        lr = learning_rate(state.count) if callable(learning_rate) else learning_rate
+        t = (state.count + 1).astype(dtype)
+        lr_t = jnp.asarray(lr, dtype) * jnp.sqrt(1.0 - b2**t) / (1.0 - b1**t)
+        updates = jax.tree.map(lambda m, v: -lr_t * m / (jnp.sqrt(v) + eps), mu, nu)
+        count = optax.safe_int32_increment(state.count)
+        return updates, KerasAdamState(count=count, mu=mu, nu=nu)
+
+    return optax.GradientTransformation(init, update)
 
 
 def make_optimizer(h: Hyper, total_updates: int) -> optax.GradientTransformation:
-    """Adam with a linear learning-rate decay ``lr -> lr_end`` and optional clipping."""
-    schedule = optax.linear_schedule(h.lr, h.lr_end, max(total_updates, 1))
-    adam = optax.adam(schedule)
+    """Adam with a linear learning-rate decay ``lr -> lr_end`` and optional clipping.
+
+    ``h.optimizer``: ``"adam"`` is ``optax.adam``, ``"keras_adam"`` is :func:`keras_adam`,
+    both with ε = ``h.adam_eps``. ``total_updates`` counts learning calls; the decay
+    spans their ``h.gradient_steps`` gradient steps each.
+    """
+    schedule = optax.linear_schedule(
+        h.lr, h.lr_end, max(total_updates * h.gradient_steps, 1)
+    )
+    if h.optimizer == "keras_adam":
+        adam = keras_adam(schedule, eps=h.adam_eps)
+    elif h.optimizer == "adam":
+        adam = optax.adam(schedule, eps=h.adam_eps)
+    else:
+        raise ValueError(f"optimizer {h.optimizer!r} unknown; allowed: 'adam', 'keras_adam'")
     if math.isinf(h.max_grad_norm):
         return adam
     return optax.chain(optax.clip_by_global_norm(h.max_grad_norm), adam)
@@ -56,7 +135,12 @@ def epsilon(h: Hyper, step: jax.Array, updates: jax.Array) -> jax.Array:
 
 
 def td_loss(apply_fn, h: Hyper, params, target_params, batch: Transition) -> jax.Array:
-    """Mean TD loss over a batch (MSE or Huber; optional Double DQN)."""
+    """Mean TD loss over a batch (optional Double DQN).
+
+    ``h.loss``: ``"mse"`` / ``"huber"`` on the taken action's TD error; ``"mse_outputs"``
+    is Keras's MSE over all ``A`` outputs with the untaken ones fitted to their own
+    values, i.e. ``(Q(s, a) − target)² / A``.
+    """
     q = apply_fn(params, batch.obs)  # [B, A]
     q_taken = jnp.take_along_axis(q, batch.action[:, None], axis=-1)[:, 0]
     q_next_target = apply_fn(target_params, batch.next_obs)  # [B, A]
@@ -70,4 +154,49 @@ def td_loss(apply_fn, h: Hyper, params, target_params, batch: Transition) -> jax
     err = q_taken - target
     if h.loss == "huber":
         return jnp.mean(optax.huber_loss(q_taken, target))
+    if h.loss == "mse_outputs":
+        return jnp.mean(jnp.square(err)) / q.shape[-1]
     return jnp.mean(jnp.square(err))
+
+
+def sample_batches(h: Hyper, replay: ring.Ring, key: jax.Array) -> Transition:
+    """The batches of one learning call: a ``Transition`` with leading axes ``[G, B]``.
+
+    ``G = h.gradient_steps``, ``B = h.batch_size``. With ``h.sample_distinct`` all
+    ``G·B`` transitions are distinct (:func:`ring.sample_distinct`; the replay must hold
+    at least that many), else drawn with replacement; for ``G = 1`` the latter is
+    exactly ``ring.sample(replay, key, B)``.
+    """
+    g, b = h.gradient_steps, h.batch_size
+    if h.sample_distinct:
+        flat = ring.sample_distinct(replay, key, g * b)
+    else:
+        flat = ring.sample(replay, key, g * b)
+    return jax.tree.map(lambda x: x.reshape(g, b, *x.shape[1:]), flat)
+
+
+def fit_sequence(
+    apply_fn, h: Hyper, tx: optax.GradientTransformation, params, opt_state,
+    target_params, batches: Transition,
+):
+    """``G`` sequential gradient steps, one per batch: ``-> (params, opt_state, loss)``.
+
+    ``batches`` has leading axes ``[G, B]`` (:func:`sample_batches`). Step ``g`` takes
+    ``td_loss`` on ``batches[g]`` at the parameters step ``g − 1`` left, its targets from
+    ``target_params`` or, when that is ``None`` (no target network), from those same
+    parameters; then one ``tx`` update. ``loss`` is the mean of the ``G`` losses, each
+    taken before its step. With ``G = 1`` it is exactly one ``value_and_grad(td_loss)``,
+    ``tx.update``, ``optax.apply_updates``.
+    """
+    def step(carry, batch):
+        p, s = carry
+        target = jax.lax.stop_gradient(p) if target_params is None else target_params
+        loss, grads = jax.value_and_grad(lambda q: td_loss(apply_fn, h, q, target, batch))(p)
+        updates, s = tx.update(grads, s, p)
+        return (optax.apply_updates(p, updates), s), loss
+
+    if jax.tree.leaves(batches)[0].shape[0] == 1:
+        (params, opt_state), loss = step((params, opt_state), jax.tree.map(lambda x: x[0], batches))
+        return params, opt_state, loss
+    (params, opt_state), losses = jax.lax.scan(step, (params, opt_state), batches)
+    return params, opt_state, jnp.mean(losses)

@@ -94,3 +94,57 @@ def sample(ring: Ring, key: jax.Array, batch: int) -> Any:
     age = jax.random.randint(key, (batch,), 1, jnp.maximum(ring.size, 1) + 1)
     slot = (ring.pos - age) % ring.capacity
     return jax.tree.map(lambda buf: buf[slot], ring.data)
+
+
+def distinct_indices(key: jax.Array, n: jax.Array, k: int) -> jax.Array:
+    """``k`` distinct integers of ``[0, n)``, uniform over ordered ``k``-samples: ``int32 [k]``.
+
+    Every ``k``-subset is equally likely and so is every order of it (what Python's
+    ``random.sample(range(n), k)`` draws). ``k`` is static, ``n`` may be traced; the cost
+    is O(k²) whatever ``n``: Floyd's algorithm, in its ordered form, takes one uniform
+    draw per element and inserts it into the sequence built so far. With ``n < k`` the
+    result repeats integers of ``[0, max(n, 1))`` (callers gate on ``n >= k``).
+
+    >>> sorted(distinct_indices(jax.random.key(0), 5, 5).tolist())
+    [0, 1, 2, 3, 4]
+    """
+    if not isinstance(k, int) or isinstance(k, bool) or k < 1:
+        raise ValueError(f"k must be a positive int, got {k!r}")
+    n = jnp.asarray(n, jnp.int32)
+    m = jnp.maximum(n, k)  # the algorithm needs m >= k; the excess is folded back below
+    # Step i (j = m-k+i) draws t uniform in [0, j]. A new t goes to the front; a t
+    # already in the sequence puts j (never in it: every earlier element is < j) just
+    # after t. By induction the sequence is a uniform ordered (i+1)-sample of [0, j].
+    tops = m - k + jnp.arange(k, dtype=jnp.int32)
+    draws = jax.random.randint(key, (k,), 0, tops + 1, jnp.int32)
+    slots = jnp.arange(k)
+
+    def insert(i, seq):
+        t = draws[i]
+        hit = (seq == t) & (slots < i)
+        seen = jnp.any(hit)
+        at = jnp.where(seen, jnp.argmax(hit) + 1, 0)
+        new = jnp.where(seen, tops[i], t)
+        return jnp.where(slots < at, seq, jnp.where(slots == at, new, jnp.roll(seq, 1)))
+
+    seq = jax.lax.fori_loop(0, k, insert, jnp.zeros((k,), jnp.int32), unroll=True)
+    return jnp.where(seq < n, seq, seq % jnp.maximum(n, 1))
+
+
+def distinct_ages(ring: Ring, key: jax.Array, k: int) -> jax.Array:
+    """The ages (``1 = newest … size``) of ``k`` distinct stored entries: ``int32 [k]``.
+
+    Uniform over the ordered ``k``-samples of the stored entries (:func:`distinct_indices`),
+    at a cost independent of the capacity. Needs ``size >= k`` to be distinct; below
+    that, entries repeat, but only stored ones are returned (undefined when empty).
+    """
+    return distinct_indices(key, ring.size, k) + 1
+
+
+def sample_distinct(ring: Ring, key: jax.Array, k: int) -> Any:
+    """``k`` distinct stored entries in random order (ages from :func:`distinct_ages`).
+
+    Like ``random.sample(buffer, k)``; the same key gives the entries of
+    ``get(ring, distinct_ages(ring, key, k))``.
+    """
+    return get(ring, distinct_ages(ring, key, k))

@@ -195,3 +195,110 @@ def test_ring_under_vmap():
     assert bufs.size.tolist() == [3, 3, 0]
     newest = jax.vmap(ring.get)(bufs, jnp.array([1, 1, 1]))
     assert newest[:2].tolist() == [4.0, 4.0]
+
+
+# ------------------------------------------------ sampling distinct entries
+
+_distinct = jax.jit(ring.distinct_indices, static_argnums=2)
+_many_distinct = jax.jit(
+    jax.vmap(ring.distinct_indices, in_axes=(0, None, None)), static_argnums=2
+)
+
+
+@pytest.mark.parametrize("n,k", [(20, 20), (21, 20), (50, 20), (100_000, 20), (7, 1)])
+def test_distinct_indices_are_distinct_and_in_range(n, k):
+    draws = np.asarray(_many_distinct(jax.random.split(jax.random.key(n), 500), n, k))
+    assert draws.shape == (500, k) and draws.dtype == np.int32
+    assert draws.min() >= 0 and draws.max() < n
+    assert all(len(set(row)) == k for row in draws.tolist())
+
+
+def test_distinct_indices_uniform_over_ordered_samples():
+    """n = 5, k = 3: all 60 ordered samples equally likely (order included)."""
+    n, k, draws = 5, 3, 30_000
+    rows = np.asarray(_many_distinct(jax.random.split(jax.random.key(0), draws), n, k))
+    codes = (rows * np.array([n * n, n, 1])).sum(1)
+    counts = np.bincount(codes, minlength=n**3)
+    valid = [a * n * n + b * n + c for a in range(n) for b in range(n) for c in range(n)
+             if len({a, b, c}) == 3]
+    assert counts.sum() == counts[valid].sum()  # only distinct triples
+    expected = draws / len(valid)
+    chi2 = ((counts[valid] - expected) ** 2 / expected).sum()
+    assert chi2 < 110.0, chi2  # dof 59: the 99.99 % point is about 107
+
+
+def test_distinct_indices_each_position_uniform_for_a_large_range():
+    """n = 40, k = 20: every position (first, middle, last) is uniform over [0, n), so
+    is the pool of all positions, and two positions are in random order."""
+    n, k, draws = 40, 20, 4_000
+    rows = np.asarray(_many_distinct(jax.random.split(jax.random.key(1), draws), n, k))
+    for pos in (0, k // 2, k - 1):
+        counts = np.bincount(rows[:, pos], minlength=n)
+        expected = draws / n
+        assert ((counts - expected) ** 2 / expected).sum() < 85.0  # dof 39, 99.99 %: ~80
+    counts = np.bincount(rows.ravel(), minlength=n)  # k/n per draw, less spread than
+    expected = draws * k / n  # a multinomial: the same bound holds with room to spare
+    assert ((counts - expected) ** 2 / expected).sum() < 85.0
+    # pairs of positions are not correlated: P(row[0] < row[1]) = 1/2
+    assert abs((rows[:, 0] < rows[:, 1]).mean() - 0.5) < 0.035
+
+
+def test_distinct_indices_below_k_stays_in_range():
+    for n in (0, 1, 3, 19):
+        x = np.asarray(_distinct(jax.random.key(n), n, 20))
+        assert x.min() >= 0 and x.max() < max(n, 1)
+
+
+def test_distinct_indices_rejects_bad_k():
+    for k in (0, -1, 2.0, True):
+        with pytest.raises(ValueError, match="k must"):
+            ring.distinct_indices(jax.random.key(0), 10, k)
+
+
+def test_distinct_ages_cost_does_not_grow_with_capacity():
+    """No intermediate of the draw is as large as the replay: O(k²) work, not O(capacity)."""
+    replay = ring.init(_transition(0), 100_000)
+    replay = replay.replace(pos=jnp.int32(250_000), size=jnp.int32(100_000))
+    jaxpr = jax.make_jaxpr(ring.distinct_ages, static_argnums=2)(replay, jax.random.key(0), 20)
+
+    def shapes(jx):
+        for eqn in jx.eqns:
+            for v in eqn.outvars:
+                yield getattr(v.aval, "shape", ())
+            for sub in jax.core.jaxprs_in_params(eqn.params):
+                yield from shapes(sub)
+
+    assert max(max(s, default=1) for s in shapes(jaxpr.jaxpr)) <= 20 * 20
+
+
+@pytest.mark.parametrize("n", [23, 40])  # capacity 16: after wrapping; and with a rewind
+def test_sample_distinct_returns_distinct_stored_entries(n):
+    capacity = 16
+    values = np.arange(1, n + 1, dtype=np.float32) * 10.0
+    buf = _filled(values, capacity)
+    if n == 40:
+        buf = ring.rewind(buf, 3)  # drops 400, 390, 380
+    stored = set(np.asarray([ring.get(buf, a) for a in range(1, int(buf.size) + 1)]).tolist())
+    k = 10
+    sample = jax.jit(jax.vmap(ring.sample_distinct, in_axes=(None, 0, None)), static_argnums=2)
+    draws = np.asarray(sample(buf, jax.random.split(jax.random.key(n), 3000), k))
+    assert all(len(set(row)) == k and set(row) <= stored for row in draws.tolist())
+    counts = np.array([(draws == v).sum() for v in sorted(stored)])
+    expected = draws.size / len(stored)
+    assert np.abs(counts - expected).max() < 5 * np.sqrt(expected)
+    # The ages give the same entries, in the same order.
+    key = jax.random.key(7)
+    ages = ring.distinct_ages(buf, key, k)
+    np.testing.assert_array_equal(ring.sample_distinct(buf, key, k), ring.get(buf, ages))
+    assert set(np.asarray(ages).tolist()) <= set(range(1, int(buf.size) + 1))
+
+
+def test_sample_distinct_under_vmap_with_per_seed_sizes():
+    bufs = jax.vmap(lambda _: ring.init(jnp.zeros(()), 64))(jnp.arange(3))
+    for v in range(1, 41):
+        where = jnp.array([True, v <= 25, v <= 30])
+        bufs = jax.vmap(ring.push)(bufs, jnp.full((3,), float(v)), where)
+    keys = jax.random.split(jax.random.key(0), 3)
+    ages = np.asarray(jax.vmap(ring.distinct_ages, in_axes=(0, 0, None))(bufs, keys, 25))
+    for row, size in zip(ages, (40, 25, 30), strict=True):
+        assert len(set(row.tolist())) == 25 and row.min() >= 1 and row.max() <= size
