@@ -152,6 +152,7 @@ def distinct_ages(ring: Ring, key: jax.Array, k: int) -> jax.Array:
     return distinct_indices(key, ring.size, k) + 1
 
 
+@functools.partial(jax.jit, static_argnames="k")
 def sample_distinct(ring: Ring, key: jax.Array, k: int) -> Any:
     """``k`` distinct stored entries in random order (ages from :func:`distinct_ages`).
 
