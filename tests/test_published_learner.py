@@ -31,13 +31,11 @@ from jaxshield.dqn import (
     td_loss,
 )
 from jaxshield.envs import make_env, model_step, observe
-from jaxshield.shield import Transition
+from jaxshield.memory import Transition
 
-PUBLISHED = dataclasses.replace(
-    PRESET_HYPER["paper"], batch_size=1, gradient_steps=20, sample_distinct=True,
-    learn_on_terminal=False, kernel_init="glorot_uniform", optimizer="keras_adam",
-    adam_eps=1e-7, loss="mse_outputs",
-)
+PUBLISHED = PRESET_HYPER["paper"]  # the published learner, as the preset spells it
+assert (PUBLISHED.batch_size, PUBLISHED.gradient_steps, PUBLISHED.optimizer) == (
+    1, 20, "keras_adam")
 CALL = PUBLISHED.gradient_steps * PUBLISHED.batch_size  # transitions per learning call
 
 
@@ -365,7 +363,8 @@ def test_make_optimizer_choice():
     clipped = dataclasses.replace(PUBLISHED, max_grad_norm=1.0)
     state = make_optimizer(clipped, 10).init(p)
     assert isinstance(state[1], KerasAdamState)
-    assert isinstance(make_optimizer(PRESET_HYPER["paper"], 10).init(p)[0], optax.ScaleByAdamState)
+    assert isinstance(make_optimizer(PRESET_HYPER["batched"], 10).init(p)[0],
+                      optax.ScaleByAdamState)
     with pytest.raises(ValueError, match="optimizer"):
         make_optimizer(dataclasses.replace(PUBLISHED, optimizer="sgd"), 10)
 
@@ -390,7 +389,7 @@ def _filled_replay(trs, capacity):
     return replay.replace(data=data, pos=jnp.int32(n), size=jnp.int32(min(n, capacity)))
 
 
-@pytest.mark.parametrize("preset", ["paper", "tuned"])
+@pytest.mark.parametrize("preset", ["batched", "tuned"])
 def test_one_gradient_step_is_todays_step_bit_for_bit(preset, transitions):
     h = PRESET_HYPER[preset]
     assert h.gradient_steps == 1 and not h.sample_distinct and h.optimizer == "adam"
@@ -427,7 +426,7 @@ def test_one_gradient_step_is_todays_step_bit_for_bit(preset, transitions):
 
 def test_sequence_is_the_chain_of_single_steps(transitions):
     """G steps in one scan = G calls of one step, each on its batch (optax Adam)."""
-    h = dataclasses.replace(PRESET_HYPER["paper"], batch_size=3, gradient_steps=5,
+    h = dataclasses.replace(PRESET_HYPER["batched"], batch_size=3, gradient_steps=5,
                             sample_distinct=True)
     one = dataclasses.replace(h, gradient_steps=1)
     net = QNetwork(hidden=h.hidden, num_actions=2)
