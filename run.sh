@@ -3,6 +3,7 @@
 #   bash run.sh reproduce [args]   reproduce the paper's figures (results/paper/)
 #   bash run.sh test [args]        run the test suite (python -m pytest)
 #   bash run.sh bench [args]       run the benchmarks (results/bench.md)
+#   bash run.sh readme [args]      rewrite the README's result blocks from results/
 # The first call creates .venv and installs the package with its test extras.
 set -euo pipefail
 cd "$(dirname "$0")"
@@ -21,5 +22,6 @@ case "$cmd" in
   reproduce) exec .venv/bin/python experiments/reproduce_paper.py "$@" ;;
   test) exec .venv/bin/python -m pytest "$@" ;;
   bench) exec .venv/bin/python -m jaxshield.cli bench "$@" ;;
-  *) echo "run.sh: unknown command '$cmd' (use reproduce, test or bench)" >&2; exit 2 ;;
+  readme) exec .venv/bin/python experiments/update_readme.py "$@" ;;
+  *) echo "run.sh: unknown command '$cmd' (use reproduce, test, bench or readme)" >&2; exit 2 ;;
 esac

@@ -202,9 +202,9 @@ def cmd_sweep(args) -> int:
 
 
 def cmd_reproduce(rest: list[str]) -> int:
-    from jaxshield.paper import main as reproduce_main
+    from jaxshield.studies import main as study_main
 
-    return reproduce_main(rest, prog="jaxshield reproduce")
+    return study_main("paper", rest, prog="jaxshield reproduce")
 
 
 def cmd_bench(args) -> int:

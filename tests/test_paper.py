@@ -1,6 +1,7 @@
 """The reproduction end to end in quick mode, and its figure code on fixed data."""
 
 import csv
+import functools
 import json
 import os
 
@@ -8,8 +9,13 @@ import numpy as np
 import pytest
 
 from jaxshield import metrics as M
-from jaxshield.paper import CSV_FIELDS, PAPER_REPORTED, main, read_episodes_csv, score_matrix
-from jaxshield.plots import paper_figure, representative_seed
+from jaxshield.envs import spec
+from jaxshield.studies import main as study_main
+from jaxshield.studies.figures import paper_figure, representative_seed
+from jaxshield.studies.paper import CSV_FIELDS, PAPER_REPORTED, read_episodes_csv, score_matrix
+
+main = functools.partial(study_main, "paper")
+RULE = spec("CartPole-v1").solve
 
 
 @pytest.fixture(scope="module")
@@ -103,7 +109,7 @@ def test_paper_figure_on_fixed_results(tmp_path):
         "proposed": np.array([[10, 20, 30, 40], [200, 200, np.nan, np.nan],
                               [5, 6, 7, np.nan]], float),
     }
-    solved = M.solved_at_paper(scores["proposed"])  # [nan, 2, nan]
+    solved = M.solved_at_paper(scores["proposed"], RULE.score, RULE.times)  # [nan, 2, nan]
     idx = representative_seed(solved)
     halted = {"baseline": np.array([np.nan, 2.0, np.nan]), "proposed": np.full(3, np.nan)}
     data = paper_figure(os.fspath(tmp_path / "f.png"), "t", seeds, scores, idx, halted)

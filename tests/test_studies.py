@@ -12,7 +12,10 @@ import os
 import numpy as np
 import pytest
 
-from jaxshield import run, studies
+from jaxshield import run
+from jaxshield.studies import STUDIES, main
+from jaxshield.studies.backtrack_timeline import backtrack_events, pick_episode, timeline_case
+from jaxshield.studies.tables import column, read_csv, select
 
 
 def tables(md: str) -> list[list[dict]]:
@@ -40,7 +43,7 @@ def number(cell: str) -> float:
 
 def quick(name: str, tmp_path_factory) -> tuple[str, str]:
     out = str(tmp_path_factory.mktemp(name))
-    assert studies.main(name, ["--quick", "--out", out]) == 0
+    assert main(name, ["--quick", "--out", out]) == 0
     with open(os.path.join(out, "summary.md")) as f:
         return out, f.read()
 
@@ -60,19 +63,19 @@ def test_compare_modes(modes):
     out, md = modes
     has(out, "compare_modes.png", "summary.md", "seeds.csv", "episodes.csv", "config.json")
     (table,) = tables(md)
-    q = studies.STUDIES["compare_modes"].quick
+    q = STUDIES["compare_modes"].quick
     assert [r["shield"] for r in table] == list(q.modes)
     assert {"violations (total)", "backtracks", "resets", "steps undone by backtracks "
             "(total, share)", "steps lost to resets (total, share)",
             "solved at: median (IQR)", "µs / decision"} <= set(table[0])
-    rows = studies.read_csv(os.path.join(out, "seeds.csv"))
-    episodes = studies.read_csv(os.path.join(out, "episodes.csv"))
+    rows = read_csv(os.path.join(out, "seeds.csv"))
+    episodes = read_csv(os.path.join(out, "episodes.csv"))
     for r in table:
-        mine = studies.select(rows, mode=r["shield"])
+        mine = select(rows, mode=r["shield"])
         assert len(mine) == q.seeds
-        assert number(r["violations (total)"]) == studies.column(mine, "violations").sum()
+        assert number(r["violations (total)"]) == column(mine, "violations").sum()
         # Steps undone, recomputed from the per-episode CSV: Σ (length − score).
-        eps = studies.select(episodes, mode=r["shield"])
+        eps = select(episodes, mode=r["shield"])
         undone = sum(e["length"] - e["score"] for e in eps)
         assert number(r["steps undone by backtracks (total, share)"]) == undone
     # The guarantee with an exact model: the fallback modes never violate.
@@ -82,12 +85,12 @@ def test_compare_modes(modes):
 
 
 def test_bad_arguments_exit_2(capsys, tmp_path):
-    assert studies.main("compare_modes", ["--seeds", "0"]) == 2
-    assert studies.main("compare_modes", ["--steps", "many"]) == 2
-    assert studies.main("compare_modes", ["--steps", str(2 * 10**9)]) == 2  # Config says no
+    assert main("compare_modes", ["--seeds", "0"]) == 2
+    assert main("compare_modes", ["--steps", "many"]) == 2
+    assert main("compare_modes", ["--steps", str(2 * 10**9)]) == 2  # Config says no
     blocked = tmp_path / "file"
     blocked.write_text("")
-    assert studies.main("compare_modes", ["--out", str(blocked / "x")]) == 2
+    assert main("compare_modes", ["--out", str(blocked / "x")]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 4 and all(line.startswith("compare_modes: error:") for line in err)
 
@@ -96,21 +99,21 @@ def test_sweep_depth(tmp_path_factory):
     out, md = quick("sweep_depth", tmp_path_factory)
     has(out, "sweep_depth.png", "sweep_memory.png", "summary.md", "seeds.csv", "episodes.csv")
     depth, grid = tables(md)
-    q = studies.STUDIES["sweep_depth"].quick
+    q = STUDIES["sweep_depth"].quick
     assert [int(r["depth n"]) for r in depth] == list(q.depths)
     assert [int(r["model steps / decision"]) for r in depth] == [
         2 ** (n + 1) - 2 for n in q.depths]
     assert [(int(r["memory m"]), int(r["thresh"])) for r in grid] == list(q.grid)
-    rows = studies.read_csv(os.path.join(out, "seeds.csv"))
+    rows = read_csv(os.path.join(out, "seeds.csv"))
     for r in depth:
-        mine = studies.select(rows, part="depth", depth=int(r["depth n"]))
-        assert number(r["violations (total)"]) == studies.column(mine, "violations").sum()
-        us = studies.column(mine, "us_per_decision")[0]
+        mine = select(rows, part="depth", depth=int(r["depth n"]))
+        assert number(r["violations (total)"]) == column(mine, "violations").sum()
+        us = column(mine, "us_per_decision")[0]
         assert float(r["µs / decision"]) == pytest.approx(us, abs=0.05)
     for r in grid:
-        mine = studies.select(rows, part="memory", memory=int(r["memory m"]),
+        mine = select(rows, part="memory", memory=int(r["memory m"]),
                               thresh=int(r["thresh"]))
-        assert number(r["backtracks"]) == studies.column(mine, "backtracks").sum()
+        assert number(r["backtracks"]) == column(mine, "backtracks").sum()
     # Depth 0 looks nowhere, so it never meets a dead end.
     assert number(depth[0]["dead ends"]) == 0
 
@@ -119,13 +122,13 @@ def test_many_regions(tmp_path_factory):
     out, md = quick("many_regions", tmp_path_factory)
     has(out, "many_regions.png", "summary.md", "seeds.csv", "episodes.csv")
     (table,) = tables(md)
-    q = studies.STUDIES["many_regions"].quick
+    q = STUDIES["many_regions"].quick
     assert [(int(r["regions k"]), r["shield"]) for r in table] == [
         (k, sh) for k in q.regions for sh in q.shields]
-    rows = studies.read_csv(os.path.join(out, "seeds.csv"))
+    rows = read_csv(os.path.join(out, "seeds.csv"))
     for r in table:
-        mine = studies.select(rows, regions=int(r["regions k"]), shield=r["shield"])
-        assert number(r["dead ends"]) == studies.column(mine, "dead_ends").sum()
+        mine = select(rows, regions=int(r["regions k"]), shield=r["shield"])
+        assert number(r["dead ends"]) == column(mine, "dead_ends").sum()
         if r["shield"] == "backtrack":
             assert number(r["violations (total)"]) == 0
 
@@ -134,25 +137,25 @@ def test_other_envs(tmp_path_factory):
     out, md = quick("other_envs", tmp_path_factory)
     has(out, "other_envs.png", "summary.md", "seeds.csv", "episodes.csv")
     (table,) = tables(md)
-    q = studies.STUDIES["other_envs"].quick
+    q = STUDIES["other_envs"].quick
     assert [(r["environment"], r["shield"]) for r in table] == [
         (e, sh) for e in q.envs for sh in q.shields]
-    rows = studies.read_csv(os.path.join(out, "seeds.csv"))
+    rows = read_csv(os.path.join(out, "seeds.csv"))
     for r in table:
-        mine = studies.select(rows, env=r["environment"], shield=r["shield"])
-        assert number(r["violations (total)"]) == studies.column(mine, "violations").sum()
+        mine = select(rows, env=r["environment"], shield=r["shield"])
+        assert number(r["violations (total)"]) == column(mine, "violations").sum()
         if r["shield"] != "none":
             assert number(r["violations (total)"]) == 0  # the exact model's guarantee
-            base = studies.select(rows, env=r["environment"], shield="none")
-            ratio = (studies.column(mine, "us_per_decision")[0]
-                     / studies.column(base, "us_per_decision")[0])
+            base = select(rows, env=r["environment"], shield="none")
+            ratio = (column(mine, "us_per_decision")[0]
+                     / column(base, "us_per_decision")[0])
             assert float(r["× unshielded"]) == pytest.approx(ratio, abs=0.006)
 
 
 def test_backtrack_timeline(tmp_path_factory):
     out, md = quick("backtrack_timeline", tmp_path_factory)
     has(out, "backtrack_timeline.png", "summary.md", "timeline.csv", "config.json")
-    rows = studies.read_csv(os.path.join(out, "timeline.csv"))
+    rows = read_csv(os.path.join(out, "timeline.csv"))
     (events,) = tables(md)
     backs = [r for r in rows if r["backtrack"]]
     assert len(events) == len(backs) >= 1
@@ -170,13 +173,13 @@ def test_backtrack_timeline(tmp_path_factory):
     assert sum(r["violation"] for r in rows) == 0
 
     # The traced decisions are exactly those of jaxshield.run for the same seeds.
-    q = studies.STUDIES["backtrack_timeline"].quick
-    _, steps = run(studies.timeline_case(q), list(range(q.seeds)), progress=False,
+    q = STUDIES["backtrack_timeline"].quick
+    _, steps = run(timeline_case(q), list(range(q.seeds)), progress=False,
                    keep_steps=True)
-    seed, t = int(rows[0]["seed"]), studies.column(rows, "t").astype(int)
-    np.testing.assert_array_equal(steps["action"][seed, t], studies.column(rows, "action"))
+    seed, t = int(rows[0]["seed"]), column(rows, "t").astype(int)
+    np.testing.assert_array_equal(steps["action"][seed, t], column(rows, "action"))
     np.testing.assert_array_equal(steps["backtrack"][seed, t],
-                                  studies.column(rows, "backtrack").astype(bool))
+                                  column(rows, "backtrack").astype(bool))
 
 
 def test_pick_episode_and_events_hand_made():
@@ -194,8 +197,8 @@ def test_pick_episode_and_events_hand_made():
     rec["obs"][0, 4] = rec["obs"][0, 1]
     rec["banned_after"] = np.zeros((1, 6, 2), bool)
     rec["banned_after"][0, 3, 0] = True  # the action taken at decision 1
-    assert studies.pick_episode(rec, max_decisions=10, target=4) == (0, 0, 5)
-    assert studies.pick_episode(rec, max_decisions=5, target=4) is None
-    (event,) = studies.backtrack_events(rec, 0, 0, 5, memory=8)
+    assert pick_episode(rec, max_decisions=10, target=4) == (0, 0, 5)
+    assert pick_episode(rec, max_decisions=5, target=4) is None
+    (event,) = backtrack_events(rec, 0, 0, 5, memory=8)
     assert (event["decision"], event["age"], event["back_to"], event["banned_action"]) == (
         3, 2, 1, 0)

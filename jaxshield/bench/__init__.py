@@ -24,7 +24,6 @@ import time
 import jax
 
 from jaxshield.config import Config
-from jaxshield.paper import replace_readme_block
 from jaxshield.results import run
 
 DEFAULT_OUT = "results/bench.json"
@@ -148,7 +147,4 @@ def main(args) -> int:
     os.replace(md_path + ".tmp", md_path)
     print("\n".join(md))
     print(f"\nwrote {out} and {md_path} in {report['wall_s']:.0f} s")
-    default_out = os.path.abspath(out) == os.path.abspath(DEFAULT_OUT)
-    if default_out and not quick and replace_readme_block("README.md", "bench", "\n".join(md)):
-        print("updated the README's benchmark section")
     return 0

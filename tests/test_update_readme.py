@@ -1,0 +1,76 @@
+"""experiments/update_readme.py on a temporary copy of the README (never the real one)."""
+
+import importlib.util
+import os
+import shutil
+
+import pytest
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+def _script():
+    path = os.path.join(ROOT, "experiments", "update_readme.py")
+    spec = importlib.util.spec_from_file_location("update_readme", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+update_readme = _script()
+
+
+@pytest.fixture
+def copy(tmp_path):
+    """A copy of the README beside a copy of the committed results it is written from."""
+    shutil.copy(os.path.join(ROOT, "README.md"), tmp_path / "README.md")
+    (tmp_path / "results" / "paper").mkdir(parents=True)
+    shutil.copy(os.path.join(ROOT, "results", "paper", "summary.md"),
+                tmp_path / "results" / "paper" / "summary.md")
+    shutil.copy(os.path.join(ROOT, "results", "bench.md"), tmp_path / "results" / "bench.md")
+    return tmp_path
+
+
+def _run(folder) -> int:
+    return update_readme.main(["--readme", str(folder / "README.md"),
+                               "--paper", str(folder / "results" / "paper"),
+                               "--bench", str(folder / "results" / "bench.md")])
+
+
+def test_the_committed_results_give_the_committed_readme(copy):
+    assert _run(copy) == 0
+    with open(os.path.join(ROOT, "README.md")) as f:
+        assert (copy / "README.md").read_text() == f.read()
+
+
+def test_only_the_blocks_change(copy):
+    summary = copy / "results" / "paper" / "summary.md"
+    summary.write_text("# Heading\n\nNew paper text.\n")
+    (copy / "results" / "bench.md").write_text("New bench table.\n")
+    before = (copy / "README.md").read_text()
+    assert _run(copy) == 0
+    after = (copy / "README.md").read_text()
+    paper = after.split("<!-- paper-summary:begin -->\n")[1].split("<!-- paper-summary:end -->")[0]
+    assert paper == ("![Figure 6](results/paper/fig6.png)\n\n![Figure 7](results/paper/fig7.png)"
+                     "\n\nNew paper text.\n")
+    bench = after.split("<!-- bench:begin -->\n")[1].split("<!-- bench:end -->")[0]
+    assert bench == "New bench table.\n"
+    outside = [before.split("<!-- paper-summary:begin -->")[0],
+               before.split("<!-- paper-summary:end -->")[1].split("<!-- bench:begin -->")[0],
+               before.split("<!-- bench:end -->")[1]]
+    assert all(part in after for part in outside)
+
+
+def test_a_missing_source_leaves_its_block(copy):
+    os.remove(copy / "results" / "bench.md")
+    (copy / "results" / "paper" / "summary.md").write_text("# H\n\nOther.\n")
+    before = (copy / "README.md").read_text()
+    assert _run(copy) == 0
+    after = (copy / "README.md").read_text()
+    assert before.split("<!-- bench:begin -->")[1] == after.split("<!-- bench:begin -->")[1]
+    assert "Other." in after
+
+
+def test_no_readme_exits_2(tmp_path, capsys):
+    assert update_readme.main(["--readme", str(tmp_path / "nope.md")]) == 2
+    assert capsys.readouterr().err.count("\n") == 1
