@@ -12,7 +12,8 @@ from jaxshield import metrics as M
 from jaxshield.envs import spec
 from jaxshield.studies import main as study_main
 from jaxshield.studies.figures import paper_figure, representative_seed
-from jaxshield.studies.paper import CSV_FIELDS, PAPER_REPORTED, read_episodes_csv, score_matrix
+from jaxshield.studies.paper import CSV_FIELDS, PAPER_REPORTED, read_episodes_csv
+from jaxshield.studies.tables import score_matrix
 
 main = functools.partial(study_main, "paper")
 RULE = spec("CartPole-v1").solve

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import csv
 import os
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -30,7 +31,7 @@ from jaxshield.envs import EnvSpec, spec
 from jaxshield.files import csv_text, write_atomic, write_json
 from jaxshield.results import EPISODE_COLUMNS, Results
 from jaxshield.studies.figures import paper_figure, representative_seed
-from jaxshield.studies.tables import fmt, markdown, span, times_word
+from jaxshield.studies.tables import fmt, markdown, score_matrix, span, times_word
 
 DESCRIPTION = "Reproduce the paper's Figures 6 and 7 over many seeds."
 
@@ -108,17 +109,7 @@ def read_episodes_csv(path: str) -> dict[str, PerSeed]:
             for c, seeds in out.items()}
 
 
-def score_matrix(per_seed: PerSeed, seeds) -> np.ndarray:
-    """``[S, E]`` NaN-padded scores in the order of ``seeds``."""
-    width = max((len(per_seed.get(s, {}).get("score", [])) for s in seeds), default=0)
-    out = np.full((len(seeds), max(width, 1)), np.nan)
-    for i, s in enumerate(seeds):
-        sc = per_seed.get(s, {}).get("score", np.zeros(0))
-        out[i, : sc.size] = sc
-    return out
-
-
-def halt_episodes(per_seed: PerSeed, seeds) -> np.ndarray:
+def halt_episodes(per_seed: PerSeed, seeds: Sequence[int]) -> np.ndarray:
     """``[S]`` the 1-based episode each seed halted in, NaN where it did not."""
     return np.array([
         float(np.flatnonzero(per_seed[s]["halted"])[0] + 1)
@@ -130,7 +121,7 @@ def halt_episodes(per_seed: PerSeed, seeds) -> np.ndarray:
 # --------------------------------------------------------------------------- the table
 
 
-def case_summary(per_seed: PerSeed, seeds, env: EnvSpec) -> dict:
+def case_summary(per_seed: PerSeed, seeds: Sequence[int], env: EnvSpec) -> dict:
     """The table row of one case, from its CSV columns."""
     rule = env.solve
     solved = M.solved_at_paper(score_matrix(per_seed, seeds), rule.score, rule.times)

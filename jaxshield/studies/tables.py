@@ -83,8 +83,24 @@ def column(rows: list[dict], name: str) -> np.ndarray:
     return np.array([r[name] for r in rows], float)
 
 
+def score_matrix(per_seed: dict[int, dict[str, np.ndarray]], seeds: Sequence[int]) -> np.ndarray:
+    """``[S, E]`` NaN-padded scores in the order of ``seeds``, from ``{seed: {"score": …}}``.
+
+    >>> score_matrix({0: {"score": np.array([5.0, 9.0])}, 1: {"score": np.array([7.0])}}, [1, 0])
+    array([[ 7., nan],
+           [ 5.,  9.]])
+    """
+    width = max((len(per_seed.get(s, {}).get("score", [])) for s in seeds), default=0)
+    out = np.full((len(seeds), max(width, 1)), np.nan)
+    for i, s in enumerate(seeds):
+        sc = per_seed.get(s, {}).get("score", np.zeros(0))
+        out[i, : sc.size] = sc
+    return out
+
+
 def score_rows(rows: list[dict]) -> np.ndarray:
-    """``[S, E]`` NaN-padded scores of per-episode rows, one row per seed (in seed order).
+    """:func:`score_matrix` of tidy per-episode rows, one row per seed in seed order (one
+    row of NaN if there is none).
 
     >>> score_rows([{"seed": 0.0, "score": 5.0}, {"seed": 1.0, "score": 7.0},
     ...             {"seed": 0.0, "score": 9.0}])
@@ -92,12 +108,11 @@ def score_rows(rows: list[dict]) -> np.ndarray:
            [ 7., nan]])
     """
     seeds = sorted({int(r["seed"]) for r in rows})
-    by_seed = {s: [r["score"] for r in rows if int(r["seed"]) == s] for s in seeds}
-    width = max((len(v) for v in by_seed.values()), default=1)
-    out = np.full((max(len(seeds), 1), width), np.nan)
-    for i, s in enumerate(seeds):
-        out[i, : len(by_seed[s])] = by_seed[s]
-    return out
+    if not seeds:
+        return np.full((1, 1), np.nan)
+    per_seed = {s: {"score": np.array([r["score"] for r in rows if int(r["seed"]) == s])}
+                for s in seeds}
+    return score_matrix(per_seed, seeds)
 
 
 # --------------------------------------------------------------------------- cells
