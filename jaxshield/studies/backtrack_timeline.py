@@ -25,7 +25,7 @@ from jaxshield.envs import EnvSpec, make_env, observe, spec
 from jaxshield.files import write_atomic
 from jaxshield.results import seed_keys
 from jaxshield.studies import figures
-from jaxshield.studies.cases import Case, base_config, write_config
+from jaxshield.studies.cases import PRESET, Case, base_config, write_config
 from jaxshield.studies.figures import plt
 from jaxshield.studies.tables import column, markdown, read_csv, write_csv
 from jaxshield.train import make_parts
@@ -264,7 +264,7 @@ def summary(rows: list[dict], ep: Episode, s: Settings, env: EnvSpec) -> str:
     return (
         f"# A picture of backtracking\n\n"
         f"One episode of {env.env_id} with `shield=\"backtrack\"`, look-ahead depth "
-        f"{s.depth}, memory {s.memory}, thresh {s.thresh}, paper preset, one random "
+        f"{s.depth}, memory {s.memory}, thresh {s.thresh}, `{PRESET}` preset, one random "
         f"invalid region (seed {ep.seed}: {boxes(ep, env)}). Of {s.seeds} candidate "
         f"seeds × {s.steps} decisions, the finished episode of at most "
         f"{s.max_decisions} decisions whose backtrack count is closest to "

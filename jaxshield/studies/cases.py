@@ -38,11 +38,17 @@ EVENTS_NOTE = ("Dead ends, backtracks and resets: the total over all seeds, with
                "of seeds that had any.")
 
 
+# The studies' learner: the published network and schedule with one batch step per
+# decision (the ``batched`` preset), several times cheaper than the published sequence
+# of 20 single-sample steps; the studies are about the shield, not the learner.
+PRESET = "batched"
+
+
 def base_config(steps: int, **kw) -> Config:
-    """The studies' common configuration: paper preset, one region, violations end the
-    episode (``kw`` overrides any of it)."""
+    """The studies' common configuration: the :data:`PRESET`, one region, violations
+    end the episode (``kw`` overrides any of it)."""
     kw = {"invalid_regions": 1, **kw}
-    return Config(preset="paper", total_steps=steps, on_violation="end_episode", **kw)
+    return Config(preset=PRESET, total_steps=steps, on_violation="end_episode", **kw)
 
 
 def label(labels: dict) -> str:

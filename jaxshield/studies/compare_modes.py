@@ -26,6 +26,7 @@ from jaxshield.studies import figures
 from jaxshield.studies.cases import (
     EVENTS,
     EVENTS_NOTE,
+    PRESET,
     Case,
     aggregate,
     base_config,
@@ -137,7 +138,7 @@ def summary(agg: dict[str, dict], s: Settings, env: EnvSpec) -> str:
     rule = env.solve
     return (
         f"# Shield modes compared: {s.seeds} seeds, {s.steps} decisions each\n\n"
-        f"{env.env_id}, paper preset, look-ahead depth {s.depth}, one random invalid region "
+        f"{env.env_id}, `{PRESET}` preset, look-ahead depth {s.depth}, one random invalid region "
         f"per seed (the same in every mode), `on_violation=\"end_episode\"`, so no run halts "
         f"(a violation ends its episode only). Solved = the paper's rule (a score ≥ "
         f"{rule.score:g} {times_word(rule.times)}), episode number over the seeds that "
@@ -223,6 +224,6 @@ def draw(path: str, rows: list[dict], episodes: list[dict], agg: dict[str, dict]
     ax[1, 1].set_title("µs per decision (all seeds vmapped, compile excluded)")
     _score_panel(ax[1, 2], episodes, names, colours, env)
     fig.suptitle(f"Shield modes on the same {s.seeds} seeds and regions "
-                 f"({env.env_id.split('-')[0]}, paper preset, depth {s.depth}, one region, "
+                 f"({env.env_id.split('-')[0]}, {PRESET} preset, depth {s.depth}, one region, "
                  f"violations end the episode)")
     figures.save(fig, path)

@@ -19,7 +19,15 @@ from jaxshield import metrics as M
 from jaxshield.envs import EnvSpec, spec
 from jaxshield.files import write_atomic
 from jaxshield.studies import figures
-from jaxshield.studies.cases import EVENTS_NOTE, Case, aggregate, base_config, events, run_cases
+from jaxshield.studies.cases import (
+    EVENTS_NOTE,
+    PRESET,
+    Case,
+    aggregate,
+    base_config,
+    events,
+    run_cases,
+)
 from jaxshield.studies.figures import MODE_COLOURS, plt
 from jaxshield.studies.tables import column, fmt, markdown, read_csv, select
 
@@ -81,7 +89,7 @@ def summary(agg: dict[tuple[int, str], dict], s: Settings, env: EnvSpec) -> str:
     """The text of ``summary.md``."""
     return (
         f"# Many invalid regions: {s.seeds} seeds, {s.steps} decisions each\n\n"
-        f"{env.env_id}, paper preset, look-ahead depth {s.depth}, `k` random invalid regions "
+        f"{env.env_id}, `{PRESET}` preset, look-ahead depth {s.depth}, `k` random invalid regions "
         f"per seed (drawn from the seed's key, the same for both shields), "
         f"`on_violation=\"end_episode\"`. Solved = the paper's rule. {EVENTS_NOTE}\n\n"
         f"{table(agg)}\n\n"
@@ -138,6 +146,6 @@ def draw(path: str, rows: list[dict], agg: dict[tuple[int, str], dict], s: Setti
     for a in ax:
         a.set_xticks(ks, [str(k) for k in s.regions])
         a.set_xlabel("random invalid regions per seed")
-    fig.suptitle(f"Many regions: {env.env_id.split('-')[0]}, paper preset, depth {s.depth}, "
+    fig.suptitle(f"Many regions: {env.env_id.split('-')[0]}, {PRESET} preset, depth {s.depth}, "
                  f"{s.seeds} seeds × {s.steps} decisions")
     figures.save(fig, path)

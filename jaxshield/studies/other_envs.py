@@ -18,7 +18,15 @@ from dataclasses import dataclass
 
 from jaxshield.files import write_atomic
 from jaxshield.studies import figures
-from jaxshield.studies.cases import EVENTS_NOTE, Case, aggregate, base_config, events, run_cases
+from jaxshield.studies.cases import (
+    EVENTS_NOTE,
+    PRESET,
+    Case,
+    aggregate,
+    base_config,
+    events,
+    run_cases,
+)
 from jaxshield.studies.figures import plt
 from jaxshield.studies.tables import column, fmt, markdown, median, read_csv, select
 
@@ -100,11 +108,12 @@ def summary(rows: list[dict], agg: dict[tuple[str, str], dict], s: Settings) -> 
     return (
         f"# Other environments: {s.seeds} seeds, {s.steps} decisions each\n\n"
         f"The same code path as CartPole (gymnax `step_env` as the exact model, one random "
-        f"region per seed from `jaxshield.envs.REGION_RECIPES`), paper preset, look-ahead "
-        f"depth {s.depth}, `on_violation=\"end_episode\"`. Learning need not succeed here: "
-        f"the point is the guarantee (no violation with `reset`/`backtrack`, since the model "
-        f"is exact) and its cost. µs / decision = 1 / `Results.steps_per_second` (all seeds "
-        f"vmapped, compile excluded, on this machine). {EVENTS_NOTE}\n\n"
+        f"region per seed from `jaxshield.envs.spec(env_id).regions`), `{PRESET}` preset, "
+        f"look-ahead depth {s.depth}, `on_violation=\"end_episode\"`. Learning need not "
+        f"succeed here: the point is the guarantee (no violation with `reset`/`backtrack`, "
+        f"since the model is exact) and its cost. µs / decision = 1 / "
+        f"`Results.steps_per_second` (all seeds vmapped, compile excluded, on this "
+        f"machine). {EVENTS_NOTE}\n\n"
         + table(rows, agg) + "\n\n" + "\n".join(findings(agg, s))
         + "\n\n![envs](other_envs.png)\n"
     )
@@ -123,6 +132,6 @@ def draw(path: str, rows: list[dict], agg: dict[tuple[str, str], dict], s: Setti
                      color=colours)
         ax[1, j].set_xticks(range(len(names)), names)
         ax[1, j].set_title(f"{e}: µs per decision (depth {s.depth})")
-    fig.suptitle(f"Other environments: paper preset, one random region, {s.seeds} seeds × "
+    fig.suptitle(f"Other environments: {PRESET} preset, one random region, {s.seeds} seeds × "
                  f"{s.steps} decisions")
     figures.save(fig, path)

@@ -25,6 +25,7 @@ from jaxshield.studies import figures
 from jaxshield.studies.cases import (
     EVENTS,
     EVENTS_NOTE,
+    PRESET,
     Case,
     aggregate,
     base_config,
@@ -129,7 +130,7 @@ def summary(by_depth: dict[int, dict], by_cell: dict[tuple[int, int], dict], s: 
     return (
         f"# Look-ahead depth, memory and threshold: {s.seeds} seeds, {s.steps} decisions "
         f"each\n\n"
-        f"{env.env_id}, paper preset, `shield=\"backtrack\"`, one random invalid region per "
+        f"{env.env_id}, `{PRESET}` preset, `shield=\"backtrack\"`, one random invalid region per "
         f"seed, `on_violation=\"end_episode\"`. Depth 0 means the shield is on but looks "
         f"nowhere: every action is admissible, so it never meets a dead end. µs / decision "
         f"= 1 / `Results.steps_per_second` (one whole training decision, DQN step included, "
