@@ -392,37 +392,43 @@ def _filled_replay(trs, capacity):
 
 @pytest.mark.parametrize("preset", ["paper", "tuned"])
 def test_one_gradient_step_is_todays_step_bit_for_bit(preset, transitions):
+    """Per seed and under ``vmap`` over seeds (as training runs), six chained calls."""
     h = PRESET_HYPER[preset]
     assert h.gradient_steps == 1 and not h.sample_distinct and h.optimizer == "adam"
     has_target = h.target_every > 0
     net = QNetwork(hidden=h.hidden, num_actions=2)
-    params = net.init(jax.random.key(5), jnp.zeros(4))
-    target = net.init(jax.random.key(6), jnp.zeros(4))
     replay = _filled_replay(transitions, 1024)
     old_tx, new_tx = _todays_optimizer(h, 300), make_optimizer(h, 300)
 
-    @jax.jit
-    def today(params, opt_state, key):
+    def today(params, opt_state, target, key):
         batch = ring.sample(replay, key, h.batch_size)
         tgt = target if has_target else jax.lax.stop_gradient(params)
         loss, grads = jax.value_and_grad(lambda p: td_loss(net.apply, h, p, tgt, batch))(params)
         updates, opt_state = old_tx.update(grads, opt_state, params)
         return optax.apply_updates(params, updates), opt_state, loss
 
-    @jax.jit
-    def new(params, opt_state, key):
+    def new(params, opt_state, target, key):
         batches = sample_batches(h, replay, key)
         return fit_sequence(net.apply, h, new_tx, params, opt_state,
                             target if has_target else None, batches)
 
-    a = b = (params, old_tx.init(params))
-    for i in range(6):
-        key = jax.random.key(100 + i)
-        *a, loss_a = today(*a, key)
-        *b, loss_b = new(*b, key)
-        assert float(loss_a) == float(loss_b)
-        for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b), strict=True):
-            np.testing.assert_array_equal(x, y)
+    init = lambda k: net.init(k, jnp.zeros(4))
+    for batched in (False, True):
+        wrap = (lambda f: jax.jit(jax.vmap(f))) if batched else jax.jit
+        seeds = jax.random.split(jax.random.key(5), 3)
+        params = jax.vmap(init)(seeds) if batched else init(seeds[0])
+        target = jax.tree.map(lambda x: x * 0.5, params)
+        opt_state = (jax.vmap(old_tx.init) if batched else old_tx.init)(params)
+        f_today, f_new = wrap(today), wrap(new)
+        a = b = (params, opt_state)
+        for i in range(6):
+            key = jax.random.key(100 + i)
+            key = jax.random.split(key, 3) if batched else key
+            *a, loss_a = f_today(*a, target, key)
+            *b, loss_b = f_new(*b, target, key)
+            np.testing.assert_array_equal(loss_a, loss_b)
+            for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b), strict=True):
+                np.testing.assert_array_equal(x, y)
 
 
 def test_sequence_is_the_chain_of_single_steps(transitions):
