@@ -183,6 +183,7 @@ class EnvSpec:
         return self.states(env, params, u)
 
 
+# One literal per environment: the entries share their shape by design (they are data).
 # CartPole: boxes over the pole angle (and its rate) close enough to upright that an
 # unshielded learner falls through them in its first episodes; start states are
 # uniform in [-0.05, 0.05]^4. Acrobot: a band of the first link's angular velocity.

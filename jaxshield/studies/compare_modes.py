@@ -49,6 +49,9 @@ from jaxshield.studies.tables import (
 DESCRIPTION = "Shield modes none, mask, reset and backtrack on the same seeds and regions."
 
 
+# Every study module has the same interface (Settings, DEFAULT, QUICK, cases, run,
+# report) and imports: the registry in jaxshield.studies relies on it, so the shape of
+# these lines repeats across the study modules on purpose.
 @dataclass(frozen=True)
 class Settings:
     """compare_modes: every shield mode on the same seeds and regions."""

@@ -34,6 +34,9 @@ from jaxshield.studies.tables import column, fmt, markdown, read_csv, select
 DESCRIPTION = "k random invalid regions per seed, unshielded and shielded."
 
 
+# Every study module has the same interface (Settings, DEFAULT, QUICK, cases, run,
+# report) and imports: the registry in jaxshield.studies relies on it, so the shape of
+# these lines repeats across the study modules on purpose.
 @dataclass(frozen=True)
 class Settings:
     """many_regions: k random invalid regions per seed, unshielded and shielded."""

@@ -33,6 +33,9 @@ from jaxshield.studies.tables import column, fmt, markdown, median, read_csv, se
 DESCRIPTION = "The shield's guarantee and cost on Acrobot-v1 and MountainCar-v0."
 
 
+# Every study module has the same interface (Settings, DEFAULT, QUICK, cases, run,
+# report) and imports: the registry in jaxshield.studies relies on it, so the shape of
+# these lines repeats across the study modules on purpose.
 @dataclass(frozen=True)
 class Settings:
     """other_envs: Acrobot and MountainCar through the same code path."""

@@ -40,6 +40,9 @@ DESCRIPTION = "Look-ahead depth (cost against 2^(n+1)), then memory and threshol
 COLOUR = "#d62728"
 
 
+# Every study module has the same interface (Settings, DEFAULT, QUICK, cases, run,
+# report) and imports: the registry in jaxshield.studies relies on it, so the shape of
+# these lines repeats across the study modules on purpose.
 @dataclass(frozen=True)
 class Settings:
     """sweep_depth: look-ahead depth, then a memory × thresh grid at a fixed depth."""
