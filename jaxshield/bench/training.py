@@ -25,6 +25,7 @@ replay sample). All run as a ``lax.scan`` of many steps so that dispatch is not 
 from __future__ import annotations
 
 import argparse
+import math
 import os
 import platform
 import statistics
@@ -190,6 +191,91 @@ def markdown(rows: list[dict], learn: list[dict], depths) -> str:
                      f"{r['learn_fixed_batch_us']:.1f} | {r['floor_us']:.1f} | "
                      f"{r['ratio']:.2f}× |")
     return "\n".join(lines)
+
+
+# A plain DQN with PureJaxRL's CartPole hyperparameters: 120-84 MLP, batch 128, lr 2.5e-4,
+# buffer 10 000, learning from 10 000 transitions, one update every 10 steps, a target
+# copy every 500, ε linear from 1 to 0.05 over half the run, γ = 0.99, MSE.
+def plain_config(steps: int) -> Config:
+    """The unshielded loop with the plain DQN's hyperparameters (same learner)."""
+    return Config(preset="tuned", shield="none", total_steps=steps, hidden=(120, 84),
+                  batch_size=128, lr=2.5e-4, lr_end=2.5e-4, buffer_size=10_000,
+                  learning_starts=10_000, train_every=10, target_every=500, double=False,
+                  loss="mse", max_grad_norm=math.inf, gamma=0.99, eps_schedule="linear",
+                  eps_start=1.0, eps_end=0.05, eps_steps=max(steps // 2, 1))
+
+
+def plain_dqn(cfg: Config):
+    """``(init(key) -> carry, advance(carry, t0, steps))``: a bare DQN scan, written the
+    way a plain JAX DQN is (gymnax's auto-resetting ``step``, one replay push, ε-greedy,
+    a learning step under ``lax.cond`` every ``train_every``, a target copy): the floor
+    for the shield-free training loop. Same network, optimiser, sampling and loss."""
+    loop = make_loop(cfg)
+    h, env, env_params, net, tx = loop.h, loop.env, loop.env_params, loop.net, loop.tx
+
+    def init(key):
+        runner = init_runner(loop, key)
+        obs = env.get_obs(runner.env_state, env_params)
+        return (runner.params, runner.params, runner.opt_state, runner.env_state, obs,
+                runner.replay, runner.key)
+
+    def step(carry, t):
+        params, target, opt, state, obs, replay, key = carry
+        k_eps, k_act, k_env, k_learn = jax.random.split(jax.random.fold_in(key, t), 4)
+        eps = h.eps_start + jnp.minimum(t / h.eps_steps, 1.0) * (h.eps_end - h.eps_start)
+        a = jnp.where(jax.random.uniform(k_eps) < eps,
+                      jax.random.randint(k_act, (), 0, loop.num_actions),
+                      jnp.argmax(net.apply(params, obs))).astype(jnp.int32)
+        next_obs, state, r, done, _, _ = env.step(k_env, state, a, env_params)
+        replay = ring.push(replay, Transition(obs=obs, action=a, reward=r, next_obs=next_obs,
+                                              done=done))
+
+        def learned():  # on the schedule (t is shared by the seeds, so this is a cond)
+            batch = jax.tree.map(lambda x: x[None], ring.sample(replay, k_learn, h.batch_size))
+            p, o, _ = fit_sequence(net.apply, h, tx, params, opt, target, batch)
+            ready = replay.size >= h.learning_starts  # per seed: a select under vmap
+            return jax.tree.map(lambda a, b: jnp.where(ready, a, b), (p, o), (params, opt))
+
+        params, opt = jax.lax.cond(t % h.train_every == 0, learned, lambda: (params, opt))
+        target = jax.tree.map(lambda p, q: jnp.where(t % h.target_every == 0, p, q), params,
+                              target)
+        return (params, target, opt, state, next_obs, replay, key), r
+
+    def advance(carry, t0, steps: int):
+        return jax.lax.scan(step, carry, t0 + jnp.arange(steps, dtype=jnp.int32))
+
+    return init, advance
+
+
+def bench_plain(seeds=(1, 8, 32), steps: int = 2000, repeats: int = 3,
+                warm: int = 10_000) -> list[dict]:
+    """Decisions per second of the shield-free loop against :func:`plain_dqn`, seeds
+    vmapped, both past ``warm`` decisions (learning has started), runs alternating."""
+    cfg = plain_config(warm + steps * (repeats + 2))
+    init, advance = plain_dqn(cfg)
+    rows = []
+    for n in seeds:
+        keys = seed_keys(np.arange(n))
+        plain_fn = jax.jit(jax.vmap(advance, in_axes=(0, None, None)), static_argnums=2,
+                           donate_argnums=0)
+        carry, _ = plain_fn(jax.jit(jax.vmap(init))(keys), np.int32(0), warm)
+        ours = _Chunk(cfg, n, steps)
+        ours.runner, _ = jax.jit(jax.vmap(make_parts(cfg).advance, in_axes=(0, None, None)),
+                                 static_argnums=1)(ours.runner, warm, np.int32(ours.clock))
+        ours.clock += warm
+        t_plain, t_ours, t0 = [], [], warm
+        for _ in range(repeats):
+            start = time.perf_counter()
+            carry, r = plain_fn(carry, np.int32(t0), steps)
+            jax.block_until_ready(r)
+            t_plain.append(time.perf_counter() - start)
+            t0 += steps
+            t_ours.append(_timed(ours))
+        rows.append({"seeds": n, "plain_per_second": n * steps / statistics.median(t_plain),
+                     "ours_per_second": n * steps / statistics.median(t_ours),
+                     "ratio": statistics.median(p / o for p, o in zip(t_plain, t_ours,
+                                                                        strict=True))})
+    return rows
 
 
 def training_report(presets=("paper", "tuned"), seeds=(1, 8, 32), steps: int = 1000,
