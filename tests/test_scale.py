@@ -27,7 +27,8 @@ SRC = textwrap.dedent("""
     assert lay.local_seeds.tolist() == [7, 1, 4, 9, 2]
     # Learning from the first decisions on: the per-decision TD loss exposes any
     # last-bit difference in the parameters at once, long before an action flips.
-    cfg = js.Config(shield="backtrack", depth=2, invalid_regions=1, total_steps=600,
+    cfg = js.Config(preset="batched", shield="backtrack", depth=2, invalid_regions=1,
+                    total_steps=600,
                     learning_starts=20)
     seeds = [0, 3, 5]  # not a multiple of the device count
     # Record where the blocks of every call ran: one block per device.

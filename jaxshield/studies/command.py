@@ -40,6 +40,9 @@ def parser(study: Study, prog: str | None = None) -> Parser:
     p.add_argument("--out", default=f"results/{study.name}", help="output folder")
     p.add_argument("--quick", action="store_true",
                    help=f"tiny run: {q.seeds} seeds × {q.steps} decisions")
+    p.add_argument("--cpu-devices", type=positive_int, metavar="N", default=None,
+                   help="split the CPU into N devices and lay the seeds over them (the "
+                        "same results, one compilation per device; default: one device)")
     return p
 
 
@@ -63,6 +66,10 @@ def main(study: Study, argv: list[str] | None = None, prog: str | None = None) -
     except UsageError as e:  # one line, exit status 2
         sys.stderr.write(f"{e}\n")
         return 2
+    if args.cpu_devices is not None:  # before anything starts JAX's backend
+        import jax
+
+        jax.config.update("jax_num_cpu_devices", args.cpu_devices)
     start = time.perf_counter()
     result = study.run(args.out, s)
     print(result["text"])
