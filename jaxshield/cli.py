@@ -30,6 +30,7 @@ from jaxshield.args import (
     str_list,
     writable_folder,
 )
+from jaxshield.bench import DEFAULT_OUT
 from jaxshield.config import PRESETS, VIOLATION_MODES, Config
 from jaxshield.envs import SUPPORTED_ENVS
 from jaxshield.files import csv_text, write_atomic, written_by_us
@@ -297,7 +298,7 @@ def parser() -> argparse.ArgumentParser:
     sub.add_parser("reproduce", help="reproduce the paper's figures (see --help)",
                    add_help=False)
     b = sub.add_parser("bench", help="benchmarks: look-ahead cost, training speed, scaling")
-    b.add_argument("--out", default="results/bench.json", help="results JSON (Markdown beside it)")
+    b.add_argument("--out", default=DEFAULT_OUT, help="results JSON (Markdown beside it)")
     b.add_argument("--quick", action="store_true", help="fewer depths, seeds and repeats")
     return p
 

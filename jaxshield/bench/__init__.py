@@ -24,6 +24,7 @@ import time
 import jax
 
 from jaxshield.config import Config
+from jaxshield.files import write_atomic, write_json
 from jaxshield.results import run
 
 DEFAULT_OUT = "results/bench.json"
@@ -108,6 +109,14 @@ def main(args) -> int:
         presets=("paper",) if quick else ("paper", "tuned"),
         seeds=(1, 8) if quick else (1, 8, 32), steps=300 if quick else 1000,
         depths=depths, repeats=1 if quick else 3)
+    print("learners …", flush=True)
+    report["learners"] = training.bench_learners(
+        seeds=(1, 8) if quick else (1, 8, 32), steps=200 if quick else 1000,
+        repeats=1 if quick else 3)
+    print("the loop against a plain DQN …", flush=True)
+    report["plain"] = training.bench_plain(
+        seeds=(1, 8) if quick else (1, 8, 32), steps=500 if quick else 2000,
+        repeats=1 if quick else 3, warm=1000 if quick else 10_000)
     print("seeds per minute …", flush=True)
     sweep_steps = 500 if quick else 2_000
     report["seeds_per_minute"] = seeds_per_minute((1, 8) if quick else (1, 8, 32, 128),
@@ -126,6 +135,22 @@ def main(args) -> int:
           "", "Training, decisions per second (shield `backtrack`, one region per seed; in "
           "brackets the cost against the unshielded run):", "",
           training.markdown(report["training"], report["learn"], depths),
+          "", "The published learner (`paper`: 20 sequential single-sample steps per "
+          "decision) against one batch step (`batched`), unshielded, decisions per second "
+          "over all seeds:", "",
+          _table(report["learners"], [
+              ("seeds", "seeds", "d"), ("paper_per_second", "paper / s", ",.0f"),
+              ("batched_per_second", "batched / s", ",.0f"),
+              ("ratio", "paper time / batched time", ".2f")]),
+          "", "The shield-free loop (`shield=\"none\"`) against a plain DQN scan written "
+          "in the bench, both with PureJaxRL's CartPole hyperparameters (120-84 MLP, batch "
+          "128, lr 2.5e-4, buffer 10 000, learning from 10 000, an update every 10 steps, a "
+          "target copy every 500), past the first 10 000 decisions; a ratio above 1 means "
+          "the loop is faster:", "",
+          _table(report["plain"], [
+              ("seeds", "seeds", "d"), ("plain_per_second", "plain DQN / s", ",.0f"),
+              ("ours_per_second", "jaxshield, shield none / s", ",.0f"),
+              ("ratio", "plain time / jaxshield time", ".2f")]),
           "", f"Seeds per minute of a sweep (backtrack, depth 4, one region, {sweep_steps} "
           "decisions per seed):", "",
           _table(report["seeds_per_minute"], [
@@ -137,14 +162,9 @@ def main(args) -> int:
               ("devices", "devices", "d"), ("decisions_per_second", "decisions / s", ",.0f"),
               ("speedup", "speed-up", ".2f"), ("compile_s", "compile s", ".1f")])]
     out = args.out
-    os.makedirs(os.path.dirname(os.path.abspath(out)), exist_ok=True)
-    with open(out + ".tmp", "w") as f:
-        json.dump(report, f, indent=2, default=float)
-    os.replace(out + ".tmp", out)
+    write_json(out, report, indent=2, default=float)
     md_path = os.path.splitext(out)[0] + ".md"
-    with open(md_path + ".tmp", "w") as f:
-        f.write("\n".join(md) + "\n")
-    os.replace(md_path + ".tmp", md_path)
+    write_atomic(md_path, "\n".join(md) + "\n")
     print("\n".join(md))
     print(f"\nwrote {out} and {md_path} in {report['wall_s']:.0f} s")
     return 0

@@ -258,12 +258,14 @@ def bench_plain(seeds=(1, 8, 32), steps: int = 2000, repeats: int = 3,
         keys = seed_keys(np.arange(n))
         plain_fn = jax.jit(jax.vmap(advance, in_axes=(0, None, None)), static_argnums=2,
                            donate_argnums=0)
-        carry, _ = plain_fn(jax.jit(jax.vmap(init))(keys), np.int32(0), warm)
-        ours = _Chunk(cfg, n, steps)
-        ours.runner, _ = jax.jit(jax.vmap(make_parts(cfg).advance, in_axes=(0, None, None)),
-                                 static_argnums=1)(ours.runner, warm, np.int32(ours.clock))
-        ours.clock += warm
-        t_plain, t_ours, t0 = [], [], warm
+        carry, t0 = jax.jit(jax.vmap(init))(keys), 0
+        ours = _Chunk(cfg, n, steps)  # compiled, and one chunk run
+        while t0 < warm:  # the same chunk length throughout: nothing timed compiles
+            carry, _ = plain_fn(carry, np.int32(t0), steps)
+            t0 += steps
+            if ours.clock < warm:
+                ours()
+        t_plain, t_ours = [], []
         for _ in range(repeats):
             start = time.perf_counter()
             carry, r = plain_fn(carry, np.int32(t0), steps)
@@ -275,6 +277,27 @@ def bench_plain(seeds=(1, 8, 32), steps: int = 2000, repeats: int = 3,
                      "ours_per_second": n * steps / statistics.median(t_ours),
                      "ratio": statistics.median(p / o for p, o in zip(t_plain, t_ours,
                                                                         strict=True))})
+    return rows
+
+
+def bench_learners(seeds=(1, 8, 32), steps: int = 1000, repeats: int = 3,
+                   presets=("paper", "batched")) -> list[dict]:
+    """Decisions per second of the unshielded loop with each learner (the published
+    sequence of 20 single-sample steps, one batch step), runs alternating; ``ratio`` is
+    the first preset's time over the second's (median over repeats)."""
+    rows = []
+    for n in seeds:
+        chunks = [_Chunk(Config(preset=p, shield="none", invalid_regions=1,
+                                total_steps=steps * (repeats + 2)), n, steps)
+                  for p in presets]
+        times = [[], []]
+        for _ in range(repeats):
+            for i, chunk in enumerate(chunks):
+                times[i].append(_timed(chunk))
+        rows.append({"seeds": n, **{f"{p}_per_second": n * steps / statistics.median(t)
+                                    for p, t in zip(presets, times, strict=True)},
+                     "ratio": statistics.median(a / b for a, b in zip(*times, strict=True)),
+                     "compile_s": [c.compile_s for c in chunks]})
     return rows
 
 
