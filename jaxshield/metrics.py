@@ -14,6 +14,9 @@ array([[1., 2.]])
 
 from __future__ import annotations
 
+import math
+from typing import NamedTuple
+
 import numpy as np
 
 
@@ -117,3 +120,99 @@ def spread(values: np.ndarray) -> dict:
     q25, med, q75 = np.quantile(finite, [0.25, 0.5, 0.75])
     return {"median": float(med), "q25": float(q25), "q75": float(q75),
             "ci_low": lo, "ci_high": hi, "n": int(finite.size)}
+
+
+# --------------------------------------------------------------------------- comparisons
+
+
+def missing_last(values: np.ndarray) -> np.ndarray:
+    """NaN (a seed that never solved, never halted, …) as ``+inf``: above every finite
+    value, and tied with every other missing one.
+
+    >>> missing_last(np.array([3.0, np.nan]))
+    array([ 3., inf])
+    """
+    v = np.asarray(values, float)
+    return np.where(np.isnan(v), np.inf, v)
+
+
+def midranks(values: np.ndarray) -> np.ndarray:
+    """1-based ranks of ``values`` (1-D, no NaN), tied values sharing their mean rank.
+
+    >>> midranks(np.array([10.0, 20.0, 10.0, np.inf, np.inf]))
+    array([1.5, 3. , 1.5, 4.5, 4.5])
+    """
+    v = np.asarray(values, float).ravel()
+    if np.isnan(v).any():
+        raise ValueError("midranks: NaN has no rank (map missing values first, e.g. "
+                         "missing_last)")
+    _, inverse, counts = np.unique(v, return_inverse=True, return_counts=True)
+    upper = np.cumsum(counts)  # rank of the last member of each group of ties
+    return (upper - (counts - 1) / 2.0)[inverse]
+
+
+class MannWhitney(NamedTuple):
+    """A two-sided Mann–Whitney U test of ``x`` against ``y`` (:func:`mann_whitney_u`)."""
+
+    u: float  # U of x: #pairs with x > y, plus half the tied pairs
+    u_y: float  # U of y = n_x n_y - u
+    z: float  # continuity-corrected standard score of u (0 when there is no spread)
+    p: float  # two-sided p-value of the normal approximation
+    sd: float  # standard deviation of U under the null, ties corrected
+    n_x: int
+    n_y: int
+    effect: float  # u / (n_x n_y) = P(X > Y) + P(X = Y) / 2 (NaN with an empty sample)
+
+
+def mann_whitney_u(x: np.ndarray, y: np.ndarray) -> MannWhitney:
+    """Two-sided Mann–Whitney U test, normal approximation with tie and continuity
+    corrections (as ``scipy.stats.mannwhitneyu(..., method="asymptotic")``).
+
+    ``U_x = R_x - n_x (n_x + 1) / 2`` from the midranks of the pooled sample; under the
+    null its mean is ``n_x n_y / 2`` and its variance ``n_x n_y / 12 · ((n + 1) -
+    Σ(t³ - t) / (n (n - 1)))`` over the groups of ``t`` tied values. ``z = (|U_x - mean|
+    - 1/2) / sd`` (not below 0, with the sign of ``U_x - mean``) and ``p = P(|Z| ≥ |z|)``.
+    When every value is tied there is no spread: ``z = 0``, ``p = 1``. Values may be
+    ``±inf`` (ranked as values, ties included) but not NaN: say what a missing value
+    is, e.g. with :func:`missing_last`.
+
+    >>> r = mann_whitney_u(np.array([1.0, 2.0, 3.0]), np.array([4.0, 5.0, np.inf]))
+    >>> r.u, r.u_y, round(r.p, 4)
+    (0.0, 9.0, 0.0809)
+    """
+    x = np.asarray(x, float).ravel()
+    y = np.asarray(y, float).ravel()
+    nx, ny = x.size, y.size
+    if nx == 0 or ny == 0:
+        return MannWhitney(math.nan, math.nan, math.nan, math.nan, math.nan, nx, ny, math.nan)
+    pooled = np.concatenate([x, y])
+    ranks = midranks(pooled)
+    u = float(ranks[:nx].sum() - nx * (nx + 1) / 2.0)
+    n = nx + ny
+    _, counts = np.unique(pooled, return_counts=True)
+    ties = float(np.sum(counts.astype(float) ** 3 - counts))
+    var = nx * ny / 12.0 * ((n + 1) - ties / (n * (n - 1))) if n > 1 else 0.0
+    mean = nx * ny / 2.0
+    if var <= 0:
+        z, p = 0.0, 1.0
+    else:
+        d = u - mean
+        z = math.copysign(max(abs(d) - 0.5, 0.0), d) / math.sqrt(var)
+        p = min(1.0, math.erfc(abs(z) / math.sqrt(2.0)))
+    return MannWhitney(u, float(nx * ny - u), z, p, math.sqrt(max(var, 0.0)), nx, ny,
+                       u / (nx * ny))
+
+
+def percentile_of(value: float, sample: np.ndarray) -> float:
+    """Where ``value`` falls in ``sample``, in percent: the share of the sample below it
+    plus half the share equal to it (the mid-rank rule, so the median of a sample with
+    an odd size is at 50). NaN in ``sample`` counts as ``+inf`` (:func:`missing_last`):
+    above every finite value. NaN for an empty sample or a NaN value.
+
+    >>> percentile_of(20.0, np.array([10.0, 20.0, 30.0, np.nan]))
+    37.5
+    """
+    v = missing_last(sample).ravel()
+    if v.size == 0 or math.isnan(value):
+        return math.nan
+    return float(100.0 * (np.sum(v < value) + 0.5 * np.sum(v == value)) / v.size)

@@ -1,5 +1,8 @@
 """Per-decision -> per-episode arrays, solve times and spreads, on hand-computed arrays."""
 
+import itertools
+import math
+
 import numpy as np
 import pytest
 
@@ -113,3 +116,121 @@ def test_sums_and_ends_agree_on_random_episodes(seed):
         np.testing.assert_array_equal(sums[s, : cut.size], want_sums)
         np.testing.assert_array_equal(ends[s, : cut.size], values[s, cut])
         assert np.isnan(sums[s, cut.size:]).all() and np.isnan(ends[s, cut.size:]).all()
+
+
+# --------------------------------------------------------------------------- comparisons
+
+
+def _pairs_u(x, y) -> float:
+    """U of x by brute force: pairs with x > y, plus half the ties."""
+    x, y = np.asarray(x, float)[:, None], np.asarray(y, float)[None, :]
+    return float(np.sum(x > y) + 0.5 * np.sum(x == y))
+
+
+def _permutation_us(x, y) -> np.ndarray:
+    """U of every way of splitting the pooled sample into groups of len(x) and len(y)."""
+    pooled = np.concatenate([x, y]).astype(float)
+    picks = np.array(list(itertools.combinations(range(pooled.size), len(x))))
+    out = np.empty(len(picks))
+    for i, pick in enumerate(picks):
+        mask = np.zeros(pooled.size, bool)
+        mask[pick] = True
+        out[i] = _pairs_u(pooled[mask], pooled[~mask])
+    return out
+
+
+def test_midranks_share_ties_and_refuse_nan():
+    np.testing.assert_array_equal(M.midranks(np.array([3.0, 1.0, 3.0, 2.0])), [3.5, 1, 3.5, 2])
+    np.testing.assert_array_equal(M.midranks(np.array([np.inf, 5.0, np.inf])), [2.5, 1, 2.5])
+    with pytest.raises(ValueError, match="NaN"):
+        M.midranks(np.array([1.0, NAN]))
+    np.testing.assert_array_equal(M.missing_last(np.array([NAN, 2.0])), [np.inf, 2.0])
+
+
+def test_mann_whitney_u_hand_computed_without_ties():
+    # x entirely below y: U_x = 0, U_y = 9; mean 4.5, var = 3·3/12 · 7 = 5.25.
+    r = M.mann_whitney_u(np.array([1.0, 2.0, 3.0]), np.array([4.0, 5.0, 6.0]))
+    assert (r.u, r.u_y, r.n_x, r.n_y) == (0.0, 9.0, 3, 3)
+    z = -(4.5 - 0.5) / math.sqrt(5.25)
+    assert r.sd == pytest.approx(math.sqrt(5.25))
+    assert r.z == pytest.approx(z)
+    assert r.p == pytest.approx(math.erfc(abs(z) / math.sqrt(2)))
+    assert r.p == pytest.approx(0.0809, abs=1e-4)
+    assert r.effect == 0.0
+    # The test is symmetric: swapping the samples swaps U and the sign of z, not p.
+    s = M.mann_whitney_u(np.array([4.0, 5.0, 6.0]), np.array([1.0, 2.0, 3.0]))
+    assert (s.u, s.u_y, s.z, s.p) == (9.0, 0.0, pytest.approx(-z), pytest.approx(r.p))
+
+
+def test_mann_whitney_u_hand_computed_with_ties():
+    # Pooled [1, 2, 2 | 2, 3]: ranks 1, 3, 3 | 3, 5, so R_x = 7 and U_x = 7 - 6 = 1
+    # (pairs: 1 < 2, 1 < 3, and each x = 2 ties the y = 2 once: 2 · 1/2).
+    # mean 3; one group of three ties: var = 6/12 · (6 - 24 / 20) = 2.4.
+    r = M.mann_whitney_u(np.array([1.0, 2.0, 2.0]), np.array([2.0, 3.0]))
+    assert r.u == 1.0 and r.u_y == 5.0
+    assert r.sd == pytest.approx(math.sqrt(2.4))
+    z = -(2.0 - 0.5) / math.sqrt(2.4)
+    assert r.z == pytest.approx(z) and r.p == pytest.approx(math.erfc(-z / math.sqrt(2)))
+    # Unsolved seeds as +inf ties, [3, inf] vs [inf, inf], by pairs: 3 < inf twice (0),
+    # inf = inf twice (1/2 each), so U_x = 1.
+    r = M.mann_whitney_u(np.array([3.0, np.inf]), np.array([np.inf, np.inf]))
+    assert r.u == 1.0 and r.u_y == 3.0
+
+
+def test_mann_whitney_u_degenerate_samples():
+    r = M.mann_whitney_u(np.full(4, np.inf), np.full(3, np.inf))  # every seed unsolved
+    assert (r.u, r.z, r.p, r.sd) == (6.0, 0.0, 1.0, 0.0)
+    r = M.mann_whitney_u(np.array([1.0, 2.0]), np.array([1.5]))  # |U - mean| < 1/2: z = 0
+    assert r.u == 1.0 and r.z == 0.0 and r.p == 1.0
+    empty = M.mann_whitney_u(np.zeros(0), np.array([1.0]))
+    assert empty.n_x == 0 and np.isnan(empty.p) and np.isnan(empty.u)
+    with pytest.raises(ValueError, match="NaN"):
+        M.mann_whitney_u(np.array([NAN, 1.0]), np.array([2.0]))
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_mann_whitney_u_against_the_exact_permutation_distribution(seed):
+    rng = np.random.default_rng(seed)
+    nx, ny = rng.integers(2, 7, 2)
+    x = rng.integers(0, 4, nx).astype(float)  # few values: many ties
+    y = rng.integers(1, 5, ny).astype(float)
+    x[rng.random(nx) < 0.25] = np.inf  # unsolved seeds, tied at +inf
+    y[rng.random(ny) < 0.25] = np.inf
+    r = M.mann_whitney_u(x, y)
+    assert r.u == _pairs_u(x, y) and r.u + r.u_y == nx * ny
+    assert r.effect == pytest.approx(r.u / (nx * ny))
+    us = _permutation_us(x, y)
+    # The null mean and the tie-corrected variance are exactly the permutation ones.
+    assert us.mean() == pytest.approx(nx * ny / 2)
+    assert us.std() == pytest.approx(r.sd, abs=1e-9)
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_mann_whitney_p_is_close_to_the_exact_p_on_larger_samples(seed):
+    rng = np.random.default_rng(100 + seed)
+    x = rng.integers(0, 15, 10).astype(float)
+    y = (rng.integers(0, 15, 10) + rng.integers(0, 6)).astype(float)
+    x[rng.random(10) < 0.2] = np.inf
+    y[rng.random(10) < 0.2] = np.inf
+    pooled = np.concatenate([x, y])
+    ranks = M.midranks(pooled)  # U of a split = its rank sum - n_x (n_x + 1) / 2
+    picks = np.array(list(itertools.combinations(range(20), 10)))
+    us = ranks[picks].sum(axis=1) - 55
+    r = M.mann_whitney_u(x, y)
+    exact = np.mean(np.abs(us - 50) >= abs(r.u - 50) - 1e-9)  # two-sided, exact
+    assert r.p == pytest.approx(exact, abs=0.02)
+
+
+def test_percentile_of_uses_mid_ranks_and_ranks_missing_last():
+    sample = np.array([10.0, 20.0, 30.0, 40.0])
+    assert M.percentile_of(5.0, sample) == 0.0
+    assert M.percentile_of(45.0, sample) == 100.0
+    assert M.percentile_of(20.0, sample) == 37.5  # one below, one equal: (1 + 1/2) / 4
+    assert M.percentile_of(25.0, sample) == 50.0
+    assert M.percentile_of(20.0, np.array([20.0, 20.0])) == 50.0
+    # A seed that never solved (NaN) is above every finite value ...
+    assert M.percentile_of(1000.0, np.array([10.0, NAN])) == 50.0
+    # ... and ties a value of +inf (a paper run that never solved).
+    assert M.percentile_of(np.inf, np.array([10.0, NAN])) == 75.0
+    assert np.isnan(M.percentile_of(3.0, np.zeros(0)))
+    assert np.isnan(M.percentile_of(NAN, sample))
