@@ -14,15 +14,24 @@ It writes what the files hold, so run it after the default runs (``bash run.sh
 reproduce``, ``bash run.sh bench``). A block whose source file is missing is left as it
 is; nothing outside the blocks changes. The reproduction and the benchmarks never
 touch the README themselves.
+
+Only the default reproduction goes into the README: if the ``--paper`` folder's
+``config.json`` holds settings other than the reproduction's defaults (a ``--quick``
+run, other ``--seeds`` or ``--steps``), nothing is written and the exit status is 2,
+with one line saying why. A folder without ``config.json`` cannot be checked; that is
+said, and its summary is used.
 """
 
 from __future__ import annotations
 
+import dataclasses
+import json
 import os
 import sys
 
 from jaxshield.args import Parser, UsageError
 from jaxshield.files import write_atomic
+from jaxshield.studies import paper as paper_study
 
 
 def replace_block(doc: str, name: str, body: str) -> str | None:
@@ -48,6 +57,36 @@ def read(path: str) -> str | None:
         return f.read()
 
 
+def check_default_run(folder: str) -> str | None:
+    """Why the reproduction in ``folder`` must not go into the README (``None``: it may).
+
+    Raises:
+      UsageError: ``config.json`` holds other settings than the defaults, or cannot be
+        read (one line).
+    """
+    path = os.path.join(folder, "config.json")
+    if not os.path.exists(path):
+        return f"no {path}: cannot check that the summary is of the default run"
+    try:
+        with open(path) as f:
+            settings = json.load(f)["settings"]
+    except (OSError, ValueError, KeyError, TypeError) as e:
+        raise UsageError(f"update_readme: error: cannot read the settings of {path!r}: "
+                         f"{e}") from None
+    default = dataclasses.asdict(paper_study.DEFAULT)
+    if not isinstance(settings, dict):
+        raise UsageError(f"update_readme: error: {path!r} holds no settings")
+    differ = [f"{k} missing (default {default[k]!r})" if k not in settings else
+              f"{k}={settings[k]!r} (not a setting)" if k not in default else
+              f"{k}={settings[k]!r} (default {default[k]!r})"
+              for k in sorted(set(default) | set(settings)) if settings.get(k) != default.get(k)]
+    if differ:
+        raise UsageError(f"update_readme: error: {folder} is not the default reproduction "
+                         f"({', '.join(differ)}): run 'bash run.sh reproduce' without "
+                         f"--quick, --seeds or --steps first")
+    return None
+
+
 def main(argv: list[str] | None = None) -> int:
     p = Parser(prog="update_readme", description="Rewrite the README's generated blocks.")
     p.add_argument("--readme", default="README.md", help="the README to rewrite")
@@ -58,11 +97,15 @@ def main(argv: list[str] | None = None) -> int:
         doc = read(args.readme)
         if doc is None:
             raise UsageError(f"update_readme: error: no README at {args.readme!r}")
+        summary = read(os.path.join(args.paper, "summary.md"))
+        unchecked = None if summary is None else check_default_run(args.paper)
     except UsageError as e:
         sys.stderr.write(f"{e}\n")
         return 2
+    if unchecked:
+        print(unchecked)
     before = doc
-    summary, bench = read(os.path.join(args.paper, "summary.md")), read(args.bench)
+    bench = read(args.bench)
     blocks = {"paper-summary": None if summary is None else
               paper_block(summary, args.paper, args.readme), "bench": bench}
     for name, body in blocks.items():
