@@ -261,7 +261,7 @@ def test_verdicts_follow_the_numbers():
              "proposed_invalid": {"solve": fast}, "deep_invalid": {"solve": fast}}
     one, two, three = _verdicts(story, s)
     assert one.startswith("The claim holds for the method")
-    assert "is explained by the published proposed code" in one
+    assert "is explained by the published proposed code" in one and "p < 0.0001" in one
     assert two.startswith("Holds: 100% of baseline seeds halt")
     assert three.startswith("Holds: ")
     # What this library guarantees with nothing unsafe: the shield changes nothing.

@@ -260,6 +260,16 @@ def pvalue(p: float) -> str:
     return "< 0.0001" if p < 1e-4 else f"{p:.3g}"
 
 
+def p_is(p: float) -> str:
+    """A p-value in a sentence.
+
+    >>> p_is(0.01234), p_is(1e-9)
+    ('p = 0.0123', 'p < 0.0001')
+    """
+    text = pvalue(p)
+    return f"p {text}" if text.startswith("<") else f"p = {text}"
+
+
 def us(x: float) -> str:
     return "–" if math.isnan(x) else f"{x:.0f}"
 
@@ -425,7 +435,7 @@ def verdict_all_valid(ev: dict, n: dict[str, str], rows: dict[str, dict],
                   f"{s.shallow_depth} and at "
                   f"depth {s.deep_depth} solves "
                   f"at the baseline's episode on every seed ({interventions} interventions), "
-                  f"so no look-ahead, however large, costs an episode; it costs only time "
+                  f"so no look-ahead, however large, costs an episode, only time "
                   f"({us(timings[b]['us_per_decision'])} µs per decision for the baseline, "
                   f"{us(timings[p2]['us_per_decision'])} at depth {s.shallow_depth}, "
                   f"{us(timings[p10]['us_per_decision'])} at depth {s.deep_depth})")
@@ -433,33 +443,37 @@ def verdict_all_valid(ev: dict, n: dict[str, str], rows: dict[str, dict],
         later = [_later(t) for t in shielded]
         if all(x == "b" for x in later):
             method = (f"holds for the method: the shielded model needs more episodes than "
-                      f"the baseline at both depths (p = {pvalue(shielded[0]['p'])} and "
-                      f"{pvalue(shielded[1]['p'])})")
+                      f"the baseline at both depths ({p_is(shielded[0]['p'])} and "
+                      f"{p_is(shielded[1]['p'])})")
         elif any(x == "b" for x in later):
-            method = (f"holds at one depth only (p = {pvalue(shielded[0]['p'])} at the "
-                      f"shallow, {pvalue(shielded[1]['p'])} at the deep look-ahead)")
+            method = (f"holds at one depth only ({p_is(shielded[0]['p'])} at the "
+                      f"shallow, {p_is(shielded[1]['p'])} at the deep look-ahead)")
         else:
             method = (f"does not hold for the method: the shielded model does not need "
-                      f"significantly more episodes than the baseline (p = "
-                      f"{pvalue(shielded[0]['p'])} and {pvalue(shielded[1]['p'])})")
+                      f"significantly more episodes than the baseline ("
+                      f"{p_is(shielded[0]['p'])} and {p_is(shielded[1]['p'])})")
     t = _test(ev, b, pub)
     med_b, med_pub = cs["baseline_valid"]["spread"]["median"], cs["published_valid"][
         "spread"]["median"]
     if _later(t) == "b":
-        code = (f"the paper's gap is explained by the published proposed code's cumulative "
-                f"reward, which needs more episodes than the baseline (median {num(med_pub)} "
-                f"against {num(med_b)}, p = {pvalue(t['p'])})")
+        code = (f"the direction of the paper's gap is explained by the published proposed "
+                f"code's cumulative reward, which needs more episodes than the baseline "
+                f"(median {num(med_pub)} "
+                f"against {num(med_b)}, {p_is(t['p'])})")
     elif _later(t) == "a":
         code = (f"the published proposed code's cumulative reward solves sooner than the "
-                f"baseline (median {num(med_pub)} against {num(med_b)}, p = "
-                f"{pvalue(t['p'])}), so it does not explain the gap either")
+                f"baseline (median {num(med_pub)} against {num(med_b)}, "
+                f"{p_is(t['p'])}), so it does not explain the gap either")
     else:
         code = (f"the published proposed code's cumulative reward does not differ "
                 f"significantly from the baseline either (median {num(med_pub)} against "
-                f"{num(med_b)}, p = {pvalue(t['p'])})")
+                f"{num(med_b)}, {p_is(t['p'])})")
+    in_baseline = M.percentile_of(PAPER_NUMBER["published_valid"][1],
+                                  rows[b]["solved_at"])
     return (f"The claim {method}; {code}; the paper's 19 lies at "
-            f"{_pct(cs['baseline_valid'])} of our baseline and its 42 at "
-            f"{_pct(cs['published_valid'])} of the published proposed code.")
+            f"{_pct(cs['baseline_valid'])} of our baseline, its 42 at "
+            f"{_pct(cs['published_valid'])} of the published proposed code and at "
+            f"percentile {in_baseline:.0f} ({typical(in_baseline)}) of the baseline itself.")
 
 
 def verdict_baseline_stops(ev: dict, n: dict[str, str], rows: dict[str, dict],
@@ -473,7 +487,7 @@ def verdict_baseline_stops(ev: dict, n: dict[str, str], rows: dict[str, dict],
                 f"{s.shallow_depth}) and "
                 f"{rows[p10]['fraction_halted']:.0%} (depth "
                 f"{s.deep_depth}) of seeds "
-                f"(p = {pvalue(t2['p'])} and {pvalue(t10['p'])})")
+                f"({p_is(t2['p'])} and {p_is(t10['p'])})")
     if rb["fraction_halted"] > 0.5:
         if _later(t2) == "b" and _later(t10) == "b":  # the shielded model halts later
             head = (f"Holds: {share} (median episode {num(rb['halt_episode']['median'])}), "
@@ -501,8 +515,8 @@ def verdict_proposed_solves(ev: dict, n: dict[str, str], rows: dict[str, dict],
              f"{r10['fraction_solved']:.0%} at depth "
              f"{s.deep_depth} (median "
              f"{num(r10['solved']['median'])}, {int(r10['violations'].sum())} violations), "
-             f"the baseline in {rb['fraction_solved']:.0%} (p = {pvalue(t2['p'])} and "
-             f"{pvalue(t10['p'])}, unsolved seeds tied above every episode)")
+             f"the baseline in {rb['fraction_solved']:.0%} ({p_is(t2['p'])} and "
+             f"{p_is(t10['p'])}, unsolved seeds tied above every episode)")
     sooner = _later(t2) == "a" and _later(t10) == "a"
     if r2["fraction_solved"] > 0.5 and r10["fraction_solved"] > 0.5 and sooner:
         head = f"Holds: {facts}"
@@ -560,15 +574,16 @@ def depth_section(n: dict[str, str], rows: dict[str, dict], timings: dict[str, d
         same = ("the same solve episode on every seed" if t["identical"] else
                 f"solve episodes {differ} significantly "
                 f"(median {num(sh['solved']['median'])} → {num(dp['solved']['median'])}, "
-                f"p = {pvalue(t['p'])})")
+                f"{p_is(t['p'])})")
         lines.append(f"- **{label}**, depth {s.shallow_depth} → {s.deep_depth}: {events}; "
                      f"{same}; {us(timings[n[f'proposed_{v}']]['us_per_decision'])} → "
                      f"{us(timings[n[f'deep_{v}']]['us_per_decision'])} µs per decision "
                      f"(× {ratio:.2f}).")
     text = (markdown(head, body) + "\n\n" + "\n".join(lines) + "\n\nµs / decision: one "
             "seed's decision with the seeds run side by side (`1e6 / steps_per_second` of "
-            "the case's `.npz`, compiling excluded), on this machine, so it is a ratio "
-            "between cases more than an absolute cost.")
+            "the case's `.npz`, compiling excluded), on the machine that ran it: a ratio "
+            "between cases more than an absolute cost, and a noisy one where other work "
+            "shared the machine.")
     return text, {"depths": depths, "tests": tests}
 
 
