@@ -40,7 +40,8 @@ PANELS = (("theta", "pole angle θ (rad)"), ("theta_dot", "angular velocity θ̇
 PLANE = (("theta", "pole angle θ"), ("theta_dot", "angular velocity θ̇"))
 SHOWN = ("x", "theta", "theta_dot")
 FLAGS = ("dead_end", "backtrack", "reset", "violation")
-_RECORD = ("action", "done", "backtrack", "dead_end", "reset", "violation", "score", "length")
+_RECORD = ("action", "done", "backtrack", "dead_end", "reset", "violation", "episode_return",
+           "episode_length")
 
 
 @dataclass(frozen=True)
@@ -225,8 +226,8 @@ def run(out: str, s: Settings = DEFAULT, progress: bool = True) -> dict:
     path = os.path.join(out, "timeline.csv")
     write_csv(path, timeline_rows(rec, seeds[i], i, a, b, events, env), timeline_fields(env))
     rows = read_csv(path)
-    ep = Episode(seed=seeds[i], first=a, last=b, score=float(rec["score"][i, b]),
-                 real_steps=int(rec["length"][i, b]), low=np.asarray(unsafe.low[i]),
+    ep = Episode(seed=seeds[i], first=a, last=b, score=float(rec["episode_return"][i, b]),
+                 real_steps=int(rec["episode_length"][i, b]), low=np.asarray(unsafe.low[i]),
                  high=np.asarray(unsafe.high[i]), events=events)
     draw(os.path.join(out, "backtrack_timeline.png"), rows, ep, s, env)
     text = summary(rows, ep, s, env)

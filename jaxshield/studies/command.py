@@ -10,7 +10,7 @@ and exit status 2, before anything runs.
 >>> from jaxshield.studies import STUDIES
 >>> paper = STUDIES["paper"]
 >>> settings(paper, parser(paper).parse_args(["--quick", "--seeds", "2"]))
-Settings(seeds=2, steps=1500, depth=2, memory=32, thresh=2)
+Settings(seeds=2, steps=1500, shallow_depth=2, deep_depth=10, memory=32, thresh=2)
 >>> main(paper, ["--seeds", "0"])  # "paper: error: argument --seeds: …" on stderr
 2
 """
@@ -73,5 +73,5 @@ def main(study: Study, argv: list[str] | None = None, prog: str | None = None) -
     start = time.perf_counter()
     result = study.run(args.out, s)
     print(result["text"])
-    print(f"wrote {args.out}/ in {time.perf_counter() - start:.0f} s")
+    print(f"wrote {result.get('out', args.out)}/ in {time.perf_counter() - start:.0f} s")
     return 0
