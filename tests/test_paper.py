@@ -17,6 +17,7 @@ from jaxshield import metrics as M
 from jaxshield.envs import spec
 from jaxshield.studies import main as study_main
 from jaxshield.studies import paper as P
+from jaxshield.studies import paper_claims as C
 from jaxshield.studies.figures import SEED_RULE, paper_figure, representative_seed, shown_seed
 from jaxshield.studies.tables import score_matrix
 
@@ -114,7 +115,7 @@ def test_summary_table_rows_and_columns(quick_run):
                    "backtracks (total; median)", "resets (total)", "µs / decision",
                    "wall time"):
         assert column in main_table[0], column
-    assert [r["paper (1 run)"] for r in main_table] == [P.PAPER_REPORTED[r] for r in NAMES]
+    assert [r["paper (1 run)"] for r in main_table] == [C.PAPER_REPORTED[r] for r in NAMES]
 
 
 def test_summary_numbers_come_from_the_csv(quick_run):
@@ -140,17 +141,17 @@ def test_the_claims_numbers_come_from_the_csv(quick_run):
     rows = csv_rows(quick_run)
     md = (quick_run / "summary.md").read_text()
     all_tables = tables(md)
-    claim_tables = all_tables[1:1 + 2 * len(P.CLAIMS)]
-    for k, claim in enumerate(P.CLAIMS):
+    claim_tables = all_tables[1:1 + 2 * len(C.CLAIMS)]
+    for k, claim in enumerate(C.CLAIMS):
         spreads, tests = claim_tables[2 * k], claim_tables[2 * k + 1]
         assert [r["case"] for r in spreads] == [NAMES[r] for r in claim.roles]
         for r, role in zip(spreads, claim.roles, strict=True):
             v = by_hand(rows, NAMES[role])[claim.quantity]
-            assert r["seeds with a " + P.QUANTITY[claim.quantity]] == (
+            assert r["seeds with a " + C.QUANTITY[claim.quantity]] == (
                 f"{int(np.sum(~np.isnan(v)))} of {SEEDS}")
             median = cell_number(r["median"])
             assert (np.isnan(median) and np.isnan(v).all()) or median == round(np.nanmedian(v))
-            qty, paper = P.PAPER_NUMBER[role]
+            qty, paper = C.PAPER_NUMBER[role]
             if qty == claim.quantity:
                 # The percentile rule by hand: below, plus half the ties; unsolved above all.
                 key = np.where(np.isnan(v), np.inf, v)
@@ -165,17 +166,17 @@ def test_the_claims_numbers_come_from_the_csv(quick_run):
             y = np.where(np.isnan(w := by_hand(rows, NAMES[b])[claim.quantity]), np.inf, w)
             u = np.sum(x[:, None] > y[None, :]) + 0.5 * np.sum(x[:, None] == y[None, :])
             assert float(r["U (of A)"]) == u
-            assert r["p"] == P.pvalue(M.mann_whitney_u(x, y).p)
+            assert r["p"] == C.pvalue(M.mann_whitney_u(x, y).p)
     # claims.json holds the same tests and one verdict per claim, as in the text.
     saved = json.loads((quick_run / "claims.json").read_text())
-    assert list(saved["claims"]) == [c.key for c in P.CLAIMS]
-    for c in P.CLAIMS:
+    assert list(saved["claims"]) == [c.key for c in C.CLAIMS]
+    for c in C.CLAIMS:
         assert f"**Verdict.** {saved['claims'][c.key]['verdict']}" in md
 
 
 def test_the_depth_table_comes_from_the_csv_and_the_npz(quick_run):
     rows = csv_rows(quick_run)
-    depth = tables((quick_run / "summary.md").read_text())[1 + 2 * len(P.CLAIMS)]
+    depth = tables((quick_run / "summary.md").read_text())[1 + 2 * len(C.CLAIMS)]
     assert [r["look-ahead depth"] for r in depth] == ["– (none)", "2", "10"] * 2
     assert [int(r["model steps / decision"]) for r in depth] == [0, 6, 2046] * 2
     for r in depth:
@@ -245,10 +246,10 @@ def _made_up(values: dict[str, dict[str, list]], s: P.Settings):
 
 def _verdicts(values, s):
     n, rows, timings = _made_up(values, s)
-    ev = {c.key: P.evaluate(c, n, rows) for c in P.CLAIMS}
-    return (P.verdict_all_valid(ev["all_valid"], n, rows, timings, s),
-            P.verdict_baseline_stops(ev["baseline_stops"], n, rows, s),
-            P.verdict_proposed_solves(ev["proposed_solves"], n, rows, s))
+    ev = {c.key: C.evaluate(c, n, rows) for c in C.CLAIMS}
+    return (C.verdict_all_valid(ev["all_valid"], n, rows, timings, s),
+            C.verdict_baseline_stops(ev["baseline_stops"], n, rows, s),
+            C.verdict_proposed_solves(ev["proposed_solves"], n, rows, s))
 
 
 def test_verdicts_follow_the_numbers():
