@@ -33,7 +33,8 @@ from jaxshield.config import Config
 from jaxshield.envs import SolveRules, spec
 from jaxshield.files import UnreadableFile, read_npz, write_atomic
 from jaxshield.lookahead import check_fits
-from jaxshield.train import STEP_FIELDS, make_parts
+from jaxshield.runner import STEP_FIELDS
+from jaxshield.train import make_parts
 
 # Events counted per episode (``Results.episode_<name>``) and per seed (``Results.<name>``).
 EVENT_FIELDS = ("violations", "backtracks", "resets", "dead_ends", "interventions")
@@ -286,7 +287,7 @@ def run(
       progress: show a progress bar (stderr; a widget in notebooks).
       label: the progress bar's label.
       keep_steps: also return the per-decision arrays ``{field: [S, total_steps]}``
-        (fields: ``jaxshield.train.STEP_FIELDS``), as ``(results, per_decision)``.
+        (fields: ``jaxshield.runner.STEP_FIELDS``), as ``(results, per_decision)``.
       checkpoint: write the runner state and the outputs so far to this ``.npz`` after
         every chunk (atomically); removed when the run completes.
       resume: continue from ``checkpoint`` if it exists (it must belong to the same

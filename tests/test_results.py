@@ -143,7 +143,7 @@ def test_cartpole_solve_rules_apply_to_cartpole_only():
     """Three episodes scoring 200: solved at episode 2 by the paper's rule on CartPole;
     on Acrobot, whose returns are negative step counts, no CartPole rule is applied."""
     from jaxshield.results import summarise
-    from jaxshield.train import STEP_FIELDS
+    from jaxshield.runner import STEP_FIELDS
 
     t = 6
     steps = {k: np.zeros((1, t), dt) for k, dt in STEP_FIELDS.items()}

@@ -15,7 +15,8 @@ import jaxshield.train as train_mod
 from jaxshield import Config, invalid_observation, is_unsafe, make_train
 from jaxshield import metrics as M
 from jaxshield.results import seed_keys, summarise
-from jaxshield.train import STEP_FIELDS, make_parts
+from jaxshield.runner import STEP_FIELDS
+from jaxshield.train import make_parts
 
 SEEDS_MANY = 32
 

@@ -44,7 +44,8 @@ from jaxshield.files import write_json
 from jaxshield.lookahead import tree_steps
 from jaxshield.memory import Transition
 from jaxshield.results import seed_keys
-from jaxshield.train import init_runner, learn, make_loop, make_parts
+from jaxshield.runner import init_runner, make_loop
+from jaxshield.train import learn, make_parts
 
 LEARN_STEPS = 2000  # learning steps per timed scan
 

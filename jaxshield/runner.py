@@ -1,0 +1,146 @@
+"""What one seed's training carries from one decision to the next, and how it starts.
+
+A :class:`Runner` is the whole state of one seed's run (network, optimiser, the real
+environment's state, the two rings, its unsafe set, counters); :class:`StepMetrics`
+is what one decision reports. A :class:`Loop` is the static half: the configuration,
+its resolved hyperparameters, the environment, the network and the optimiser, bound
+once by :func:`make_loop`. :func:`init_runner` builds a fresh seed from its key.
+
+>>> import jax
+>>> from jaxshield import Config
+>>> loop = make_loop(Config(total_steps=10))
+>>> runner = init_runner(loop, jax.random.key(0))
+>>> int(runner.t), runner.banned.shape
+(0, (2,))
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import optax
+from flax import struct
+
+from jaxshield import ring
+from jaxshield.config import Config, Hyper
+from jaxshield.dqn import QNetwork, make_optimizer
+from jaxshield.envs import make_env, observe, spec
+from jaxshield.memory import Transition, Visit
+from jaxshield.safety import Boxes, random_boxes, union
+
+
+@struct.dataclass
+class Runner:
+    """Everything one seed's training carries from one decision to the next."""
+
+    params: Any  # Q-network parameters
+    target_params: Any  # target network (a copy of params when there is none)
+    opt_state: Any
+    env_state: Any  # gymnax EnvState of the real environment
+    banned: jax.Array  # bool [A], actions banned at the current state
+    history: ring.Ring  # of Visit, capacity memory
+    replay: ring.Ring  # of Transition, capacity buffer_size
+    unsafe: Any  # this seed's unsafe set
+    key: jax.Array  # base key; iteration t uses fold_in(key, t)
+    t: jax.Array  # int32 [], decisions made
+    updates: jax.Array  # int32 [], learning calls made
+    episode: jax.Array  # int32 [], episodes finished
+    episode_return: jax.Array  # float32 [], return of the current (surviving) trajectory
+    episode_length: jax.Array  # int32 [], real steps taken this episode (undone ones too)
+    episode_backtracks: jax.Array  # int32 [], backtracks this episode
+    halted: jax.Array  # bool [], a violation under on_violation="halt" stopped the run
+
+
+@struct.dataclass
+class StepMetrics:
+    """Per-decision outputs of the scan (leading axis: decisions)."""
+
+    action: jax.Array  # int32, action taken in the real env, -1 when none
+    reward: jax.Array  # float32, the env's reward of the real step (0 when none)
+    done: jax.Array  # bool, an episode ended at this decision
+    episode_return: jax.Array  # float32, the episode's return (its score) when done, else 0
+    episode_length: jax.Array  # int32, the episode's real steps when done, else 0
+    violation: jax.Array  # bool, the real step entered the unsafe set
+    backtrack: jax.Array  # bool
+    reset: jax.Array  # bool, a dead end (or spent backtrack budget) reset the episode
+    dead_end: jax.Array  # bool
+    intervention: jax.Array  # bool
+    halted: jax.Array  # bool, the run is halted after this decision
+    loss: jax.Array  # float32, TD loss of this decision's learning call (0 when none)
+    epsilon: jax.Array  # float32
+
+
+# The per-decision outputs a run keeps on the host, with their host dtypes.
+STEP_FIELDS: dict[str, Any] = {
+    "action": "int8", "reward": "float32", "done": "bool", "episode_return": "float32",
+    "episode_length": "int32", "violation": "bool", "backtrack": "bool", "reset": "bool",
+    "dead_end": "bool", "intervention": "bool", "halted": "bool", "loss": "float32",
+}
+
+
+@dataclasses.dataclass(frozen=True)
+class Loop:
+    """The static half of a training loop: what every decision reads and never changes."""
+
+    cfg: Config
+    h: Hyper
+    env: Any  # gymnax environment
+    env_params: Any
+    net: QNetwork
+    tx: optax.GradientTransformation
+
+    @property
+    def num_actions(self) -> int:
+        return int(self.env.num_actions)
+
+    @property
+    def has_target(self) -> bool:
+        return self.h.target_every > 0
+
+
+def make_loop(cfg: Config) -> Loop:
+    """Resolve ``cfg`` into its :class:`Loop`: environment, network and optimiser."""
+    h = cfg.hyper()
+    env, env_params = make_env(cfg.env_id)
+    net = QNetwork(hidden=h.hidden, num_actions=int(env.num_actions), kernel_init=h.kernel_init)
+    tx = make_optimizer(h, max(cfg.total_steps // h.train_every, 1))
+    return Loop(cfg=cfg, h=h, env=env, env_params=env_params, net=net, tx=tx)
+
+
+# ----------------------------------------------------------------------------- start
+
+
+def seed_unsafe(cfg: Config, key: jax.Array) -> Any:
+    """The unsafe set of one seed: the fixed ``cfg.unsafe`` plus its random regions."""
+    env = spec(cfg.env_id)
+    fixed = cfg.unsafe
+    if cfg.invalid_regions == 0:
+        return fixed if fixed is not None else Boxes.empty(env.obs_dim)
+    regions = random_boxes(key, cfg.invalid_regions, *env.regions.arrays())
+    return union(fixed, regions)
+
+
+def init_runner(loop: Loop, key: jax.Array) -> Runner:
+    """A fresh seed: network, optimiser, first state, empty rings, its unsafe set."""
+    env, env_params, n_act = loop.env, loop.env_params, loop.num_actions
+    k_net, k_env, k_regions, k_loop = jax.random.split(key, 4)
+    _, env_state = env.reset_env(k_env, env_params)
+    obs = observe(env, env_params, env_state)
+    net_params = loop.net.init(k_net, obs)
+    no_ban = jnp.zeros((n_act,), bool)
+    visit = Visit(state=env_state, obs=obs, action=jnp.int32(0), banned=no_ban,
+                  replay_pos=jnp.int32(0), episode_return=jnp.float32(0))
+    transition = Transition(obs=obs, action=jnp.int32(0), reward=jnp.float32(0),
+                            next_obs=obs, done=jnp.zeros((), bool))
+    zero = jnp.int32(0)
+    return Runner(
+        params=net_params, target_params=net_params, opt_state=loop.tx.init(net_params),
+        env_state=env_state, banned=no_ban, history=ring.init(visit, loop.cfg.memory),
+        replay=ring.init(transition, loop.h.buffer_size),
+        unsafe=seed_unsafe(loop.cfg, k_regions), key=k_loop, t=zero, updates=zero,
+        episode=zero, episode_return=jnp.float32(0), episode_length=zero,
+        episode_backtracks=zero, halted=jnp.zeros((), bool),
+    )
