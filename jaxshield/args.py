@@ -23,8 +23,27 @@ class UsageError(Exception):
     """A user mistake: reported in one line, exit status 2."""
 
 
+class DefaultsFormatter(argparse.HelpFormatter):
+    """Help that ends every option's line with its default (lists comma-separated);
+    options with no default (None) or off by default (a flag) show none."""
+
+    def _get_help_string(self, action):
+        text = action.help or ""
+        d = action.default
+        if (not action.option_strings or "%(default)" in text or d is None or d is False
+                or d is argparse.SUPPRESS):
+            return text
+        shown = ",".join(map(str, d)) if isinstance(d, list | tuple) else str(d)
+        return f"{text} (default: {shown.replace('%', '%%')})".lstrip()
+
+
 class Parser(argparse.ArgumentParser):
-    """An argument parser whose errors raise :class:`UsageError` (one line, exit 2)."""
+    """An argument parser whose errors raise :class:`UsageError` (one line, exit 2) and
+    whose help shows every default (:class:`DefaultsFormatter`)."""
+
+    def __init__(self, *args, **kwargs):
+        kwargs.setdefault("formatter_class", DefaultsFormatter)
+        super().__init__(*args, **kwargs)
 
     def error(self, message):
         raise UsageError(f"{self.prog}: error: {message}")
@@ -86,8 +105,90 @@ def writable_folder(path: str, prog: str = "jaxshield") -> str:
 
 
 def host_port(text: str) -> str:
-    """``HOST:PORT`` with a port in ``[1, 65535]``."""
+    """``HOST:PORT`` with a port in ``[1, 65535]`` (an IPv6 host in brackets)."""
     host, _, port = text.rpartition(":")
-    if not host or not port.isdigit() or not 1 <= int(port) <= 65535:
+    if not host.strip("[]") or not port.isdigit() or not 1 <= int(port) <= 65535:
         raise argparse.ArgumentTypeError(f"expected HOST:PORT (a port in 1-65535), got {text!r}")
     return text
+
+
+def split_host_port(text: str) -> tuple[str, int]:
+    """``"host:1234" -> ("host", 1234)``; ``"[::1]:1234" -> ("::1", 1234)``."""
+    host, _, port = text.rpartition(":")
+    return host.strip("[]"), int(port)
+
+
+def wait_for_port(address: str, timeout: float, prog: str = "jaxshield") -> None:
+    """Return once something listens at ``address`` (``HOST:PORT``), or raise a
+    :class:`UsageError` after ``timeout`` seconds: a process that joins a coordinator
+    which is not there fails in one line, not in an abort of the runtime."""
+    import socket
+    import time
+
+    host, port = split_host_port(address)
+    try:
+        socket.getaddrinfo(host, port)
+    except OSError:
+        raise UsageError(f"{prog}: error: --coordinator {address!r}: unknown host "
+                         f"{host!r}") from None
+    deadline = time.monotonic() + timeout
+    while True:
+        try:
+            with socket.create_connection((host, port), timeout=min(2.0, timeout)):
+                return
+        except OSError as e:
+            if time.monotonic() >= deadline:
+                raise UsageError(f"{prog}: error: nothing answers at --coordinator "
+                                 f"{address!r} after {timeout:g} s ({e.strerror or e}); "
+                                 "start process 0 first, or raise --join-timeout") from None
+            time.sleep(0.2)
+
+
+def gather_processes(address: str, others: int, timeout: float,
+                     prog: str = "jaxshield") -> None:
+    """Process 0's side of :func:`wait_for_port`: listen at ``address``'s port until the
+    ``others`` processes have knocked (each connects once, then closes), or raise a
+    :class:`UsageError` after ``timeout`` seconds. Only then does process 0 start JAX's
+    coordination service, which would abort the whole process, with a C++ stack trace,
+    if a process never came."""
+    import socket
+    import time
+
+    _, port = split_host_port(address)
+    try:
+        if socket.has_dualstack_ipv6():
+            srv = socket.create_server(("", port), family=socket.AF_INET6, reuse_port=False,
+                                       dualstack_ipv6=True)
+        else:
+            srv = socket.create_server(("", port))
+    except OSError as e:
+        raise UsageError(f"{prog}: error: process 0 cannot listen on port {port} of "
+                         f"--coordinator {address!r} ({e.strerror or e})") from None
+    deadline, came = time.monotonic() + timeout, 0
+    with srv:
+        while came < others:
+            srv.settimeout(max(deadline - time.monotonic(), 0.01))
+            try:
+                conn, _ = srv.accept()
+            except TimeoutError:
+                raise UsageError(f"{prog}: error: {came} of the {others} other processes "
+                                 f"reached --coordinator {address!r} within {timeout:g} s; "
+                                 "start them all, or raise --join-timeout") from None
+            with conn:  # the knocker closes first, so the port is free again at once
+                conn.settimeout(2.0)
+                try:
+                    conn.recv(1)
+                except OSError:
+                    pass
+            came += 1
+
+
+def positive_seconds(text: str) -> float:
+    """A number of seconds ``> 0``."""
+    try:
+        v = float(text)
+    except ValueError:
+        v = float("nan")
+    if not v > 0 or v == float("inf"):
+        raise argparse.ArgumentTypeError(f"expected a number of seconds > 0, got {text!r}")
+    return v

@@ -23,7 +23,7 @@ from typing import Any
 import jax
 import numpy as np
 
-from jaxshield.files import read_npz, write_atomic
+from jaxshield.files import UnreadableFile, read_npz, write_atomic
 
 
 def is_key(x: Any) -> bool:
@@ -49,6 +49,43 @@ def save(path: str, state: Any, steps: dict[str, np.ndarray], meta: dict) -> Non
     write_atomic(path, lambda f: np.savez(f, __meta__=np.array(json.dumps(meta)), **arrays))
 
 
+def read(path: str) -> tuple[dict, list[np.ndarray], dict[str, np.ndarray]]:
+    """``(meta, leaves, steps)`` of the checkpoint at ``path``, every array read and its
+    CRC checked.
+
+    Raises:
+      FileNotFoundError: no file at ``path``.
+      ValueError: the file is unreadable (truncated, empty, corrupt, not ours), one line.
+    """
+    meta, data = read_npz(path, "checkpoint")
+    n = sum(k.startswith("leaf") for k in data)
+    if "done_steps" not in meta or any(f"leaf{i}" not in data for i in range(n)):
+        raise UnreadableFile(f"checkpoint {path!r} is not a checkpoint of jaxshield (its "
+                             "metadata or arrays are missing)")
+    steps = {k[5:]: data[k] for k in data if k.startswith("step_")}
+    return meta, [data[f"leaf{i}"] for i in range(n)], steps
+
+
+def unpack(path: str, stored: list[np.ndarray], template: Any) -> Any:
+    """The stored leaves in the structure of ``template`` (arrays or shape structs),
+    checked leaf by leaf: count, shape and dtype (key data: its leading shape)."""
+    leaves, treedef = jax.tree.flatten(template)
+    if len(stored) != len(leaves):
+        raise ValueError(f"checkpoint {path!r} holds {len(stored)} arrays, expected "
+                         f"{len(leaves)}")
+    restored = []
+    for i, (ref, arr) in enumerate(zip(leaves, stored, strict=True)):
+        shape, key = tuple(np.shape(ref)), jax.dtypes.issubdtype(ref.dtype,
+                                                                 jax.dtypes.prng_key)
+        ok = (arr.shape[: len(shape)] == shape and arr.dtype == np.uint32) if key else (
+            arr.shape == shape and arr.dtype == np.dtype(ref.dtype))
+        if not ok:
+            raise ValueError(f"checkpoint {path!r} has array {i} of shape {arr.shape} and "
+                             f"dtype {arr.dtype}, expected {shape} and {ref.dtype}")
+        restored.append(like_leaf(ref, arr) if isinstance(ref, jax.Array) else arr)
+    return jax.tree.unflatten(treedef, restored)
+
+
 def restore(path: str, template: Any) -> tuple[Any, dict[str, np.ndarray], dict]:
     """Read a checkpoint into the structure of ``template`` (e.g. a fresh runner).
 
@@ -60,16 +97,5 @@ def restore(path: str, template: Any) -> tuple[Any, dict[str, np.ndarray], dict]
       ValueError: the file is unreadable (truncated, empty, not ours) or does not match
         the template's structure, in one line.
     """
-    leaves, treedef = jax.tree.flatten(template)
-    meta, data = read_npz(path, "checkpoint")
-    stored = [data[f"leaf{i}"] for i in range(sum(k.startswith("leaf") for k in data))]
-    steps = {k[5:]: data[k] for k in data if k.startswith("step_")}
-    if len(stored) != len(leaves):
-        raise ValueError(f"checkpoint {path!r} holds {len(stored)} arrays, expected {len(leaves)}")
-    restored = []
-    for ref, arr in zip(leaves, stored, strict=True):
-        if not is_key(ref) and arr.shape != np.shape(ref):
-            raise ValueError(f"checkpoint {path!r} has an array of shape {arr.shape}, "
-                             f"expected {np.shape(ref)}")
-        restored.append(like_leaf(ref, arr))
-    return jax.tree.unflatten(treedef, restored), steps, meta
+    meta, stored, steps = read(path)
+    return unpack(path, stored, template), steps, meta

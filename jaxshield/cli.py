@@ -23,40 +23,62 @@ import numpy as np
 from jaxshield.args import (
     Parser,
     UsageError,
+    gather_processes,
     host_port,
     int_list,
     nonnegative_int,
     positive_int,
+    positive_seconds,
     str_list,
+    wait_for_port,
     writable_folder,
 )
 from jaxshield.config import PRESETS, VIOLATION_MODES, Config
 from jaxshield.envs import SUPPORTED_ENVS
-from jaxshield.files import csv_text, write_atomic, written_by_us
+from jaxshield.files import UnreadableFile, csv_text, read_npz, write_atomic, written_by_us
 from jaxshield.shield import SHIELD_MODES
+
+# One set of defaults for a first run, Config's own: the command line shows them.
+DEFAULT = Config()
 
 
 def _add_config_args(p: argparse.ArgumentParser, many: bool = False) -> None:
-    p.add_argument("--preset", choices=PRESETS, default="paper")
-    p.add_argument("--env", choices=SUPPORTED_ENVS, default="CartPole-v1", dest="env_id")
+    p.add_argument("--preset", choices=PRESETS, default=DEFAULT.preset,
+                   help="the DQN learner: paper (the published one), batched (one batch "
+                        "step per decision, cheaper), tuned (a modern DQN)")
+    p.add_argument("--env", choices=SUPPORTED_ENVS, default=DEFAULT.env_id, dest="env_id",
+                   help="the environment")
     if many:
         p.add_argument("--shield", type=str_list(SHIELD_MODES), default=["none", "backtrack"],
-                       help="comma-separated shield modes")
-        p.add_argument("--depth", type=int_list, default=[4], help="comma-separated depths")
-        p.add_argument("--regions", type=int_list, default=[1],
-                       help="comma-separated numbers of random invalid regions")
+                       help=f"comma-separated shield modes ({', '.join(SHIELD_MODES)})")
+        p.add_argument("--depth", type=int_list, default=[DEFAULT.depth],
+                       help="comma-separated look-ahead depths")
+        p.add_argument("--regions", type=int_list, default=[DEFAULT.invalid_regions],
+                       help="comma-separated numbers of random invalid regions per seed")
     else:
-        p.add_argument("--shield", choices=SHIELD_MODES, default="backtrack")
-        p.add_argument("--depth", type=int, default=4)
-        p.add_argument("--regions", type=int, default=0, help="random invalid regions per seed")
-    p.add_argument("--memory", type=int, default=32)
-    p.add_argument("--thresh", type=int, default=2)
-    p.add_argument("--on-violation", choices=VIOLATION_MODES, default="end_episode")
-    p.add_argument("--steps", type=positive_int, default=20_000, help="decisions per seed")
+        p.add_argument("--shield", choices=SHIELD_MODES, default=DEFAULT.shield,
+                       help="none: no look-ahead (the baseline); mask: mask unsafe actions, "
+                            "no fallback; reset: reset at a dead end; backtrack: return to "
+                            "an earlier state")
+        p.add_argument("--depth", type=int, default=DEFAULT.depth,
+                       help="look-ahead depth n (2^n paths per decision)")
+        p.add_argument("--regions", type=int, default=DEFAULT.invalid_regions,
+                       help="random invalid regions per seed (0: nothing is unsafe)")
+    p.add_argument("--memory", type=int, default=DEFAULT.memory,
+                   help="states kept for backtracking (m)")
+    p.add_argument("--thresh", type=int, default=DEFAULT.thresh,
+                   help="backtrack at least this many states (<= --memory)")
+    p.add_argument("--on-violation", choices=VIOLATION_MODES, default=DEFAULT.on_violation,
+                   help="what entering an invalid region does")
+    p.add_argument("--steps", type=positive_int, default=DEFAULT.total_steps,
+                   help="decisions per seed")
     p.add_argument("--seeds", type=positive_int, default=8, help="number of seeds (0 … N-1)")
-    p.add_argument("--chunk", type=positive_int, default=None, help="decisions per chunk")
-    p.add_argument("--resume", action="store_true", help="continue from the last checkpoint")
-    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.add_argument("--chunk", type=positive_int, default=None,
+                   help="decisions per compiled chunk (default: at most 10 chunks, shorter "
+                        "ones when a chunk would take more than a few seconds)")
+    p.add_argument("--resume", action="store_true",
+                   help="continue an interrupted run from its checkpoint")
+    p.add_argument("--quiet", action="store_true", help="no cost estimate, no progress bar")
     p.add_argument("--cpu-devices", type=positive_int, metavar="N",
                    help="split the CPU into N devices (about a core each) and lay the seeds "
                         "over them: faster long runs, one compilation per device, the same "
@@ -70,6 +92,8 @@ def _add_config_args(p: argparse.ArgumentParser, many: bool = False) -> None:
                    help="number of processes in all")
     g.add_argument("--process-id", type=nonnegative_int, metavar="I",
                    help="this process, 0 … N-1")
+    g.add_argument("--join-timeout", type=positive_seconds, default=300.0, metavar="S",
+                   help="seconds to wait for the coordinator and the other processes")
 
 
 def start_jax(args: argparse.Namespace) -> tuple[list | None, int | None]:
@@ -104,12 +128,18 @@ def join_processes(args: argparse.Namespace) -> int | None:
     if args.process_id is not None and args.process_id >= args.num_processes:
         raise UsageError(f"jaxshield: error: --process-id {args.process_id} must be below "
                          f"--num-processes {args.num_processes}")
+    # JAX aborts the process when a peer never comes: meet them first, in Python.
+    if args.process_id == 0:
+        gather_processes(args.coordinator, args.num_processes - 1, args.join_timeout)
+    elif args.process_id is not None:
+        wait_for_port(args.coordinator, args.join_timeout)
     import jax
 
     try:
         jax.distributed.initialize(coordinator_address=args.coordinator,
                                    num_processes=args.num_processes,
-                                   process_id=args.process_id)
+                                   process_id=args.process_id,
+                                   initialization_timeout=max(1, round(args.join_timeout)))
     except (RuntimeError, ValueError) as e:  # an unreachable or malformed address
         raise UsageError(f"jaxshield: error: cannot join {args.coordinator!r}: "
                          f"{str(e).splitlines()[0] if str(e) else type(e).__name__}") from None
@@ -142,21 +172,59 @@ def _summary_line(name: str, res) -> str:
             f"halted {int(res.halted.sum())}, {res.steps_per_second:,.0f} decisions/s")
 
 
-def check_output_file(path: str, force: bool, flag: str = "--out") -> str:
+def check_output_file(path: str, force: bool, flag: str = "--out",
+                      ours=written_by_us) -> str:
     """Refuse, before any work, an output path that would fail or destroy a user's file.
 
-    A folder, or an existing file this package did not write (unless ``force``), is a
-    :class:`UsageError`; the folder it goes in must be writable.
+    An empty path, a folder, or an existing file this package did not write (``ours``
+    says; unless ``force``) is a :class:`UsageError`; the folder it goes in must be
+    writable.
     """
+    if not path.strip():
+        raise UsageError(f"jaxshield: error: {flag} is empty; give a file path such as run.npz")
     if os.path.isdir(path):
         raise UsageError(f"jaxshield: error: {flag} {path!r} is a folder; give a file "
                          "path such as run.npz")
-    if os.path.exists(path) and not force and not written_by_us(path):
+    if os.path.exists(path) and not force and not ours(path):
         raise UsageError(f"jaxshield: error: {flag} {path!r} exists and is not a results "
                          "file of jaxshield; choose another path or pass --force to "
                          "replace it")
     writable_folder(os.path.dirname(os.path.abspath(path)))
     return path
+
+
+def check_checkpoint(path: str, resume: bool, force: bool, start_over: str,
+                     resumable=None) -> str | None:
+    """Before any work: the checkpoint a run will write, and maybe resume from.
+
+    A folder there is an error. An interrupted run's checkpoint is never overwritten
+    silently: without ``--resume`` it is an error unless ``force`` (``start_over``
+    names the flag that starts over). With ``--resume``, ``resumable(path)`` checks it
+    in full against the run asked for and returns the decisions it holds (a
+    ``ValueError`` naming any mismatch). Returns the line to show before the run (None:
+    nothing to say).
+    """
+    if os.path.isdir(path):
+        raise UsageError(f"jaxshield: error: the checkpoint path {path!r} is a folder; "
+                         "move it away or choose another --out")
+    if not os.path.exists(path):
+        return f"no checkpoint at {path!r} yet: starting from the beginning" if resume else None
+    if resume:
+        done = resumable(path) if resumable is not None else None
+        return f"resuming from {path!r}" + (f" ({done:,} decisions done)" if done else "")
+    if force:
+        return None
+    try:
+        meta, _ = read_npz(path, "checkpoint", arrays=False)
+    except UnreadableFile:
+        raise UsageError(f"jaxshield: error: {path!r} exists and is not a checkpoint "
+                         f"jaxshield can read; remove it, or pass {start_over} to replace "
+                         "it") from None
+    done = meta.get("done_steps")
+    what = f" ({done:,} decisions done)" if isinstance(done, int) else ""
+    raise UsageError(f"jaxshield: error: {path!r} holds the checkpoint of an interrupted "
+                     f"run{what}; pass --resume to continue it, or {start_over} to start "
+                     "over")
 
 
 def save_or_rescue(res, path: str) -> str:
@@ -174,14 +242,34 @@ def save_or_rescue(res, path: str) -> str:
         return rescue
 
 
+def _say(args, line: str | None) -> None:
+    """A line on stderr before a run (unless ``--quiet``)."""
+    if line and not args.quiet:
+        sys.stderr.write(f"jaxshield: {line}\n")
+        sys.stderr.flush()
+
+
+def _cost_line(cfg: Config, seeds, devices, label: str | None = None) -> str:
+    from jaxshield.results import estimate
+
+    cost = estimate(cfg, seeds, devices, check=True)  # a tree too large: refused here
+    return f"{label + ': ' if label else ''}{cost.describe()}"
+
+
 def cmd_train(args) -> int:
-    from jaxshield.results import run
+    from jaxshield.results import resumable, run
 
     devices, process = start_jax(args)  # first: a configuration already starts JAX
     cfg = _config(args, args.shield, args.depth, args.regions)
     out = check_output_file(_per_process(args.out, process), args.force)
+    ckpt = out + ".ckpt"
+    cost = _cost_line(cfg, args.seeds, devices)  # a tree too large is refused here
+    note = check_checkpoint(ckpt, args.resume, args.force, "--force",
+                            lambda p: resumable(cfg, args.seeds, p, devices))
+    _say(args, note)
+    _say(args, cost)
     res = run(cfg, args.seeds, chunk_steps=args.chunk, progress=not args.quiet,
-              checkpoint=out + ".ckpt", resume=args.resume, devices=devices)
+              checkpoint=ckpt, resume=args.resume, devices=devices)
     if res.num_seeds and save_or_rescue(res, out) != out:
         return 1
     print(_summary_line(os.path.basename(out), res))
@@ -206,11 +294,11 @@ def _sweep_grid(args) -> dict[str, Config]:
 
 def stored_difference(res, cfg: Config, seeds) -> str | None:
     """What differs between a stored sweep point and the one requested (None: nothing)."""
-    want = json.loads(json.dumps(cfg.to_dict()))
-    have = res.config
-    fields = sorted(k for k in set(want) | set(have) if want.get(k) != have.get(k))
-    if fields:
-        return "; ".join(f"{k} {have.get(k)!r} there, {want.get(k)!r} asked" for k in fields)
+    from jaxshield.results import config_difference
+
+    why = config_difference(res.config, cfg.to_dict())
+    if why is not None:
+        return why
     if seeds is not None and sorted(res.seeds.tolist()) != sorted(seeds):
         return f"seeds {res.seeds.tolist()} there, {list(seeds)} asked"
     return None
@@ -229,29 +317,45 @@ def _sweep_row(name: str, cfg: Config, res) -> dict:
 
 
 def cmd_sweep(args) -> int:
-    from jaxshield.results import load, resolve_seeds, run
+    from jaxshield.results import load, resolve_seeds, resumable, run
 
     devices, process = start_jax(args)  # first: a configuration already starts JAX
     configs = _sweep_grid(args)
     out = writable_folder(_per_process(args.out, process, folder=True))
     seeds = resolve_seeds(args.seeds).tolist() if process is None else None
-    stored = {}
-    for name, cfg in configs.items():  # every stored point is checked before any runs
+    stored, notes, costs = {}, {}, {}
+    for name, cfg in configs.items():  # every point is checked before any runs
+        costs[name] = _cost_line(cfg, args.seeds, devices, name)
         path = os.path.join(out, f"{name}.npz")
+        if os.path.isdir(path):
+            raise UsageError(f"jaxshield: error: {path!r} is a folder; move it away or use "
+                             "another --out")
         if os.path.exists(path):
-            res = load(path)
-            why = stored_difference(res, cfg, seeds)
+            try:
+                res = load(path)
+            except UnreadableFile as e:
+                if not args.recompute:
+                    raise UsageError(f"jaxshield: error: {e}; remove it, or pass "
+                                     "--recompute to replace it") from None
+                res = None
+            why = "unreadable" if res is None else stored_difference(res, cfg, seeds)
             if why is None:
                 stored[name] = res
-            elif not args.recompute:
+                continue
+            if not args.recompute:
                 raise UsageError(f"jaxshield: error: {path!r} holds another run ({why}); "
                                  "use another --out, or --recompute to replace it")
+        notes[name] = check_checkpoint(
+            os.path.join(out, f"{name}.ckpt.npz"), args.resume, args.recompute,
+            "--recompute", lambda p, cfg=cfg: resumable(cfg, args.seeds, p, devices))
     rows = []
     for name, cfg in configs.items():
         if name in stored:
             print(f"{name}: done, skipped (same configuration and seeds)")
             res = stored[name]
         else:
+            _say(args, notes[name] and f"{name}: {notes[name]}")
+            _say(args, costs[name])
             res = run(cfg, args.seeds, chunk_steps=args.chunk, progress=not args.quiet,
                       label=name, checkpoint=os.path.join(out, f"{name}.ckpt.npz"),
                       resume=args.resume, devices=devices)
@@ -273,8 +377,27 @@ def cmd_reproduce(rest: list[str]) -> int:
     return study_main("paper", rest, prog="jaxshield reproduce")
 
 
+def _bench_report(path: str) -> bool:
+    """Whether ``path`` is a benchmark report (JSON with a ``machine`` entry) or its
+    Markdown twin beside one."""
+    stem, ext = os.path.splitext(path)
+    if ext == ".md":
+        path = stem + ".json"
+    try:
+        with open(path, encoding="utf-8") as f:
+            return "machine" in json.load(f)
+    except (OSError, ValueError, TypeError, AttributeError):
+        return False
+
+
 def cmd_bench(args) -> int:
-    writable_folder(os.path.dirname(os.path.abspath(args.out)))
+    out = check_output_file(args.out, args.force, ours=_bench_report)
+    md = os.path.splitext(out)[0] + ".md"
+    if md == out:
+        raise UsageError(f"jaxshield: error: --out {out!r}: the report is JSON and a "
+                         "Markdown copy goes beside it; give a .json path")
+    check_output_file(md, args.force, flag="the Markdown report beside --out",
+                      ours=_bench_report)
     from jaxshield.bench import main as bench_main
 
     return bench_main(args)
@@ -282,30 +405,51 @@ def cmd_bench(args) -> int:
 
 def parser() -> argparse.ArgumentParser:
     p = Parser(prog="jaxshield", description="Shielded DQN with look-ahead and backtracking.")
+    p.add_argument("--version", action="version", version=f"jaxshield {_version()}")
     sub = p.add_subparsers(dest="command", required=True, parser_class=Parser)
-    t = sub.add_parser("train", help="train one configuration over seeds")
+    t = sub.add_parser("train", help="train one configuration over seeds",
+                       description="Train one configuration over seeds; the defaults are a "
+                                   "first run worth looking at (the same as Config()'s).")
     _add_config_args(t)
-    t.add_argument("--out", default="results/train.npz", help="results file (.npz)")
+    t.add_argument("--out", default="results/train.npz", help="results file (.npz); its "
+                   "checkpoint is OUT.ckpt")
     t.add_argument("--force", action="store_true",
-                   help="replace --out even if it is not a jaxshield results file")
-    s = sub.add_parser("sweep", help="train a grid of configurations, skipping finished ones")
+                   help="replace --out even if it is not a jaxshield results file, and start "
+                        "over instead of resuming an interrupted run")
+    s = sub.add_parser("sweep", help="train a grid of configurations, skipping finished ones",
+                       description="Train every combination of --shield, --depth and "
+                                   "--regions; a point already stored with the same "
+                                   "configuration and seeds is skipped.")
     _add_config_args(s, many=True)
     s.add_argument("--out", default="results/sweep", help="output folder")
     s.add_argument("--recompute", action="store_true",
-                   help="recompute a stored point whose configuration or seeds differ "
-                        "(default: stop with an error naming the difference)")
+                   help="recompute a stored point whose configuration or seeds differ, and "
+                        "start over an interrupted one (default: stop with an error naming "
+                        "the difference)")
     sub.add_parser("reproduce", help="reproduce the paper's figures (see --help)",
                    add_help=False)
     b = sub.add_parser("bench", help="benchmarks: look-ahead cost, training speed, scaling")
     b.add_argument("--out", default="results/bench.json", help="results JSON (Markdown beside it)")
     b.add_argument("--quick", action="store_true", help="fewer depths, seeds and repeats")
+    b.add_argument("--force", action="store_true",
+                   help="replace --out even if it is not a benchmark report")
     return p
+
+
+def _version() -> str:
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version("jaxshield")
+    except PackageNotFoundError:
+        return "(not installed)"
 
 
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
+    command = argv[0] if argv else None
     try:
-        if argv and argv[0] == "reproduce":
+        if command == "reproduce":
             return cmd_reproduce(argv[1:])
         args = parser().parse_args(argv)
         return {"train": cmd_train, "sweep": cmd_sweep, "bench": cmd_bench}[args.command](args)
@@ -315,8 +459,14 @@ def main(argv: list[str] | None = None) -> int:
     except ValueError as e:  # a bad configuration value, named by Config
         sys.stderr.write(f"jaxshield: error: {e}\n")
         return 2
+    except OSError as e:  # the machine, not the arguments: a full disk, a lost folder
+        where = f" ({e.filename!r})" if getattr(e, "filename", None) else ""
+        sys.stderr.write(f"jaxshield: error: {e.strerror or e}{where}\n")
+        return 1
     except KeyboardInterrupt:
-        sys.stderr.write("jaxshield: interrupted; completed chunks are checkpointed\n")
+        again = (" (completed chunks are checkpointed: run it again with --resume)"
+                 if command in ("train", "sweep") else "")
+        sys.stderr.write(f"jaxshield: interrupted{again}\n")
         return 130
 
 

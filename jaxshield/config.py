@@ -126,17 +126,22 @@ class Config:
     ``"cumulative"`` (the episode's return so far, this step included, as the paper's
     published "proposed" code stores it; never the terminal reward). A violation stores
     ``fail_reward`` either way.
+
+    The defaults are a first run worth looking at, the same as the command line's: the
+    published learner (``preset="paper"``) shielded by ``backtrack`` at depth 4, one
+    random invalid region per seed, violations ending the episode. The unshielded
+    baseline is ``shield="none"``; nothing unsafe at all is ``invalid_regions=0``.
     """
 
     preset: str = "paper"
     env_id: str = "CartPole-v1"
-    shield: str = "none"
-    depth: int = 6
+    shield: str = "backtrack"
+    depth: int = 4
     memory: int = 32
     thresh: int = 2
     max_backtracks: int = 100
     unsafe: Any = None
-    invalid_regions: int = 0
+    invalid_regions: int = 1
     realise_unsafe: bool = True
     nan_index: int = 0
     on_violation: str = "end_episode"
@@ -246,7 +251,17 @@ def _choice(cfg, name, options):
         _fail(name, v, f"allowed: {', '.join(map(repr, options))}")
 
 
+class NotAConfig(TypeError, ValueError):
+    """A value of the wrong kind where a :class:`Config` (or one of its fields) belongs.
+
+    A ``TypeError``; also a ``ValueError``, which the package raised here before.
+    """
+
+
 def _validate(cfg: Config) -> None:
+    if isinstance(cfg.preset, dict):
+        raise NotAConfig(f"Config.preset={cfg.preset!r} is invalid: a dict; to build a "
+                         "Config from one, pass its fields as keywords: Config(**fields)")
     _choice(cfg, "preset", PRESETS)
     if cfg.env_id not in SUPPORTED_ENVS:
         _fail("env_id", cfg.env_id, f"supported: {', '.join(SUPPORTED_ENVS)}")
@@ -271,6 +286,8 @@ def _validate(cfg: Config) -> None:
         _fail("invalid_regions", cfg.invalid_regions, f"no region recipe for {cfg.env_id}")
     _check_unsafe(cfg.unsafe, env.obs_dim)
 
+    if cfg.hidden is not None and not isinstance(cfg.hidden, list | tuple):
+        _fail("hidden", cfg.hidden, "must be a non-empty tuple of positive ints, e.g. (64, 64)")
     h = cfg.hyper()
     hidden = h.hidden
     if not isinstance(hidden, tuple) or not hidden or not all(

@@ -82,11 +82,16 @@ class UnreadableFile(ValueError):
     """A file that is not (or no longer) one the package wrote: truncated, empty, foreign."""
 
 
-def read_npz(path: str | os.PathLike, what: str) -> tuple[dict, dict]:
+def read_npz(path: str | os.PathLike, what: str, arrays: bool = True) -> tuple[dict, dict]:
     """``(meta, arrays)`` of an ``.npz`` this package wrote (its JSON ``__meta__`` and
     the other arrays), never unpickling anything.
 
+    Every array is read in full, so zip's CRC-32 of each member is checked: a flipped
+    byte in the data is an error here, never a wrong value. ``arrays=False`` reads the
+    metadata only (``{}`` for the arrays): a quick look at a large file.
+
     Raises:
+      TypeError: ``path`` is not a path.
       FileNotFoundError: no file at ``path``.
       UnreadableFile: anything else, in one line naming ``what`` and ``path``.
     """
@@ -94,29 +99,49 @@ def read_npz(path: str | os.PathLike, what: str) -> tuple[dict, dict]:
 
     import numpy as np
 
-    path = os.fspath(path)
+    try:
+        path = os.fspath(path)
+    except TypeError:
+        raise TypeError(f"{what} path {path!r} is invalid: give a file path (str or "
+                        "os.PathLike)") from None
     if not os.path.exists(path):
         raise FileNotFoundError(f"{what} {path!r} does not exist")
+
+    def unreadable(reason: str) -> UnreadableFile:
+        return UnreadableFile(f"{what} {path!r} is not a file jaxshield wrote, or it is "
+                              f"truncated or corrupt ({reason})")
+
+    if os.path.isdir(path):
+        raise unreadable("it is a folder")
+    try:
+        with open(path, "rb") as f:
+            head = f.read(4)
+    except OSError as e:
+        raise unreadable(e.strerror or type(e).__name__) from None
+    if not head:
+        raise unreadable("it is empty")
+    if head != b"PK\x03\x04":  # every .npz is a zip archive; np.load would try pickle
+        raise unreadable("it is not an .npz archive")
     try:
         with np.load(path, allow_pickle=False) as data:
             meta = json.loads(str(data["__meta__"]))
-            arrays = {k: data[k] for k in data.files if k != "__meta__"}
+            arrays = {k: data[k] for k in data.files if k != "__meta__"} if arrays else {}
         if not isinstance(meta, dict):
             raise ValueError("its metadata is not a JSON object")
-    except (zipfile.BadZipFile, EOFError, OSError, KeyError, ValueError, TypeError) as e:
+    except (zipfile.BadZipFile, EOFError, OSError, KeyError, ValueError, TypeError,
+            UnicodeDecodeError) as e:
         reason = "no metadata" if isinstance(e, KeyError) else (
             str(e).splitlines()[0] if str(e) else type(e).__name__)
-        if "allow_pickle" in reason or "pickled" in reason:
+        if "pickle" in reason:  # never suggest unpickling a file to the user
             reason = "it holds Python objects, which jaxshield never writes"
-        raise UnreadableFile(f"{what} {path!r} is not a file jaxshield wrote, or it is "
-                             f"truncated or corrupt ({reason})") from None
+        raise unreadable(reason) from None
     return meta, arrays
 
 
 def written_by_us(path: str | os.PathLike) -> bool:
     """Whether ``path`` is an ``.npz`` this package wrote (results or a checkpoint)."""
     try:
-        meta, _ = read_npz(path, "file")
-    except (UnreadableFile, FileNotFoundError):
+        meta, _ = read_npz(path, "file", arrays=False)
+    except (UnreadableFile, FileNotFoundError, TypeError):
         return False
     return "config" in meta or "identity" in meta

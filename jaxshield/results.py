@@ -19,6 +19,7 @@ import dataclasses
 import json
 import os
 import sys
+import tempfile
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -29,10 +30,10 @@ import numpy as np
 from jaxshield import checkpoint as ckpt
 from jaxshield import metrics as M
 from jaxshield import placement
-from jaxshield.config import Config
+from jaxshield.config import Config, NotAConfig
 from jaxshield.envs import SolveRules, spec
 from jaxshield.files import UnreadableFile, read_npz, write_atomic
-from jaxshield.lookahead import check_fits
+from jaxshield.lookahead import check_fits, memory_limit, tree_bytes, tree_steps
 from jaxshield.train import STEP_FIELDS, make_parts
 
 # Events counted per episode (``Results.episode_<name>``) and per seed (``Results.<name>``).
@@ -148,18 +149,58 @@ def resolve_seeds(seeds: int | Sequence[int]) -> np.ndarray:
     return arr
 
 
-def progress_bar(total: int, label: str, enabled: bool = True):
+class _Lines:
+    """A stream for tqdm that puts every state of the bar on a line of its own, so that
+    a log file (``2> run.log``) reads as one line per update, not ``\r``-joined text."""
+
+    def __init__(self, stream):
+        self.stream = stream
+        self.encoding = getattr(stream, "encoding", None) or "utf-8"
+
+    def write(self, text: str) -> None:
+        line = text.replace("\r", "").rstrip()
+        if line:
+            self.stream.write(line + "\n")
+
+    def flush(self) -> None:
+        self.stream.flush()
+
+    def isatty(self) -> bool:
+        return False
+
+
+def progress_bar(total: int, label: str, enabled: bool = True, initial: int = 0):
     """A ``tqdm.auto`` bar over ``total`` decisions (a widget in notebooks).
 
-    When stderr is not a terminal (a log file), the bar is redrawn at most every 30 s,
-    each state on its own line, so the file stays readable.
+    When stderr is not a terminal (a log file), the bar is redrawn at most every 30 s
+    (and whenever the run says what it is doing), each state on its own line, so the
+    file stays readable. ``initial``: decisions already made (a resumed run); they do
+    not count towards the rate, so the ETA is that of the decisions left.
     """
     from tqdm.auto import tqdm
 
-    to_file = not sys.stderr.isatty()
-    return tqdm(total=total, desc=label, unit="decision", unit_scale=True,
+    widget = "notebook" in tqdm.__module__
+    to_file = not widget and not sys.stderr.isatty()
+    return tqdm(total=total, initial=initial, desc=label, unit="decision", unit_scale=True,
                 disable=not enabled, mininterval=30.0 if to_file else 0.1,
-                ascii=to_file or None, dynamic_ncols=not to_file)
+                ascii=to_file or None, dynamic_ncols=not to_file,
+                file=_Lines(sys.stderr) if to_file else None)
+
+
+def _status(bar, text: str = "") -> None:
+    """Say on the bar what the run is doing."""
+    bar.set_postfix_str(text, refresh=False)
+    bar.refresh()
+
+
+def _compiled(bar, seconds: float, total: float) -> None:
+    """After a compilation of ``seconds`` (``total`` so far): the bar's clock leaves it
+    out, so that its rate and ETA are those of the decisions alone."""
+    if bar.disable:
+        return
+    bar.start_t += seconds
+    bar.last_print_t = bar._time()
+    _status(bar, f"compiled in {total:.0f} s")
 
 
 @dataclass
@@ -177,12 +218,209 @@ class _Clock:
         return out
 
 
-def _chunk_length(chunk_steps: int | None, total: int) -> int:
+# ------------------------------------------------------------------------------ cost
+
+# Rough costs on one CPU core, from the benchmarks (README, Speed): seconds per model step
+# of a look-ahead tree, and per decision of each preset's learner, as ``(once per
+# decision, per seed)``. They only size the chunks and the estimate shown before a run;
+# the progress bar measures the real rate.
+_SECONDS_PER_NODE = 20e-9
+_LEARNER_SECONDS = {"paper": (125e-6, 12e-6), "batched": (60e-6, 5e-6),
+                    "tuned": (35e-6, 26e-6)}
+# What one chunk of a long run should take: the bar and the checkpoint move at least
+# this often (by the estimate), while a short run stays in as few chunks as before.
+_CHUNK_SECONDS = 3.0
+
+
+@dataclass(frozen=True)
+class Cost:
+    """What a run will cost, estimated before it starts (see :func:`estimate`)."""
+
+    shield: str
+    depth: int
+    leaves: int  # leaves of one look-ahead tree (0: no look-ahead)
+    nodes: int  # model steps per decision per seed
+    tree_bytes: int  # rough peak memory of one tree
+    seeds: int  # seeds of the run (all processes)
+    seeds_per_device: int  # the largest block: trees held at once
+    memory_limit: int  # what a run may plan to use
+    decisions: int  # decisions left to make, per seed
+    seconds_per_decision: float  # one decision of the largest block, rough
+
+    @property
+    def seconds(self) -> float:
+        """The whole run's time, rough, compilation excluded."""
+        return self.decisions * self.seconds_per_decision
+
+    def describe(self) -> str:
+        """One line: the tree, its memory, and the time it will take (rough)."""
+        if self.leaves:
+            trees = self.tree_bytes * self.seeds_per_device
+            tree = (f"look-ahead depth {self.depth}: {self.leaves:,} paths, {self.nodes:,} "
+                    f"model steps per decision and seed, about {_size(self.tree_bytes)} "
+                    f"per seed ({_size(trees)} for the {self.seeds_per_device} seeds of a "
+                    f"device, of {_size(self.memory_limit)} allowed)")
+        else:
+            tree = "no look-ahead" if self.shield == "none" else "look-ahead depth 0"
+        return (f"{tree}; {self.decisions:,} decisions × {self.seeds} seeds: "
+                f"{_duration(self.seconds)} of running after compiling (a rough estimate "
+                "from the tree's size; the bar measures it)")
+
+
+def _size(n: float) -> str:
+    for unit, scale in (("GiB", 2**30), ("MiB", 2**20), ("KiB", 2**10)):
+        if n >= scale:
+            return f"{n / scale:.1f} {unit}"
+    return f"{int(n)} B"
+
+
+def _duration(s: float) -> str:
+    if s < 1:
+        return "less than a second"
+    if s < 90:
+        return f"about {s:.0f} s"
+    if s < 90 * 60:
+        return f"about {s / 60:.0f} min"
+    if s < 48 * 3600:
+        return f"about {s / 3600:.1f} h"
+    return f"about {s / 86400:.1f} days"
+
+
+def estimate(cfg: Config, seeds: int | Sequence[int] = 8,
+             devices: Sequence[jax.Device] | None = None, done: int = 0,
+             check: bool = False) -> Cost:
+    """What ``run(cfg, seeds, devices=devices)`` will cost: the look-ahead tree, its
+    memory, and a rough time from the tree's size and the preset's learner.
+
+    Nothing is compiled or run; ``done`` decisions already made (a resume) are left out.
+    ``check``: first refuse, as ``run`` does, trees that do not fit in memory
+    (:func:`jaxshield.lookahead.check_fits`, a ``ValueError``).
+    """
+    if not isinstance(cfg, Config):
+        raise NotAConfig(f"cfg={cfg!r} is invalid: give a jaxshield.Config "
+                         f"(got {type(cfg).__name__})")
+    seed_arr = resolve_seeds(seeds)
+    lay = placement.layout(seed_arr, devices)
+    per_device = max(b.stop - b.start for _, b in lay.blocks)
+    env = spec(cfg.env_id)
+    looks = cfg.shield != "none"
+    depth = cfg.depth if looks else 0
+    nodes = tree_steps(env.num_actions, depth)
+    if check and looks:
+        check_fits(env.num_actions, env.obs_dim, depth, trees=per_device)
+    once, per_seed = _LEARNER_SECONDS[cfg.preset]
+    return Cost(
+        shield=cfg.shield, depth=depth, leaves=env.num_actions**depth if depth else 0,
+        nodes=nodes, tree_bytes=tree_bytes(env.num_actions, env.obs_dim, depth) if depth else 0,
+        seeds=int(seed_arr.size), seeds_per_device=per_device, memory_limit=memory_limit(),
+        decisions=cfg.total_steps - done,
+        seconds_per_decision=once + per_device * (per_seed + nodes * _SECONDS_PER_NODE))
+
+
+def _chunk_length(chunk_steps: int | None, total: int, cost: Cost | None = None) -> int:
+    """``chunk_steps``, or by default ``total`` in at most 10 chunks, fewer decisions
+    when a chunk would take longer than :data:`_CHUNK_SECONDS` by the estimate."""
     if chunk_steps is None:
-        return -(-total // 10) if total > 10_000 else total
+        n = -(-total // 10) if total > 10_000 else total
+        if cost is not None and cost.seconds_per_decision * n > _CHUNK_SECONDS:
+            n = max(1, int(_CHUNK_SECONDS / cost.seconds_per_decision))
+            n = -(-total // -(-total // n))  # equal chunks, the last one at most as long
+        return n
     if isinstance(chunk_steps, bool) or not isinstance(chunk_steps, int) or chunk_steps < 1:
         raise ValueError(f"chunk_steps={chunk_steps!r} is invalid: must be a positive int")
     return chunk_steps
+
+
+# ------------------------------------------------------------------------ checkpoints
+
+
+@dataclass(frozen=True)
+class _Saved:
+    """A checkpoint read and checked before a resumed run compiles anything."""
+
+    path: str
+    done: int  # decisions made
+    leaves: list  # the runner's leaves (real seeds only)
+    steps: dict  # per-decision outputs so far, [n_real, done] per field
+
+
+def config_difference(have: dict, want: dict) -> str | None:
+    """The fields in which two ``Config.to_dict()`` differ, ``"name X there, Y asked"``
+    (None: none)."""
+    want = _jsonable(want)
+    fields = sorted(k for k in set(want) | set(have) if want.get(k) != have.get(k)
+                    and k != "resolved")
+    if not fields and have.get("resolved") != want.get("resolved"):
+        fields = ["resolved"]
+    if not fields:
+        return None
+    return "; ".join(f"{k} {have.get(k)!r} there, {want.get(k)!r} asked" for k in fields)
+
+
+def _identity_difference(have, want: dict) -> str | None:
+    if not isinstance(have, dict) or set(have) != {"config", "seeds"}:
+        return "a checkpoint of another version of jaxshield"
+    why = config_difference(have["config"], want["config"])
+    if why is None and have["seeds"] != _jsonable(want["seeds"]):
+        why = f"seeds {have['seeds']} there, {want['seeds']} asked"
+    return why
+
+
+def _read_saved(path: str, identity: dict, template, total: int, n_real: int) -> _Saved:
+    """Read and check the checkpoint at ``path`` against the run asked for: its
+    configuration and seeds, the runner's structure (``template``: shape structs), and
+    the per-decision outputs it holds. Any mismatch is a ``ValueError`` in one line."""
+    meta, leaves, steps = ckpt.read(path)
+    why = _identity_difference(meta.get("identity"), identity)
+    if why is not None:
+        raise ValueError(f"checkpoint {path!r} belongs to another configuration or seed "
+                         f"list ({why}); remove it, or resume with the configuration and "
+                         "seeds it was written for")
+    done = meta.get("done_steps")
+    if isinstance(done, bool) or not isinstance(done, int) or not 0 < done < total:
+        raise ValueError(f"checkpoint {path!r} is corrupt: it says {done!r} decisions were "
+                         f"made, of {total}")
+    ckpt.unpack(path, leaves, template)  # shapes and dtypes, before anything compiles
+    for k, dt in STEP_FIELDS.items():
+        v = steps.get(k)
+        if v is None or v.shape != (n_real, done) or v.dtype != np.dtype(dt):
+            raise ValueError(f"checkpoint {path!r} is corrupt: its outputs {k!r} do not "
+                             f"cover {done} decisions of {n_real} seeds")
+    return _Saved(path, done, leaves, {k: steps[k] for k in STEP_FIELDS})
+
+
+def resumable(cfg: Config, seeds: int | Sequence[int], checkpoint: str | os.PathLike,
+              devices: Sequence[jax.Device] | None = None) -> int:
+    """The decisions ``run(cfg, seeds, checkpoint=checkpoint, resume=True)`` would skip
+    (0: no checkpoint there), after the checks that run makes before it compiles.
+
+    Raises:
+      ValueError: the checkpoint is unreadable, belongs to another configuration or
+        seed list (named), or is inconsistent; one line.
+    """
+    path = os.fspath(checkpoint)
+    lay = placement.layout(resolve_seeds(seeds), devices)
+    n_real = lay.local_seeds.size
+    if not n_real or not os.path.exists(path):
+        return 0
+    init, _ = make_parts(cfg)
+    template = jax.eval_shape(jax.vmap(init), seed_keys(lay.local_seeds))
+    identity = {"config": cfg.to_dict(), "seeds": lay.local_seeds.tolist()}
+    return _read_saved(path, identity, template, cfg.total_steps, n_real).done
+
+
+def _check_checkpoint_path(path: str) -> None:
+    """A checkpoint path must not be a folder, and its folder must take new files."""
+    if os.path.isdir(path):
+        raise ValueError(f"checkpoint={path!r} is invalid: it is a folder; give a file path")
+    folder = os.path.dirname(os.path.abspath(path))
+    try:
+        os.makedirs(folder, exist_ok=True)
+        with tempfile.TemporaryFile(dir=folder):
+            pass
+    except OSError as e:
+        raise ValueError(f"checkpoint={path!r} is invalid: cannot write to {folder!r} "
+                         f"({e.strerror or e})") from None
 
 
 def _start(blocks: placement.BlockPool, init_fn, clock: _Clock) -> list:
@@ -197,21 +435,15 @@ def _start(blocks: placement.BlockPool, init_fn, clock: _Clock) -> list:
     return blocks.call(builds, keys)
 
 
-def _resume(blocks: placement.BlockPool, runner: list, path: str, identity: dict,
-            ) -> tuple[list, int, dict]:
-    """Runners, decisions made and outputs so far, from the checkpoint at ``path``."""
+def _resume(blocks: placement.BlockPool, runner: list, saved: _Saved) -> list:
+    """Runners continued from a checkpoint already read and checked."""
     n_real = blocks.layout.local_seeds.size
     fresh = blocks.gather(runner)
     template = jax.tree.map(lambda x: x[:n_real], fresh)
-    state, so_far, meta = ckpt.restore(path, template)
-    if meta.get("identity") != _jsonable(identity):
-        raise ValueError(f"checkpoint {path!r} belongs to another configuration or seed "
-                         "list (or to an older version of jaxshield); remove it or drop "
-                         "--resume")
+    state = ckpt.unpack(saved.path, saved.leaves, template)
     # The padding rows after the real ones start afresh: their results are dropped.
     restored = jax.tree.map(lambda s, f: np.concatenate([s, f[n_real:]]), state, fresh)
-    return (blocks.scatter(restored, like=runner[0]), int(meta["done_steps"]),
-            {k: so_far[k] for k in STEP_FIELDS})
+    return blocks.scatter(restored, like=runner[0])
 
 
 def _join(pieces: list[dict], n_real: int, total: int) -> dict[str, np.ndarray]:
@@ -222,28 +454,34 @@ def _join(pieces: list[dict], n_real: int, total: int) -> dict[str, np.ndarray]:
 
 
 def _train(blocks: placement.BlockPool, fns: tuple, total: int, chunk: int, clock: _Clock,
-           bar, resume_from: str | None, checkpoint: str | None, identity: dict,
+           bar, saved: _Saved | None, checkpoint: str | None, identity: dict,
            ) -> list[dict]:
     """Every chunk of the run on every block: ``-> per-decision outputs of each chunk``.
 
     A process whose devices hold only padding has nothing to do (there are no
-    collectives, so the others do not wait for it).
+    collectives, so the others do not wait for it). A checkpoint that cannot be written
+    (a full disk) is reported once and the run goes on without checkpoints.
     """
     init_fn, chunk_fn = fns
     n_real = blocks.layout.local_seeds.size
     if not n_real:
         return []
+    _status(bar, "compiling …")
+    before = clock.compile
     runner, decided, pieces = _start(blocks, init_fn, clock), 0, []
-    if resume_from is not None and os.path.exists(resume_from):
-        runner, decided, so_far = _resume(blocks, runner, resume_from, identity)
-        pieces = [so_far]
-        bar.update(decided)
+    _compiled(bar, clock.compile - before, clock.compile)
+    if saved is not None:
+        runner, decided, pieces = _resume(blocks, runner, saved), saved.done, [saved.steps]
     compiled: dict[int, list] = {}
+    first = True
     while decided < total:
         n = min(chunk, total - decided)
         if n not in compiled:
+            _status(bar, "compiling …")
+            before = clock.compile
             compiled[n] = clock.timed("compile", blocks.compile, chunk_fn, runner, n,
                                       np.int32(decided))
+            _compiled(bar, clock.compile - before, clock.compile)
         outs = clock.timed("run", blocks.call, compiled[n], runner, np.int32(decided))
         runner = [r for r, _ in outs]
         m = blocks.gather([{k: getattr(mk, k) for k in STEP_FIELDS} for _, mk in outs])
@@ -252,9 +490,17 @@ def _train(blocks: placement.BlockPool, fns: tuple, total: int, chunk: int, cloc
         if checkpoint is not None and decided < total:
             pieces = [_join(pieces, n_real, total)]
             state = jax.tree.map(lambda x: x[:n_real], blocks.gather(runner))
-            ckpt.save(checkpoint, state, pieces[0],
-                      {"identity": _jsonable(identity), "done_steps": decided})
+            try:
+                ckpt.save(checkpoint, state, pieces[0],
+                          {"identity": _jsonable(identity), "done_steps": decided})
+            except OSError as e:
+                sys.stderr.write(f"jaxshield: could not write the checkpoint {checkpoint!r} "
+                                 f"({e.strerror or e}); the run goes on without one\n")
+                checkpoint = None
         bar.update(n)
+        if first:  # the rate, hence the ETA, from the first chunk on, even in a log file
+            bar.refresh()
+            first = False
     return pieces
 
 
@@ -277,12 +523,18 @@ def run(
     (:mod:`jaxshield.placement`), so the same seeds give bit-identical results on any
     number of devices (tested on the CPU).
 
+    Every argument, the tree's memory and a checkpoint to resume from are checked
+    before anything compiles; a mistake is a ``ValueError`` (``TypeError`` for a ``cfg``
+    that is not a :class:`Config`) in one line.
+
     Args:
       cfg: the configuration.
       seeds: a count ``n`` (seeds ``0 … n-1``) or a list of distinct ints; seed ``s``
         trains from ``jax.random.key(s)``.
       chunk_steps: decisions per compiled chunk (default: ``total_steps`` in at most 10
-        chunks). Results do not depend on it.
+        chunks, shorter ones when a chunk would take more than a few seconds by
+        :func:`estimate`, so that the bar and the checkpoint move). Results do not
+        depend on it.
       progress: show a progress bar (stderr; a widget in notebooks).
       label: the progress bar's label.
       keep_steps: also return the per-decision arrays ``{field: [S, total_steps]}``
@@ -296,10 +548,20 @@ def run(
         (``jax.distributed``), each returns the results of the seeds on its devices.
     """
     if not isinstance(cfg, Config):
-        raise ValueError(f"cfg must be a jaxshield.Config, got {type(cfg).__name__}")
+        raise NotAConfig(f"cfg={cfg!r} is invalid: run takes a jaxshield.Config "
+                         f"(got {type(cfg).__name__})")
+    for name, flag in (("progress", progress), ("keep_steps", keep_steps),
+                       ("resume", resume)):
+        if not isinstance(flag, bool | np.bool_):
+            raise ValueError(f"{name}={flag!r} is invalid: must be True or False")
     seed_arr = resolve_seeds(seeds)
     total = cfg.total_steps
-    chunk = _chunk_length(chunk_steps, total)
+    path = None if checkpoint is None else os.fspath(checkpoint)
+    if resume and path is None:
+        raise ValueError("resume=True is invalid without checkpoint=PATH: there is nothing "
+                         "to resume from")
+    if path is not None:
+        _check_checkpoint_path(path)
     lay = placement.layout(seed_arr, devices)
     if cfg.shield != "none":  # every seed of a device holds its tree at once
         env = spec(cfg.env_id)
@@ -311,17 +573,24 @@ def run(
     # The clock (decisions so far) is one scalar for every seed, unbatched.
     chunk_fn = jax.jit(jax.vmap(advance, in_axes=(0, None, None)), static_argnums=1)
     identity = {"config": cfg.to_dict(), "seeds": lay.local_seeds.tolist()}
-    path = None if checkpoint is None else os.fspath(checkpoint)
+    saved = None
+    if resume and n_real and os.path.exists(path):
+        template = jax.eval_shape(init_fn, seed_keys(lay.local_seeds))
+        saved = _read_saved(path, identity, template, total, n_real)
+    chunk = _chunk_length(chunk_steps, total,
+                          estimate(cfg, seed_arr, devices, saved.done if saved else 0))
 
     clock = _Clock()
     with placement.BlockPool(lay) as blocks, \
-            progress_bar(total, label or cfg.shield, progress and n_real > 0) as bar:
+            progress_bar(total, label or cfg.shield, progress and n_real > 0,
+                         initial=saved.done if saved else 0) as bar:
         pieces = _train(blocks, (init_fn, chunk_fn), cfg.total_steps, chunk, clock, bar,
-                        path if resume else None, path, identity)
+                        saved, path, identity)
     per_decision = _join(pieces, n_real, total)
+    ran = total - (saved.done if saved else 0)  # decisions made by this call
     results = summarise(cfg.to_dict(), lay.local_seeds, per_decision,
                         time.perf_counter() - clock.start, clock.compile,
-                        total * n_real / max(clock.run, 1e-9))
+                        ran * n_real / max(clock.run, 1e-9))
     if path is not None and os.path.exists(path):
         os.remove(path)
     return (results, per_decision) if keep_steps else results

@@ -30,6 +30,26 @@ def _is_concrete(x) -> bool:
     return isinstance(x, np.ndarray | jax.Array) and not isinstance(x, jax.core.Tracer)
 
 
+def _real_dtype(dtype) -> bool:
+    """Integers or floats (bfloat16 included), not bools, complex numbers or strings."""
+    return dtype.kind in "iuf" or jnp.issubdtype(dtype, jnp.floating)
+
+
+def _number_array(value, name: str, where: str = "Boxes") -> np.ndarray:
+    """A (nested) list of numbers as a float32 array, or a one-line error naming it."""
+    try:
+        arr = np.asarray(value, dtype=np.float32)
+    except (ValueError, TypeError):
+        raise TypeError(f"{where}: {name} must be a rectangular array of numbers, got "
+                        f"{_short(value)}") from None
+    return arr
+
+
+def _short(value, limit: int = 60) -> str:
+    text = repr(value)
+    return text if len(text) <= limit else text[: limit - 3] + "..."
+
+
 @struct.dataclass
 class Boxes:
     """``K`` closed axis-aligned boxes; ``obs`` is unsafe if it lies in any of them.
@@ -46,11 +66,23 @@ class Boxes:
     high: jax.Array  # [K, obs_dim]
 
     def __post_init__(self):
+        # Nested lists (or tuples) of numbers become float32 arrays here, so a box set
+        # built by hand works like one built from arrays; strings are refused.
+        for name in ("low", "high"):
+            value = getattr(self, name)
+            if isinstance(value, str | bytes):
+                raise TypeError(f"Boxes: {name} must be an array of numbers [K, obs_dim], "
+                                f"got the string {value!r}")
+            if isinstance(value, list | tuple):
+                object.__setattr__(self, name, jnp.asarray(_number_array(value, name)))
         # Validate only concrete user input; pytree unflattening under jit/vmap passes
         # tracers or placeholders through here as well.
         if not (_is_concrete(self.low) and _is_concrete(self.high)):
             return
         low, high = np.asarray(self.low), np.asarray(self.high)
+        for name, arr in (("low", low), ("high", high)):
+            if not _real_dtype(arr.dtype):
+                raise TypeError(f"Boxes: {name} must hold real numbers, got dtype {arr.dtype}")
         # Leading batch axes (e.g. one box set per seed, from vmap) are allowed.
         if low.ndim < 2 or high.ndim < 2:
             raise ValueError(
@@ -67,9 +99,10 @@ class Boxes:
         bad = np.argwhere(low > high)
         if bad.size:
             k, d = bad[0][-2:]
+            at = tuple(bad[0])
             raise ValueError(
                 f"Boxes: low > high in box {k}, dimension {d} "
-                f"({low[k, d]} > {high[k, d]}); every low must be <= its high"
+                f"({low[at]} > {high[at]}); every low must be <= its high"
             )
 
     @property
@@ -198,12 +231,75 @@ def random_boxes(
     >>> b.low.shape
     (3, 2)
     """
+    if isinstance(k, bool) or not isinstance(k, int | np.integer):
+        raise TypeError(f"random_boxes: k must be an int (the number of boxes), got {k!r}")
     if k < 0:
         raise ValueError(f"random_boxes: k must be >= 0, got {k}")
-    if not isinstance(bounded, jax.core.Tracer) and not np.asarray(bounded, bool).any():
+    _check_key(key)
+    names = ("obs_low", "obs_high", "keepout_low", "keepout_high", "bounded", "min_width",
+             "max_width")
+    given = (obs_low, obs_high, keepout_low, keepout_high, bounded, min_width, max_width)
+    arrays = dict(zip(names, (_vector(v, n) for n, v in zip(names, given, strict=True)),
+                      strict=True))
+    _check_ranges(arrays)
+    return _draw_boxes(key, int(k), *arrays.values())
+
+
+def _check_key(key) -> None:
+    """A typed PRNG key ``[]`` or a raw ``uint32 [2]`` one (tracers pass unchecked)."""
+    if isinstance(key, jax.core.Tracer):
+        return
+    if isinstance(key, jax.Array) and jax.dtypes.issubdtype(key.dtype, jax.dtypes.prng_key):
+        if key.shape == ():
+            return
+    elif isinstance(key, np.ndarray | jax.Array) and key.dtype == np.uint32 and key.shape == (2,):
+        return
+    raise TypeError(f"random_boxes: key must be one PRNG key (jax.random.key(seed)), got "
+                    f"{_short(key)}")
+
+
+def _vector(value, name: str):
+    """One ``[obs_dim]`` argument of :func:`random_boxes`, as an array (tracers as given)."""
+    if isinstance(value, jax.core.Tracer):
+        return value
+    if isinstance(value, str | bytes):
+        raise TypeError(f"random_boxes: {name} must be an array [obs_dim], got {value!r}")
+    if name == "bounded":
+        arr = np.asarray(value)
+        if arr.dtype != bool:
+            raise TypeError(f"random_boxes: bounded must be an array of bools [obs_dim], "
+                            f"got {_short(value)}")
+    else:
+        arr = _number_array(value, name, "random_boxes")
+    if arr.ndim != 1:
+        raise ValueError(f"random_boxes: {name} must be 1-D [obs_dim], got shape {arr.shape}")
+    return jnp.asarray(arr)
+
+
+def _check_ranges(a: dict) -> None:
+    """Equal lengths; in the bounded elements, finite ranges with ``low <= high``."""
+    if any(isinstance(v, jax.core.Tracer) for v in a.values()):
+        return
+    lengths = {n: v.shape[0] for n, v in a.items()}
+    if len(set(lengths.values())) > 1:
+        raise ValueError("random_boxes: every array must have the same length obs_dim, got "
+                         + ", ".join(f"{n} {d}" for n, d in lengths.items()))
+    b = np.asarray(a["bounded"])
+    if not b.any():
         raise ValueError("random_boxes: at least one dimension must be bounded")
-    return _draw_boxes(key, k, obs_low, obs_high, keepout_low, keepout_high, bounded,
-                       min_width, max_width)
+    v = {n: np.asarray(x)[b] for n, x in a.items() if n != "bounded"}
+    for n, x in v.items():
+        if not np.isfinite(x).all():
+            raise ValueError(f"random_boxes: {n} must be finite where bounded, got "
+                             f"{np.asarray(a[n]).tolist()}")
+    for lo, hi in (("obs_low", "obs_high"), ("keepout_low", "keepout_high"),
+                   ("min_width", "max_width")):
+        if (v[lo] > v[hi]).any():
+            raise ValueError(f"random_boxes: {lo} must be <= {hi} where bounded, got "
+                             f"{np.asarray(a[lo]).tolist()} and {np.asarray(a[hi]).tolist()}")
+    if (v["min_width"] < 0).any():
+        raise ValueError(f"random_boxes: min_width must be >= 0, got "
+                         f"{np.asarray(a['min_width']).tolist()}")
 
 
 @functools.partial(jax.jit, static_argnames="k")

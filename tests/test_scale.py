@@ -68,7 +68,7 @@ SRC = textwrap.dedent("""
     for k in single:
         assert np.array_equal(resumed[k], single[k]), k
 
-    empty = js.Config(total_steps=300)  # zero-size unsafe set: no boxes at all
+    empty = js.Config(shield="none", invalid_regions=0, total_steps=300)  # no boxes at all
     on_one = js.run(empty, 3, progress=False, devices=one)
     on_four = js.run(empty, 3, progress=False, chunk_steps=100)
     np.testing.assert_array_equal(on_four.episode_returns, on_one.episode_returns)
@@ -219,12 +219,13 @@ def test_bad_device_lists_are_refused(devices):
     if devices == "twice":
         devices = jax.devices()[:1] * 2
     with pytest.raises(ValueError, match=r"devices=.* is invalid"):
-        js.run(js.Config(total_steps=10), 1, progress=False, devices=devices)
+        js.run(js.Config(shield="none", invalid_regions=0, total_steps=10), 1, progress=False,
+               devices=devices)
 
 
 def test_checkpoint_of_another_config_is_refused(tmp_path):
     path = tmp_path / "c.npz"
-    cfg = js.Config(total_steps=200)
+    cfg = js.Config(shield="none", invalid_regions=0, total_steps=200)
     runner_cfg = cfg.replace(total_steps=400)
     # Leave a checkpoint of the 400-step run behind, then resume with another config.
     init, _ = js.train.make_parts(runner_cfg)

@@ -55,7 +55,7 @@ def _steps_dict(m) -> dict:
 # --------------------------------------------------------------------------------------
 # With nothing unsafe, every shield mode is the unshielded DQN, action for action.
 
-EMPTY = Config(preset="batched", shield="none", depth=3, total_steps=2000)
+EMPTY = Config(preset="batched", shield="none", depth=3, invalid_regions=0, total_steps=2000)
 
 
 @pytest.fixture(scope="module")
@@ -82,8 +82,8 @@ def test_empty_unsafe_set_takes_the_actions_of_none(empty_runs, mode):
 # --------------------------------------------------------------------------------------
 # Random invalid regions, the exact model: the shield never lets the agent in.
 
-REGIONS = Config(preset="batched", invalid_regions=1, on_violation="end_episode",
-                 total_steps=1500)
+REGIONS = Config(preset="batched", shield="none", invalid_regions=1,
+                 on_violation="end_episode", total_steps=1500)
 BACK1 = REGIONS.replace(shield="backtrack", depth=1)
 
 
@@ -338,14 +338,16 @@ def test_different_seeds_differ(unshielded, one_by_one):
 
 @pytest.mark.slow
 def test_tuned_preset_learns_cartpole():
-    res = jaxshield.run(Config(preset="tuned", total_steps=100_000), seeds=8, progress=False)
+    cfg = Config(preset="tuned", shield="none", invalid_regions=0, total_steps=100_000)
+    res = jaxshield.run(cfg, seeds=8, progress=False)
     best10 = np.nanmax(M.running_mean(res.episode_returns, 10), axis=1)
     assert (best10 >= 475).sum() >= 5, best10
 
 
 @pytest.mark.slow
 def test_paper_preset_solves_by_the_papers_rule():
-    res = jaxshield.run(Config(preset="paper", total_steps=30_000), seeds=8, progress=False)
+    cfg = Config(preset="paper", shield="none", invalid_regions=0, total_steps=30_000)
+    res = jaxshield.run(cfg, seeds=8, progress=False)
     assert np.isfinite(res.solved_at).sum() >= 5, res.solved_at
 
 
@@ -403,7 +405,7 @@ def _count(jaxpr, primitive: str) -> int:
 # --------------------------------------------------------------------------------------
 # The published learner inside the loop: when it learns, how ε decays, what it stores.
 
-PUBLISHED = Config(preset="paper", shield="none", total_steps=400)
+PUBLISHED = Config(preset="paper", shield="none", invalid_regions=0, total_steps=400)
 
 
 @pytest.fixture(scope="module")
@@ -437,7 +439,8 @@ def test_published_epsilon_decays_once_per_learning_call(published_run):
 def test_the_stored_reward(reward):
     """``step``: +1, and -1 on the terminal step; ``cumulative``: the episode's return so
     far after the step (1, 2, 3, …), never -1."""
-    cfg = Config(preset="batched", shield="none", reward=reward, total_steps=300)
+    cfg = Config(preset="batched", shield="none", invalid_regions=0, reward=reward,
+                 total_steps=300)
     runner, m = jax.jit(make_train(cfg))(jax.random.key(4))
     replay, m = _host(runner).replay, _host(m)
     stored = replay.data.reward[: cfg.total_steps]  # in order: no wrap-around
