@@ -172,8 +172,8 @@ def _summary_line(name: str, res) -> str:
             f"halted {int(res.halted.sum())}, {res.steps_per_second:,.0f} decisions/s")
 
 
-def check_output_file(path: str, force: bool, flag: str = "--out",
-                      ours=written_by_us) -> str:
+def check_output_file(path: str, force: bool, flag: str = "--out", ours=written_by_us,
+                      what: str = "a results file of jaxshield") -> str:
     """Refuse, before any work, an output path that would fail or destroy a user's file.
 
     An empty path, a folder, or an existing file this package did not write (``ours``
@@ -186,9 +186,8 @@ def check_output_file(path: str, force: bool, flag: str = "--out",
         raise UsageError(f"jaxshield: error: {flag} {path!r} is a folder; give a file "
                          "path such as run.npz")
     if os.path.exists(path) and not force and not ours(path):
-        raise UsageError(f"jaxshield: error: {flag} {path!r} exists and is not a results "
-                         "file of jaxshield; choose another path or pass --force to "
-                         "replace it")
+        raise UsageError(f"jaxshield: error: {flag} {path!r} exists and is not {what}; "
+                         "choose another path or pass --force to replace it")
     writable_folder(os.path.dirname(os.path.abspath(path)))
     return path
 
@@ -210,7 +209,11 @@ def check_checkpoint(path: str, resume: bool, force: bool, start_over: str,
     if not os.path.exists(path):
         return f"no checkpoint at {path!r} yet: starting from the beginning" if resume else None
     if resume:
-        done = resumable(path) if resumable is not None else None
+        try:
+            done = resumable(path) if resumable is not None else None
+        except UnreadableFile as e:
+            raise UsageError(f"jaxshield: error: {e}; remove it, or pass {start_over} "
+                             "without --resume, to start over") from None
         return f"resuming from {path!r}" + (f" ({done:,} decisions done)" if done else "")
     if force:
         return None
@@ -391,13 +394,14 @@ def _bench_report(path: str) -> bool:
 
 
 def cmd_bench(args) -> int:
-    out = check_output_file(args.out, args.force, ours=_bench_report)
+    report = "a benchmark report of jaxshield"
+    out = check_output_file(args.out, args.force, ours=_bench_report, what=report)
     md = os.path.splitext(out)[0] + ".md"
     if md == out:
         raise UsageError(f"jaxshield: error: --out {out!r}: the report is JSON and a "
                          "Markdown copy goes beside it; give a .json path")
     check_output_file(md, args.force, flag="the Markdown report beside --out",
-                      ours=_bench_report)
+                      ours=_bench_report, what=report)
     from jaxshield.bench import main as bench_main
 
     return bench_main(args)

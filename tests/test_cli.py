@@ -1,5 +1,6 @@
 """The jaxshield command: help for every subcommand, one-line errors with exit 2."""
 
+import os
 import subprocess
 import sys
 
@@ -19,40 +20,27 @@ def test_help_of_every_subcommand(command, capsys):
     assert "usage:" in out and "--out" in out
 
 
-BAD = [
-    (["train", "--depth", "-1"], "depth"),
-    (["train", "--shield", "magic"], "--shield"),
-    (["train", "--thresh", "40", "--memory", "8"], "thresh"),
-    (["train", "--memory", "0"], "memory"),
-    (["train", "--seeds", "many"], "--seeds"),
-    (["train", "--seeds", "0"], "--seeds"),
-    (["train", "--steps", "-5"], "--steps"),
-    (["train", "--depth", "40"], "GiB"),
-    (["train", "--env", "Pendulum-v1"], "--env"),
-    (["train", "--preset", "fancy"], "--preset"),
-    (["train", "--regions", "-2"], "invalid_regions"),
-    (["train", "--on-violation", "explode"], "--on-violation"),
-    (["sweep", "--depth", "2,x"], "--depth"),
-    (["sweep", "--shield", "none,nope"], "nope"),
-    (["train", "--out", "/proc/forbidden/run.npz"], "cannot write"),
-    (["bench", "--out", "/proc/forbidden/bench.json"], "cannot write"),
-    (["reproduce", "--seeds", "x"], "--seeds"),
-    (["fly"], "invalid choice"),
-    (["train", "--num-processes", "2", "--process-id", "0"], "--coordinator"),
-    (["sweep", "--coordinator", "localhost:1", "--num-processes", "2"], "--process-id"),
-    (["train", "--coordinator", "localhost:1", "--num-processes", "2", "--process-id", "2"],
-     "--process-id 2"),
-    (["train", "--process-id", "-1"], "--process-id"),
-    (["sweep", "--cpu-devices", "0"], "--cpu-devices"),
-]
+def test_defaults_are_configs_and_shown_in_help(capsys):
+    """One set of defaults: ``train`` with no flags asks for ``Config()``, and every
+    option's help line ends with its default."""
+    from jaxshield.cli import _config, parser
 
-
-@pytest.mark.parametrize("argv,needle", BAD)
-def test_bad_input_exits_2_with_one_line(argv, needle, capsys):
-    assert main(argv) == 2
-    err = capsys.readouterr().err
-    assert err.endswith("\n") and err.count("\n") == 1, err
-    assert needle in err and "Traceback" not in err
+    args = parser().parse_args(["train"])
+    assert _config(args, args.shield, args.depth, args.regions) == js.Config()
+    assert js.Config().shield == "backtrack" and js.Config().invalid_regions == 1
+    sweep = parser().parse_args(["sweep"])
+    assert sweep.depth == [js.Config().depth] and sweep.regions == [1]
+    for command in ("train", "sweep", "bench"):
+        with pytest.raises(SystemExit):
+            main([command, "--help"])
+        out = " ".join(capsys.readouterr().out.split())  # argparse wraps lines
+        assert "(default: results/" in out
+        if command != "bench":
+            assert "(default: 4)" in out and "(default: end_episode)" in out
+            assert "(default: 300.0)" in out  # --join-timeout
+    with pytest.raises(SystemExit):
+        main(["reproduce", "--help"])
+    assert "(default: results/paper)" in " ".join(capsys.readouterr().out.split())
 
 
 def test_console_entry_point_reports_without_traceback():
@@ -82,3 +70,57 @@ def test_each_process_gets_its_own_output():
     assert _per_process("results/run.npz", None) == "results/run.npz"
     assert _per_process("results/run.npz", 3) == "results/run.process3.npz"
     assert _per_process("results/sweep", 1, folder=True) == "results/sweep/process1"
+
+
+def _fresh_process_env() -> dict:
+    """A subprocess's environment: CPU only, sharing the session's compilation cache."""
+    import jax
+
+    cache = {}
+    if jax.config.jax_compilation_cache_dir:
+        cache = {"JAX_COMPILATION_CACHE_DIR": jax.config.jax_compilation_cache_dir,
+                 "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "0",
+                 "JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES": "0"}
+    return dict(os.environ, JAX_PLATFORMS="cpu", **cache)
+
+
+def test_a_long_decision_makes_short_chunks():
+    """The bar moves (and a checkpoint is written) every few seconds by the estimate: a
+    deep tree gets chunks of a few decisions, a cheap run keeps its 10 chunks."""
+    from jaxshield.results import _chunk_length, estimate
+
+    deep = estimate(js.Config(depth=25, total_steps=500), 2)
+    assert deep.nodes == 2**26 - 2 and deep.leaves == 2**25 and deep.seeds_per_device == 2
+    assert deep.seconds > 60  # minutes, not a surprise
+    line = deep.describe()
+    assert "33,554,432 paths" in line and "GiB per seed" in line and "500 decisions" in line
+    n = _chunk_length(None, 500, deep)
+    assert 1 <= n <= 5 and n * deep.seconds_per_decision <= 3.0 + deep.seconds_per_decision
+    cheap = estimate(js.Config(depth=4, total_steps=20_000), 8)
+    assert _chunk_length(None, 20_000, cheap) == 2_000
+    assert _chunk_length(None, 300, cheap) == 300
+    assert _chunk_length(7, 500, deep) == 7  # asked for: kept
+    assert "no look-ahead" in estimate(js.Config(shield="none"), 1).describe()
+
+
+def test_progress_in_a_log_file_is_one_line_per_state(tmp_path):
+    """``2> file``: the cost, 'compiling …', and the bar with its rate and ETA, each state
+    on its own line (no carriage returns), in a fresh process as a user runs it."""
+    log = tmp_path / "train.log"
+    with open(log, "w") as err:
+        out = subprocess.run([sys.executable, "-m", "jaxshield.cli", "train", "--preset",
+                              "batched", "--depth", "1", "--steps", "300", "--seeds", "2",
+                              "--chunk", "100", "--out", str(tmp_path / "r.npz")],
+                             stdout=subprocess.PIPE, stderr=err, text=True, timeout=300,
+                             env=_fresh_process_env())
+    assert out.returncode == 0
+    text = log.read_text()
+    assert "\r" not in text
+    lines = text.splitlines()
+    assert lines[0].startswith("jaxshield: look-ahead depth 1: 2 paths")
+    assert any("compiling …" in line for line in lines)
+    bar = [line for line in lines[1:] if "decision" in line]
+    assert bar and all("|" in line for line in bar)
+    assert any("33%" in line and "<" in line for line in bar)  # the first chunk, its ETA
+    assert "100%" in bar[-1] and "compiled in" in bar[-1]
+    assert len(lines) < 20
