@@ -86,8 +86,8 @@ def read_npz(path: str | os.PathLike, what: str, arrays: bool = True) -> tuple[d
     """``(meta, arrays)`` of an ``.npz`` this package wrote (its JSON ``__meta__`` and
     the other arrays), never unpickling anything.
 
-    Every array is read in full, so zip's CRC-32 of each member is checked: a flipped
-    byte in the data is an error here, never a wrong value. ``arrays=False`` reads the
+    Every member's CRC-32 is checked (``ZipFile.testzip``) before NumPy reads it: a
+    flipped byte in the data is an error here, never a wrong value. ``arrays=False`` reads the
     metadata only (``{}`` for the arrays): a quick look at a large file.
 
     Raises:
@@ -123,13 +123,18 @@ def read_npz(path: str | os.PathLike, what: str, arrays: bool = True) -> tuple[d
     if head != b"PK\x03\x04":  # every .npz is a zip archive; np.load would try pickle
         raise unreadable("it is not an .npz archive")
     try:
+        if arrays:  # every member's CRC-32, however much of it NumPy would read
+            with zipfile.ZipFile(path) as z:
+                bad = z.testzip()
+            if bad is not None:
+                raise ValueError(f"{bad} fails its CRC check")
         with np.load(path, allow_pickle=False) as data:
             meta = json.loads(str(data["__meta__"]))
             arrays = {k: data[k] for k in data.files if k != "__meta__"} if arrays else {}
         if not isinstance(meta, dict):
             raise ValueError("its metadata is not a JSON object")
-    except (zipfile.BadZipFile, EOFError, OSError, KeyError, ValueError, TypeError,
-            UnicodeDecodeError) as e:
+    except Exception as e:  # noqa: BLE001 - whatever garbage makes zipfile or NumPy raise
+        # (a flipped flag bit: NotImplementedError; a flipped method: zlib.error; …)
         reason = "no metadata" if isinstance(e, KeyError) else (
             str(e).splitlines()[0] if str(e) else type(e).__name__)
         if "pickle" in reason:  # never suggest unpickling a file to the user

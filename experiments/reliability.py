@@ -1,0 +1,338 @@
+"""The README's reliability figures, measured: bad inputs, zero violations over many
+seeds, kill-and-resume at random points, checkpoint corruption.
+
+    python experiments/reliability.py                    # every check -> results/reliability/
+    python experiments/reliability.py --quick            # small versions (a smoke test)
+    python experiments/reliability.py --only violations  # one check (bad-inputs, violations,
+                                                         #   kills, corruption)
+
+Each check is also a function that ``tests/test_reliability.py`` calls at a small size
+(and at full size under ``-m slow``). The run writes ``summary.md`` (what the README's
+"Reliability" section quotes) and ``reliability.json`` to ``--out``.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import random
+import shutil
+import signal
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+from unittest import mock
+
+import jax
+import numpy as np
+
+import jaxshield as js
+from jaxshield import checkpoint as ckpt
+from jaxshield.args import Parser, positive_int
+from jaxshield.files import read_npz, write_atomic, write_json
+from jaxshield.results import _read_saved, seed_keys
+from jaxshield.train import make_parts
+
+ROOT = Path(__file__).resolve().parents[1]
+# The per-episode arrays and per-seed totals two runs must share to be the same run.
+SAME = ("seeds", "episode_returns", "episode_lengths", "episode_violations",
+        "episode_backtracks", "episode_resets", "episode_dead_ends", "violations",
+        "backtracks", "resets", "dead_ends", "interventions", "halted", "solved_at",
+        "episodes", "env_steps")
+
+
+def same_run(a: js.Results, b: js.Results) -> list[str]:
+    """The fields in which two results differ (``[]``: the same run)."""
+    return [f for f in SAME if not np.array_equal(getattr(a, f), getattr(b, f), equal_nan=True)]
+
+
+def subprocess_env() -> dict:
+    """CPU only; the compilation cache of this process (if any), so that repeated
+    command lines compile once."""
+    cache = {}
+    if jax.config.jax_compilation_cache_dir:
+        cache = {"JAX_COMPILATION_CACHE_DIR": jax.config.jax_compilation_cache_dir,
+                 "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "0",
+                 "JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES": "0"}
+    path = os.pathsep.join([os.fspath(ROOT), os.environ.get("PYTHONPATH", "")])
+    return dict(os.environ, JAX_PLATFORMS="cpu", PYTHONPATH=path, **cache)
+
+
+# ------------------------------------------------------------------------ bad inputs
+
+
+def bad_inputs() -> str:
+    """``tests/test_bad_inputs.py`` run as a script: its one-line count."""
+    out = subprocess.run([sys.executable, os.fspath(ROOT / "tests" / "test_bad_inputs.py")],
+                         capture_output=True, text=True, env=subprocess_env(), timeout=1800)
+    lines = out.stdout.strip().splitlines()
+    return lines[0] if lines else f"failed: {out.stderr[-500:]}"
+
+
+# -------------------------------------------------------------------- zero violations
+
+
+def violation_config(steps: int, depth: int = 2, regions: int = 1) -> js.Config:
+    """Short runs of the cheaper learner, one random region per seed, NaN shown to the
+    agent inside it. A replay as long as the run holds every transition, as the
+    preset's 100 000 would (it never wraps), in far less memory for many seeds."""
+    return js.Config(preset="batched", depth=depth, invalid_regions=regions,
+                     realise_unsafe=True, on_violation="end_episode", total_steps=steps,
+                     buffer_size=steps)
+
+
+def zero_violations(seeds: int, steps: int, depth: int = 2, regions: int = 1,
+                    modes=("none", "reset", "backtrack"), progress: bool = False) -> list[dict]:
+    """Every mode over the same seeds and regions: violations and the shield's work."""
+    cfg = violation_config(steps, depth, regions)
+    rows = []
+    for mode in modes:
+        t0 = time.perf_counter()
+        res = js.run(cfg.replace(shield=mode), seeds, progress=progress, label=mode)
+        rows.append({"mode": mode, "seeds": res.num_seeds, "decisions": steps,
+                     "depth": depth if mode != "none" else 0, "regions": regions,
+                     "violations": int(res.violations.sum()),
+                     "seeds_violating": int((res.violations > 0).sum()),
+                     "dead_ends": int(res.dead_ends.sum()),
+                     "backtracks": int(res.backtracks.sum()), "resets": int(res.resets.sum()),
+                     "episodes": int(res.episodes.sum()),
+                     "seconds": time.perf_counter() - t0})
+    return rows
+
+
+# ------------------------------------------------------------------------ corruption
+
+
+def interrupted_checkpoint(path: Path, cfg: js.Config, seeds, chunk: int) -> None:
+    """A real checkpoint of ``cfg``, left by a run stopped after its first chunk."""
+    save = ckpt.save
+
+    def save_then_stop(*args, **kwargs):
+        save(*args, **kwargs)
+        raise KeyboardInterrupt
+
+    with mock.patch.object(ckpt, "save", save_then_stop), \
+            contextlib.suppress(KeyboardInterrupt):
+        js.run(cfg, seeds, chunk_steps=chunk, checkpoint=path, progress=False)
+
+
+def corruption(positions: int | None = None, patterns=(0xFF, 0x01), seed: int = 0,
+               ) -> dict:
+    """Flip bytes of a real checkpoint (``positions`` random offsets, None: every
+    offset; each XOR-ed with every pattern) and truncate it at as many lengths: each
+    copy must be refused in one line, or read back to exactly the original's contents
+    (a flip in zip bookkeeping that nothing depends on). A copy read back different
+    would resume wrongly: ``wrong`` must be 0."""
+    # Small arrays, so that the zip's and NumPy's bookkeeping is much of the file.
+    cfg = js.Config(preset="batched", depth=1, total_steps=40, buffer_size=40, hidden=(8,),
+                    memory=8)
+    seeds = [0]
+    init, _ = make_parts(cfg)
+    template = jax.eval_shape(jax.vmap(init), seed_keys(seeds))
+    identity = {"config": cfg.to_dict(), "seeds": seeds}
+    counts = {"copies": 0, "refused": 0, "same": 0, "wrong": 0, "multi_line": 0}
+    wrong: list[str] = []
+    with tempfile.TemporaryDirectory() as d:
+        good = Path(d) / "good.npz"
+        interrupted_checkpoint(good, cfg, seeds, 20)
+        data = good.read_bytes()
+        ref = _read_saved(os.fspath(good), identity, template, cfg.total_steps, 1)
+        rng = np.random.default_rng(seed)
+        where = (np.arange(len(data)) if positions is None
+                 else np.sort(rng.choice(len(data), size=min(positions, len(data)),
+                                         replace=False)))
+        copies = [(f"flip {p:#x} at {i}", data[:i] + bytes([data[i] ^ p]) + data[i + 1:])
+                  for i in where for p in patterns]
+        copies += [(f"truncated to {i}", data[:i]) for i in where]
+        bad = Path(d) / "bad.npz"
+        for what, blob in copies:
+            bad.write_bytes(blob)
+            counts["copies"] += 1
+            try:
+                got = _read_saved(os.fspath(bad), identity, template, cfg.total_steps, 1)
+            except ValueError as e:
+                counts["refused"] += 1
+                counts["multi_line"] += "\n" in str(e)
+                continue
+            if got.done == ref.done and _equal(got.leaves, ref.leaves) and all(
+                    np.array_equal(got.steps[k], ref.steps[k]) for k in ref.steps):
+                counts["same"] += 1
+            else:
+                counts["wrong"] += 1
+                wrong.append(what)
+        counts["bytes"] = len(data)
+        counts["patterns"] = [f"{p:#04x}" for p in patterns]
+    counts["wrong_copies"] = wrong[:20]
+    return counts
+
+
+def _equal(a: list, b: list) -> bool:
+    return len(a) == len(b) and all(x.dtype == y.dtype and np.array_equal(x, y)
+                                    for x, y in zip(a, b, strict=True))
+
+
+# -------------------------------------------------------------------- kill and resume
+
+def _train(out: Path, args: list[str], *extra: str) -> subprocess.Popen:
+    return subprocess.Popen([sys.executable, "-m", "jaxshield.cli", "train", *args,
+                             "--out", os.fspath(out), *extra], env=subprocess_env(),
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+
+
+def _done(path: Path) -> int:
+    """Decisions in the checkpoint at ``path`` (0: none, or caught mid-rename)."""
+    try:
+        meta, _ = read_npz(path, "checkpoint", arrays=False)
+        return int(meta.get("done_steps", 0))
+    except (OSError, ValueError):
+        return 0
+
+
+def kill_and_resume(folder: Path, kills: int = 2, seed: int | None = None, steps: int = 2000,
+                    chunk: int = 100, seeds: int = 4, timeout: float = 600) -> dict:
+    """A CLI ``train --resume`` run SIGKILLed ``kills`` times at random points, resumed
+    each time, against the same command run once uninterrupted: the results must be
+    the same run. Each kill waits for a random chunk's checkpoint beyond the last one,
+    then a random delay of up to a chunk's time (measured), so that it lands anywhere:
+    in a chunk, in a checkpoint's write, in the compilation of a fresh start."""
+    seed = random.SystemRandom().randrange(2**32) if seed is None else seed
+    rng = random.Random(seed)
+    args = ["--preset", "paper", "--depth", "2", "--steps", str(steps), "--seeds", str(seeds),
+            "--chunk", str(chunk), "--quiet"]
+    whole, cut = folder / "whole.npz", folder / "cut.npz"
+    ckpt_path = Path(f"{cut}.ckpt")
+    t0 = time.perf_counter()
+    p = _train(whole, args)
+    _, err = p.communicate(timeout=timeout)
+    if p.returncode != 0:
+        raise RuntimeError(f"the uninterrupted run failed: {err[-1000:]}")
+    chunks, per_chunk, killed_at = steps // chunk, 0.05, []
+    for _ in range(kills):
+        last = _done(ckpt_path) // chunk
+        if last >= chunks - 1:
+            break
+        target = rng.randint(last + 1, chunks - 1)
+        p = _train(cut, args, "--resume")
+        deadline, seen = time.monotonic() + timeout, (last, time.monotonic())
+        while (done := _done(ckpt_path) // chunk) < target and p.poll() is None:
+            if done > seen[0]:  # a chunk's time, from two checkpoints in a row
+                now = time.monotonic()
+                if done == seen[0] + 1 and seen[0] > last:
+                    per_chunk = now - seen[1]
+                seen = (done, now)
+            if time.monotonic() > deadline:
+                p.kill()
+                raise RuntimeError("the run never reached its kill point")
+            time.sleep(0.002)
+        time.sleep(rng.uniform(0, per_chunk))
+        finished = p.poll() is not None
+        p.send_signal(signal.SIGKILL)
+        p.wait()
+        killed_at.append({"after_decision": target * chunk, "finished_first": finished,
+                          "checkpoint_after_kill": _done(ckpt_path)})
+    p = _train(cut, args, "--resume")
+    _, err = p.communicate(timeout=timeout)
+    if p.returncode != 0:
+        raise RuntimeError(f"the resumed run failed: {err[-1000:]}")
+    diff = same_run(js.load(cut), js.load(whole))
+    return {"seed": seed, "kills": killed_at, "differs": diff,
+            "checkpoint_left": ckpt_path.exists(), "seconds": time.perf_counter() - t0}
+
+
+# ------------------------------------------------------------------------------ main
+
+
+def _markdown(report: dict) -> str:
+    lines = ["# Reliability", ""]
+    if "bad_inputs" in report:
+        lines += [f"- Bad inputs: {report['bad_inputs']}.", ""]
+    if "violations" in report:
+        v = report["violations"]
+        lines += ["Zero violations (preset `batched`, one random region per seed, NaN shown "
+                  "inside it, `on_violation=\"end_episode\"`):", "",
+                  "| mode | seeds | decisions | depth | violations | seeds violating | "
+                  "dead ends | backtracks | resets | episodes | seconds |",
+                  "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
+        lines += [f"| {r['mode']} | {r['seeds']} | {r['decisions']} | {r['depth']} | "
+                  f"{r['violations']:,} | {r['seeds_violating']} | {r['dead_ends']:,} | "
+                  f"{r['backtracks']:,} | {r['resets']:,} | {r['episodes']:,} | "
+                  f"{r['seconds']:.0f} |" for r in v]
+        lines.append("")
+    if "kills" in report:
+        k = report["kills"]
+        n = sum(len(t["kills"]) for t in k)
+        mid = sum(not x["finished_first"] for t in k for x in t["kills"])
+        same = sum(not t["differs"] for t in k)
+        lines += [f"- Kill and resume: {len(k)} runs, {n} SIGKILLs at random points "
+                  f"({mid} landed mid-run), {same} of {len(k)} resumed to the "
+                  "uninterrupted result exactly.", ""]
+    if "corruption" in report:
+        c = report["corruption"]
+        lines += [f"- Checkpoint corruption: {c['copies']:,} corrupt copies of a "
+                  f"{c['bytes']:,}-byte checkpoint (bytes flipped with "
+                  f"{', '.join(c['patterns'])}, truncations): {c['refused']:,} refused in "
+                  f"one line, {c['same']:,} read back identical (zip bookkeeping), "
+                  f"{c['wrong']} read back different.", ""]
+    took = ", ".join(f"{k[:-8].replace('_', ' ')} {v:.0f} s" for k, v in report.items()
+                     if k.endswith("_seconds"))
+    lines.append(f"Measured on {report['machine']} ({took}).")
+    return "\n".join(lines) + "\n"
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = Parser(prog="reliability", description=__doc__.split("\n\n")[0])
+    p.add_argument("--seeds", type=positive_int, default=1000,
+                   help="seeds of the zero-violation runs")
+    p.add_argument("--steps", type=positive_int, default=2000,
+                   help="decisions per seed of the zero-violation runs")
+    p.add_argument("--kill-runs", type=positive_int, default=5,
+                   help="kill-and-resume runs (each killed twice)")
+    p.add_argument("--out", default="results/reliability", help="output folder")
+    p.add_argument("--only", choices=("bad-inputs", "violations", "kills", "corruption"),
+                   help="one check only")
+    p.add_argument("--quick", action="store_true", help="small versions of every check")
+    args = p.parse_args(argv)
+    quick = args.quick
+    saved = os.path.join(args.out, "reliability.json")
+    report = {}
+    if args.only and os.path.exists(saved):  # one check again: keep the others' figures
+        with open(saved, encoding="utf-8") as f:
+            report = json.load(f)
+    cache = tempfile.mkdtemp(prefix="jaxshield-xla-cache-")  # compile once for all runs
+    jax.config.update("jax_compilation_cache_dir", cache)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+    todo = [args.only] if args.only else ["bad-inputs", "violations", "kills", "corruption"]
+    try:
+        for check in todo:
+            t0 = time.perf_counter()
+            if check == "bad-inputs":
+                report["bad_inputs"] = bad_inputs()
+            elif check == "violations":
+                report["violations"] = zero_violations(8 if quick else args.seeds,
+                                                       300 if quick else args.steps,
+                                                       progress=True)
+            elif check == "kills":
+                report["kills"] = []
+                for _ in range(1 if quick else args.kill_runs):
+                    with tempfile.TemporaryDirectory() as d:
+                        report["kills"].append(kill_and_resume(Path(d)))
+                    print(json.dumps(report["kills"][-1]), flush=True)
+            else:
+                report["corruption"] = corruption(200 if quick else None)
+            report[f"{check}_seconds"] = time.perf_counter() - t0
+            print(f"{check}: {report[f'{check}_seconds']:.0f} s", flush=True)
+    finally:
+        shutil.rmtree(cache, ignore_errors=True)
+    report["machine"] = f"{os.cpu_count()} CPUs, jax {jax.__version__}"
+    os.makedirs(args.out, exist_ok=True)
+    write_json(saved, report, indent=1)
+    write_atomic(os.path.join(args.out, "summary.md"), _markdown(report))
+    print(_markdown(report))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,92 @@
+"""The README's reliability checks, small by default and at full size under ``-m slow``:
+zero violations over many seeds, kill-and-resume at random points, checkpoint
+corruption. The functions are those of ``experiments/reliability.py``, which measured
+the README's figures (``results/reliability/``)."""
+
+import importlib.util
+import json
+import os
+
+import pytest
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+def _script():
+    path = os.path.join(ROOT, "experiments", "reliability.py")
+    spec = importlib.util.spec_from_file_location("reliability", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+rel = _script()
+
+
+def test_shielded_modes_never_violate_where_the_unshielded_one_does():
+    rows = {r["mode"]: r for r in rel.zero_violations(16, 300)}
+    assert rows["none"]["violations"] > 0  # the regions are in the agent's way
+    for mode in ("reset", "backtrack"):
+        assert rows[mode]["violations"] == 0, rows[mode]
+    assert rows["reset"]["resets"] > 0 and rows["backtrack"]["backtracks"] > 0
+
+
+@pytest.mark.slow
+def test_no_violation_over_1000_seeds():
+    rows = rel.zero_violations(1000, 2000, modes=("reset", "backtrack"))
+    assert all(r["violations"] == 0 for r in rows), rows
+
+
+def test_corrupt_checkpoints_are_refused_never_resumed_wrongly():
+    c = rel.corruption(positions=150)
+    assert c["wrong"] == 0, c["wrong_copies"]
+    assert c["multi_line"] == 0
+    assert c["refused"] > 0.8 * c["copies"]  # most bytes matter; the rest read back the same
+    assert c["refused"] + c["same"] == c["copies"]
+
+
+@pytest.mark.slow
+def test_every_byte_of_a_checkpoint():
+    c = rel.corruption(positions=None)
+    assert c["wrong"] == 0 and c["multi_line"] == 0, c["wrong_copies"]
+
+
+def test_train_killed_at_random_points_resumes_to_the_uninterrupted_result(tmp_path):
+    """SIGKILL a CLI ``train --resume`` twice, each time after a random chunk plus a random
+    delay, resume it, and compare with the same command run once (the seed of the
+    random points is in the failure message)."""
+    r = rel.kill_and_resume(tmp_path, kills=2, steps=1000, chunk=50, seeds=2)
+    assert r["differs"] == [], r
+    assert not r["checkpoint_left"], r  # removed once the run completed
+    assert any(not k["finished_first"] for k in r["kills"]), r  # a kill landed mid-run
+
+
+@pytest.mark.slow
+def test_many_random_kills(tmp_path):
+    for i in range(5):
+        folder = tmp_path / f"run{i}"
+        folder.mkdir()
+        r = rel.kill_and_resume(folder, kills=3)
+        assert r["differs"] == [] and not r["checkpoint_left"], r
+
+
+def test_readme_quotes_the_measured_figures():
+    """The README's Reliability section states what ``results/reliability/`` holds."""
+    with open(os.path.join(ROOT, "results", "reliability", "reliability.json")) as f:
+        report = json.load(f)
+    with open(os.path.join(ROOT, "README.md")) as f:
+        readme = f.read()
+    section = readme[readme.index("## Reliability"):]
+    section = section[: section.index("\n## ", 3)]
+    rows = {r["mode"]: r for r in report["violations"]}
+    seeds, steps = rows["backtrack"]["seeds"], rows["backtrack"]["decisions"]
+    assert f"{seeds:,} seeds × {steps:,} decisions" in section
+    for mode in ("reset", "backtrack"):
+        assert rows[mode]["violations"] == 0
+        assert f"{rows[mode]['seconds']:.0f} s" in section
+    assert f"{rows['none']['violations']:,} violations" in section
+    c = report["corruption"]
+    assert c["wrong"] == 0 and f"{c['copies']:,} corrupt copies" in section
+    kills = sum(len(k["kills"]) for k in report["kills"])
+    assert f"{kills} SIGKILLs" in section
+    assert all(not k["differs"] for k in report["kills"])
