@@ -118,7 +118,7 @@ def cases(s: Settings) -> dict[str, Config]:
     if s.shallow_depth == s.deep_depth:
         raise ValueError(f"shallow_depth and deep_depth must differ, got {s.deep_depth} twice")
     base = Config(preset="paper", total_steps=s.steps, depth=s.shallow_depth,
-                  memory=s.memory, thresh=s.thresh, on_violation="halt")
+                  memory=s.memory, thresh=s.thresh, on_violation="halt", invalid_regions=0)
     n = names(s)
     return {
         n["baseline_valid"]: base.replace(shield="none"),
