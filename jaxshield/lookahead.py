@@ -41,7 +41,7 @@ import jax.numpy as jnp
 from flax import struct
 
 from jaxshield.envs import model_step, num_actions, observe
-from jaxshield.safety import UnsafeSet, is_unsafe
+from jaxshield.safety import Boxes, NonFinite, Predicate, Union, UnsafeSet, is_unsafe
 
 
 @struct.dataclass
@@ -66,8 +66,45 @@ def _flatten_actions(x: jax.Array) -> jax.Array:
     return x.reshape(x.shape[0] * x.shape[1], *x.shape[2:])
 
 
+@functools.cache
+def _state_type_and_obs_dim(env) -> tuple[type, int]:
+    """The class of ``env``'s states and its observation size (traced once per env)."""
+    params = env.default_params
+    template = jax.eval_shape(lambda k: env.reset_env(k, params)[1], jax.random.key(0))
+    return type(template), jax.eval_shape(lambda s: observe(env, params, s), template).shape[-1]
+
+
+def check_arguments(env, params, state, unsafe: UnsafeSet | None, depth: int) -> None:
+    """Refuse, before anything is traced, arguments :func:`expand` cannot take.
+
+    Raises:
+      ValueError: ``depth`` not an int ``>= 0``, a tree that does not fit in memory
+        (:func:`check_fits`), or ``Boxes`` of another width than the observation.
+      TypeError: ``unsafe`` not an unsafe set, or ``state`` not a state of ``env``.
+    """
+    if isinstance(depth, bool) or not isinstance(depth, int) or depth < 0:
+        raise ValueError(f"depth={depth!r} is invalid: must be an int >= 0")
+    if unsafe is not None and not isinstance(unsafe, Boxes | NonFinite | Predicate | Union):
+        raise TypeError(f"unsafe={unsafe!r} is invalid: must be None, Boxes, NonFinite, "
+                        "Predicate or a union of them")
+    state_type, obs_dim = _state_type_and_obs_dim(env)
+    if type(state) is not state_type:
+        raise TypeError(f"state of type {type(state).__name__} is invalid: must be a "
+                        f"{state_type.__module__}.{state_type.__name__} of this environment "
+                        "(e.g. from env.reset_env)")
+    for boxes in (unsafe.sets if isinstance(unsafe, Union) else (unsafe,)):
+        if isinstance(boxes, Boxes) and boxes.obs_dim != obs_dim:
+            raise ValueError(f"unsafe=Boxes[{boxes.num_boxes}, {boxes.obs_dim}] is invalid: "
+                             f"boxes must have width {obs_dim}, the observation size")
+    check_fits(num_actions(env), obs_dim, depth)
+
+
 def expand(env, params, state, unsafe: UnsafeSet | None, depth: int) -> Tree:
     """Grow the full look-ahead tree of ``depth`` levels from ``state``.
+
+    Jitted inside (``env`` and ``depth`` static), so an eager call compiles once per
+    depth and is fast from the second call on; inside an outer ``jit``/``vmap``/``scan``
+    it is inlined. Its arguments are checked first (:func:`check_arguments`).
 
     Args:
       env, params: a supported gymnax environment (``make_env``).
@@ -79,8 +116,13 @@ def expand(env, params, state, unsafe: UnsafeSet | None, depth: int) -> Tree:
       A :class:`Tree`; for ``depth = 0`` its levels are empty and every action is
       admissible.
     """
-    if depth < 0:
-        raise ValueError(f"depth must be >= 0, got {depth}")
+    check_arguments(env, params, state, unsafe, depth)
+    return _expand(env, params, state, unsafe, depth)
+
+
+@functools.partial(jax.jit, static_argnums=(0, 4))
+def _expand(env, params, state, unsafe: UnsafeSet | None, depth: int) -> Tree:
+    """:func:`expand` once its arguments are checked."""
     n_act = num_actions(env)
     actions = jnp.arange(n_act)
 
@@ -122,13 +164,20 @@ def expand(env, params, state, unsafe: UnsafeSet | None, depth: int) -> Tree:
 def admissible(env, params, state, unsafe: UnsafeSet | None, depth: int) -> jax.Array:
     """``bool [A]``: action ``a`` starts some ``depth``-step path that avoids ``unsafe``.
 
-    A pure function of traced ``state``/``unsafe`` with static ``env``/``depth``:
-    ``jax.jit(admissible, static_argnums=(0, 4))`` compiles once per depth, and
-    ``jax.vmap`` over states (and unsafe sets) batches it. The tree's unused outputs
-    (observations, per-node flags) are dropped by XLA: each level stores only its
-    states and two masks.
+    A pure function of traced ``state``/``unsafe`` with static ``env``/``depth``, jitted
+    inside: an eager call compiles once per depth (fast from the second call on), and
+    under ``jax.jit`` or ``jax.vmap`` over states (and unsafe sets) it is inlined. The
+    tree's unused outputs (observations, per-node flags) are dropped by XLA: each level
+    stores only its states and two masks. Its arguments are checked first
+    (:func:`check_arguments`).
     """
-    return expand(env, params, state, unsafe, depth).admissible
+    check_arguments(env, params, state, unsafe, depth)
+    return _admissible(env, params, state, unsafe, depth)
+
+
+@functools.partial(jax.jit, static_argnums=(0, 4))
+def _admissible(env, params, state, unsafe: UnsafeSet | None, depth: int) -> jax.Array:
+    return _expand(env, params, state, unsafe, depth).admissible
 
 
 def leaf_actions(num_actions: int, depth: int) -> jax.Array:

@@ -8,6 +8,7 @@ threshold) are left out, and the test checks that few are.
 """
 
 import math
+import re
 
 import chex
 import gymnasium
@@ -510,3 +511,47 @@ def test_three_action_envs_match_brute_force(env_id, dim):
     assert 0.1 <= compared.mean() <= 0.9, compared.mean()
     # Some root has actions on both sides: the mask really depends on the action.
     assert any(0 < row.sum() < 3 for row in compared)
+
+
+# --------------------------------------------------------------------------------------
+# Called eagerly, as from a notebook: jitted inside, arguments checked before tracing.
+
+
+def test_a_second_eager_call_at_depth_8_is_fast():
+    import time
+
+    _, state = ENV.reset_env(jax.random.key(0), PARAMS)
+    boxes = jaxshield.random_boxes(jax.random.key(1), 4,
+                                   *jaxshield.envs.spec("CartPole-v1").regions.arrays())
+    first = jaxshield.admissible(ENV, PARAMS, state, boxes, 8)  # compiles
+    took = []
+    for _ in range(5):
+        t0 = time.perf_counter()
+        again = jaxshield.admissible(ENV, PARAMS, state, boxes, 8).block_until_ready()
+        took.append(time.perf_counter() - t0)
+    assert min(took) < 0.010, took
+    np.testing.assert_array_equal(first, again)
+    tree = jaxshield.expand(ENV, PARAMS, state, boxes, 8)
+    np.testing.assert_array_equal(tree.admissible, first)
+
+
+BAD_CALLS = [
+    ({"depth": 2.0}, ValueError, "depth=2.0 is invalid"),
+    ({"depth": True}, ValueError, "depth=True is invalid"),
+    ({"depth": -1}, ValueError, "depth=-1 is invalid"),
+    ({"depth": 40}, ValueError, "GiB"),
+    ({"unsafe": "x"}, TypeError, "unsafe='x' is invalid"),
+    ({"state": jnp.zeros(4)}, TypeError, "state of type"),
+    ({"unsafe": jaxshield.Boxes(low=jnp.zeros((1, 3)), high=jnp.ones((1, 3)))}, ValueError,
+     "width 4"),
+]
+
+
+@pytest.mark.parametrize(("change", "error", "message"), BAD_CALLS,
+                         ids=[str(list(b[0])[0]) + str(i) for i, b in enumerate(BAD_CALLS)])
+@pytest.mark.parametrize("fn", [jaxshield.admissible, jaxshield.expand])
+def test_bad_arguments_are_refused_before_tracing(fn, change, error, message):
+    _, state = ENV.reset_env(jax.random.key(0), PARAMS)
+    args = {"state": state, "unsafe": None, "depth": 3, **change}
+    with pytest.raises(error, match=re.escape(message)):
+        fn(ENV, PARAMS, args["state"], args["unsafe"], args["depth"])
