@@ -156,11 +156,13 @@ class _Lines:
     def __init__(self, stream):
         self.stream = stream
         self.encoding = getattr(stream, "encoding", None) or "utf-8"
+        self.last = None
 
     def write(self, text: str) -> None:
         line = text.replace("\r", "").rstrip()
-        if line:
+        if line and line != self.last:  # closing redraws the last state: once is enough
             self.stream.write(line + "\n")
+            self.last = line
 
     def flush(self) -> None:
         self.stream.flush()
@@ -177,12 +179,16 @@ def progress_bar(total: int, label: str, enabled: bool = True, initial: int = 0)
     file stays readable. ``initial``: decisions already made (a resumed run); they do
     not count towards the rate, so the ETA is that of the decisions left.
     """
+    if not enabled:  # a bar that never shows: no notebook widget to look for
+        from tqdm import tqdm as off
+
+        return off(total=total, initial=initial, disable=True)
     from tqdm.auto import tqdm
 
     widget = "notebook" in tqdm.__module__
     to_file = not widget and not sys.stderr.isatty()
     return tqdm(total=total, initial=initial, desc=label, unit="decision", unit_scale=True,
-                disable=not enabled, mininterval=30.0 if to_file else 0.1,
+                mininterval=30.0 if to_file else 0.1,
                 ascii=to_file or None, dynamic_ncols=not to_file,
                 file=_Lines(sys.stderr) if to_file else None)
 

@@ -467,7 +467,7 @@ def test_the_table_is_large_and_names_are_unique():
 
 
 def test_readme_states_the_count():
-    text = README.read_text()
+    text = " ".join(README.read_text().split()).lower()  # as wrapped, any case
     n = len(TABLE)
     assert f"{n} bad inputs" in text and f"all {n} end in a one-line error" in text
 

@@ -77,7 +77,7 @@ def test_readme_quotes_the_measured_figures():
     with open(os.path.join(ROOT, "README.md")) as f:
         readme = f.read()
     section = readme[readme.index("## Reliability"):]
-    section = section[: section.index("\n## ", 3)]
+    section = " ".join(section[: section.index("\n## ", 3)].split())  # as wrapped
     rows = {r["mode"]: r for r in report["violations"]}
     seeds, steps = rows["backtrack"]["seeds"], rows["backtrack"]["decisions"]
     assert f"{seeds:,} seeds × {steps:,} decisions" in section
