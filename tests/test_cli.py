@@ -124,3 +124,15 @@ def test_progress_in_a_log_file_is_one_line_per_state(tmp_path):
     assert any("33%" in line and "<" in line for line in bar)  # the first chunk, its ETA
     assert "100%" in bar[-1] and "compiled in" in bar[-1]
     assert len(lines) < 20
+
+
+def test_the_papers_all_valid_cases_have_nothing_unsafe():
+    """``Config()`` now has one random region by default: a case meant to have nothing
+    unsafe must say ``invalid_regions=0`` (the paper's 'all valid' cases rely on it)."""
+    from jaxshield.studies import paper
+
+    for name, cfg in paper.cases(paper.QUICK).items():
+        if "all valid" in name:
+            assert cfg.invalid_regions == 0 and cfg.unsafe is None, (
+                f"{name!r} has {cfg.invalid_regions} random region(s): "
+                "jaxshield/studies/paper.py cases() must pass invalid_regions=0")
