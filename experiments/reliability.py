@@ -32,8 +32,10 @@ import numpy as np
 import jaxshield as js
 from jaxshield import checkpoint as ckpt
 from jaxshield.args import Parser, positive_int
+from jaxshield.checkpoint import read_saved
 from jaxshield.files import read_npz, write_atomic, write_json
-from jaxshield.results import _read_saved, seed_keys
+from jaxshield.results import seed_keys
+from jaxshield.runner import STEP_FIELDS
 from jaxshield.train import make_parts
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -139,7 +141,7 @@ def corruption(positions: int | None = None, patterns=(0xFF, 0x01), seed: int = 
         good = Path(d) / "good.npz"
         interrupted_checkpoint(good, cfg, seeds, 20)
         data = good.read_bytes()
-        ref = _read_saved(os.fspath(good), identity, template, cfg.total_steps, 1)
+        ref = read_saved(os.fspath(good), identity, template, cfg.total_steps, 1, STEP_FIELDS)
         rng = np.random.default_rng(seed)
         where = (np.arange(len(data)) if positions is None
                  else np.sort(rng.choice(len(data), size=min(positions, len(data)),
@@ -152,7 +154,8 @@ def corruption(positions: int | None = None, patterns=(0xFF, 0x01), seed: int = 
             bad.write_bytes(blob)
             counts["copies"] += 1
             try:
-                got = _read_saved(os.fspath(bad), identity, template, cfg.total_steps, 1)
+                got = read_saved(os.fspath(bad), identity, template, cfg.total_steps, 1,
+                                 STEP_FIELDS)
             except ValueError as e:
                 counts["refused"] += 1
                 counts["multi_line"] += "\n" in str(e)

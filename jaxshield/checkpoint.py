@@ -18,6 +18,9 @@ records the configuration and seeds it belongs to and is refused for any other.
 from __future__ import annotations
 
 import json
+import os
+import tempfile
+from dataclasses import dataclass
 from typing import Any
 
 import jax
@@ -99,3 +102,78 @@ def restore(path: str, template: Any) -> tuple[Any, dict[str, np.ndarray], dict]
     """
     meta, stored, steps = read(path)
     return unpack(path, stored, template), steps, meta
+
+
+@dataclass(frozen=True)
+class Saved:
+    """A checkpoint read and checked before a resumed run compiles anything."""
+
+    path: str
+    done: int  # decisions made
+    leaves: list  # the runner's leaves (real seeds only)
+    steps: dict  # per-decision outputs so far, [n_real, done] per field
+
+
+def config_difference(have: dict, want: dict) -> str | None:
+    """The fields in which two ``Config.to_dict()`` differ, ``"name X there, Y asked"``
+    (None: none)."""
+    want = _jsonable(want)
+    fields = sorted(k for k in set(want) | set(have) if want.get(k) != have.get(k)
+                    and k != "resolved")
+    if not fields and have.get("resolved") != want.get("resolved"):
+        fields = ["resolved"]
+    if not fields:
+        return None
+    return "; ".join(f"{k} {have.get(k)!r} there, {want.get(k)!r} asked" for k in fields)
+
+
+def _identity_difference(have, want: dict) -> str | None:
+    if not isinstance(have, dict) or set(have) != {"config", "seeds"}:
+        return "a checkpoint of another version of jaxshield"
+    why = config_difference(have["config"], want["config"])
+    if why is None and have["seeds"] != _jsonable(want["seeds"]):
+        why = f"seeds {have['seeds']} there, {want['seeds']} asked"
+    return why
+
+
+def read_saved(path: str, identity: dict, template, total: int, n_real: int,
+               fields: dict) -> Saved:
+    """Read and check the checkpoint at ``path`` against the run asked for: its
+    configuration and seeds, the runner's structure (``template``: shape structs), and
+    the per-decision outputs it holds (``fields``: name -> dtype). Any mismatch is a
+    ``ValueError`` in one line."""
+    meta, leaves, steps = read(path)
+    why = _identity_difference(meta.get("identity"), identity)
+    if why is not None:
+        raise ValueError(f"checkpoint {path!r} belongs to another configuration or seed "
+                         f"list ({why}); remove it, or resume with the configuration and "
+                         "seeds it was written for")
+    done = meta.get("done_steps")
+    if isinstance(done, bool) or not isinstance(done, int) or not 0 < done < total:
+        raise ValueError(f"checkpoint {path!r} is corrupt: it says {done!r} decisions were "
+                         f"made, of {total}")
+    unpack(path, leaves, template)  # shapes and dtypes, before anything compiles
+    for k, dt in fields.items():
+        v = steps.get(k)
+        if v is None or v.shape != (n_real, done) or v.dtype != np.dtype(dt):
+            raise ValueError(f"checkpoint {path!r} is corrupt: its outputs {k!r} do not "
+                             f"cover {done} decisions of {n_real} seeds")
+    return Saved(path, done, leaves, {k: steps[k] for k in fields})
+
+
+def check_path(path: str) -> None:
+    """A checkpoint path must not be a folder, and its folder must take new files."""
+    if os.path.isdir(path):
+        raise ValueError(f"checkpoint={path!r} is invalid: it is a folder; give a file path")
+    folder = os.path.dirname(os.path.abspath(path))
+    try:
+        os.makedirs(folder, exist_ok=True)
+        with tempfile.TemporaryFile(dir=folder):
+            pass
+    except OSError as e:
+        raise ValueError(f"checkpoint={path!r} is invalid: cannot write to {folder!r} "
+                         f"({e.strerror or e})") from None
+
+
+def _jsonable(x):
+    return json.loads(json.dumps(x))

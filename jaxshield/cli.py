@@ -298,7 +298,7 @@ def _sweep_grid(args) -> dict[str, Config]:
 
 def stored_difference(res, cfg: Config, seeds) -> str | None:
     """What differs between a stored sweep point and the one requested (None: nothing)."""
-    from jaxshield.results import config_difference
+    from jaxshield.checkpoint import config_difference
 
     why = config_difference(res.config, cfg.to_dict())
     if why is not None:

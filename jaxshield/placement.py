@@ -149,3 +149,27 @@ class BlockPool:
         """
         hosts = self.map(lambda i, d, v: jax.tree.map(host_array, v), values)
         return jax.tree.map(lambda *xs: np.concatenate(xs), *hosts)
+
+
+def seed_keys(seeds: Sequence[int] | np.ndarray) -> jax.Array:
+    """``[S]`` seeds -> ``[S]`` keys: seed ``s`` trains from ``jax.random.key(s)``."""
+    return jax.vmap(jax.random.key)(np.asarray(seeds, np.uint32))
+
+
+def resolve_seeds(seeds: int | Sequence[int]) -> np.ndarray:
+    """``n -> [0 … n-1]``; a sequence is taken as given (distinct, non-negative ints)."""
+    if isinstance(seeds, (int, np.integer)) and not isinstance(seeds, bool):
+        if seeds < 1:
+            raise ValueError(f"seeds={seeds!r} is invalid: need at least one seed")
+        return np.arange(int(seeds))
+    try:
+        arr = np.asarray(list(seeds))
+    except TypeError:  # not iterable: a float, a bool, None
+        arr = np.asarray([], float)
+    if arr.ndim != 1 or arr.size == 0 or not np.issubdtype(arr.dtype, np.integer):
+        raise ValueError(f"seeds={seeds!r} is invalid: give a count or a list of ints")
+    if (arr < 0).any() or (arr >= 2**32).any() or len(set(arr.tolist())) != arr.size:
+        raise ValueError(
+            f"seeds={seeds!r} is invalid: seeds must be distinct and in [0, 2**32)"
+        )
+    return arr

@@ -19,7 +19,6 @@ import dataclasses
 import json
 import os
 import sys
-import tempfile
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -34,6 +33,15 @@ from jaxshield.config import Config, NotAConfig
 from jaxshield.envs import SolveRules, spec
 from jaxshield.files import UnreadableFile, read_npz, write_atomic
 from jaxshield.lookahead import check_fits, memory_limit, tree_bytes, tree_steps
+from jaxshield.placement import resolve_seeds, seed_keys
+from jaxshield.progress import (
+    Clock,
+    Cost,
+    chunk_length,
+    compile_done,
+    progress_bar,
+    status,
+)
 from jaxshield.runner import STEP_FIELDS
 from jaxshield.train import make_parts
 
@@ -126,107 +134,6 @@ def load(path: str | os.PathLike) -> Results:
                              ) from None
 
 
-def seed_keys(seeds: Sequence[int] | np.ndarray) -> jax.Array:
-    """``[S]`` seeds -> ``[S]`` keys: seed ``s`` trains from ``jax.random.key(s)``."""
-    return jax.vmap(jax.random.key)(np.asarray(seeds, np.uint32))
-
-
-def resolve_seeds(seeds: int | Sequence[int]) -> np.ndarray:
-    """``n -> [0 … n-1]``; a sequence is taken as given (distinct, non-negative ints)."""
-    if isinstance(seeds, (int, np.integer)) and not isinstance(seeds, bool):
-        if seeds < 1:
-            raise ValueError(f"seeds={seeds!r} is invalid: need at least one seed")
-        return np.arange(int(seeds))
-    try:
-        arr = np.asarray(list(seeds))
-    except TypeError:  # not iterable: a float, a bool, None
-        arr = np.asarray([], float)
-    if arr.ndim != 1 or arr.size == 0 or not np.issubdtype(arr.dtype, np.integer):
-        raise ValueError(f"seeds={seeds!r} is invalid: give a count or a list of ints")
-    if (arr < 0).any() or (arr >= 2**32).any() or len(set(arr.tolist())) != arr.size:
-        raise ValueError(
-            f"seeds={seeds!r} is invalid: seeds must be distinct and in [0, 2**32)"
-        )
-    return arr
-
-
-class _Lines:
-    """A stream for tqdm that puts every state of the bar on a line of its own, so that
-    a log file (``2> run.log``) reads as one line per update, not ``\r``-joined text."""
-
-    def __init__(self, stream):
-        self.stream = stream
-        self.encoding = getattr(stream, "encoding", None) or "utf-8"
-        self.last = None
-
-    def write(self, text: str) -> None:
-        line = text.replace("\r", "").rstrip()
-        if line and line != self.last:  # closing redraws the last state: once is enough
-            self.stream.write(line + "\n")
-            self.last = line
-
-    def flush(self) -> None:
-        self.stream.flush()
-
-    def isatty(self) -> bool:
-        return False
-
-
-def progress_bar(total: int, label: str, enabled: bool = True, initial: int = 0):
-    """A ``tqdm.auto`` bar over ``total`` decisions (a widget in notebooks).
-
-    When stderr is not a terminal (a log file), the bar is redrawn at most every 30 s
-    (and whenever the run says what it is doing), each state on its own line, so the
-    file stays readable. ``initial``: decisions already made (a resumed run); they do
-    not count towards the rate, so the ETA is that of the decisions left.
-    """
-    if not enabled:  # a bar that never shows: no notebook widget to look for
-        from tqdm import tqdm as off
-
-        return off(total=total, initial=initial, disable=True)
-    from tqdm.auto import tqdm
-
-    widget = "notebook" in tqdm.__module__
-    to_file = not widget and not sys.stderr.isatty()
-    return tqdm(total=total, initial=initial, desc=label, unit="decision", unit_scale=True,
-                mininterval=30.0 if to_file else 0.1,
-                ascii=to_file or None, dynamic_ncols=not to_file,
-                file=_Lines(sys.stderr) if to_file else None)
-
-
-def _status(bar, text: str = "") -> None:
-    """Say on the bar what the run is doing."""
-    bar.set_postfix_str(text, refresh=False)
-    bar.refresh()
-
-
-def _compiled(bar, seconds: float, total: float) -> None:
-    """After a compilation of ``seconds`` (``total`` so far): the bar's clock leaves it
-    out, so that its rate and ETA are those of the decisions alone."""
-    if bar.disable:
-        return
-    bar.start_t += seconds
-    bar.last_print_t = bar._time()
-    _status(bar, f"compiled in {total:.0f} s")
-
-
-@dataclass
-class _Clock:
-    """Seconds spent compiling and running, for the results' timings."""
-
-    start: float = dataclasses.field(default_factory=time.perf_counter)
-    compile: float = 0.0
-    run: float = 0.0
-
-    def timed(self, what: str, fn, *args):
-        t0 = time.perf_counter()
-        out = fn(*args)
-        setattr(self, what, getattr(self, what) + time.perf_counter() - t0)
-        return out
-
-
-# ------------------------------------------------------------------------------ cost
-
 # Rough costs on one CPU core, from the benchmarks (README, Speed): seconds per model step
 # of a look-ahead tree, and per decision of each preset's learner, as ``(once per
 # decision, per seed)``. They only size the chunks and the estimate shown before a run;
@@ -234,63 +141,6 @@ class _Clock:
 _SECONDS_PER_NODE = 20e-9
 _LEARNER_SECONDS = {"paper": (125e-6, 12e-6), "batched": (60e-6, 5e-6),
                     "tuned": (35e-6, 26e-6)}
-# What one chunk of a long run should take: the bar and the checkpoint move at least
-# this often (by the estimate), while a short run stays in as few chunks as before.
-_CHUNK_SECONDS = 3.0
-
-
-@dataclass(frozen=True)
-class Cost:
-    """What a run will cost, estimated before it starts (see :func:`estimate`)."""
-
-    shield: str
-    depth: int
-    leaves: int  # leaves of one look-ahead tree (0: no look-ahead)
-    nodes: int  # model steps per decision per seed
-    tree_bytes: int  # rough peak memory of one tree
-    seeds: int  # seeds of the run (all processes)
-    seeds_per_device: int  # the largest block: trees held at once
-    memory_limit: int  # what a run may plan to use
-    decisions: int  # decisions left to make, per seed
-    seconds_per_decision: float  # one decision of the largest block, rough
-
-    @property
-    def seconds(self) -> float:
-        """The whole run's time, rough, compilation excluded."""
-        return self.decisions * self.seconds_per_decision
-
-    def describe(self) -> str:
-        """One line: the tree, its memory, and the time it will take (rough)."""
-        if self.leaves:
-            trees = self.tree_bytes * self.seeds_per_device
-            tree = (f"look-ahead depth {self.depth}: {self.leaves:,} paths, {self.nodes:,} "
-                    f"model steps per decision and seed, about {_size(self.tree_bytes)} "
-                    f"per seed ({_size(trees)} for the {self.seeds_per_device} seeds of a "
-                    f"device, of {_size(self.memory_limit)} allowed)")
-        else:
-            tree = "no look-ahead" if self.shield == "none" else "look-ahead depth 0"
-        return (f"{tree}; {self.decisions:,} decisions × {self.seeds} seeds: "
-                f"{_duration(self.seconds)} of running after compiling (a rough estimate "
-                "from the tree's size; the bar measures it)")
-
-
-def _size(n: float) -> str:
-    for unit, scale in (("GiB", 2**30), ("MiB", 2**20), ("KiB", 2**10)):
-        if n >= scale:
-            return f"{n / scale:.1f} {unit}"
-    return f"{int(n)} B"
-
-
-def _duration(s: float) -> str:
-    if s < 1:
-        return "less than a second"
-    if s < 90:
-        return f"about {s:.0f} s"
-    if s < 90 * 60:
-        return f"about {s / 60:.0f} min"
-    if s < 48 * 3600:
-        return f"about {s / 3600:.1f} h"
-    return f"about {s / 86400:.1f} days"
 
 
 def estimate(cfg: Config, seeds: int | Sequence[int] = 8,
@@ -324,76 +174,7 @@ def estimate(cfg: Config, seeds: int | Sequence[int] = 8,
         seconds_per_decision=once + per_device * (per_seed + nodes * _SECONDS_PER_NODE))
 
 
-def _chunk_length(chunk_steps: int | None, total: int, cost: Cost | None = None) -> int:
-    """``chunk_steps``, or by default ``total`` in at most 10 chunks, fewer decisions
-    when a chunk would take longer than :data:`_CHUNK_SECONDS` by the estimate."""
-    if chunk_steps is None:
-        n = -(-total // 10) if total > 10_000 else total
-        if cost is not None and cost.seconds_per_decision * n > _CHUNK_SECONDS:
-            n = max(1, int(_CHUNK_SECONDS / cost.seconds_per_decision))
-            n = -(-total // -(-total // n))  # equal chunks, the last one at most as long
-        return n
-    if isinstance(chunk_steps, bool) or not isinstance(chunk_steps, int) or chunk_steps < 1:
-        raise ValueError(f"chunk_steps={chunk_steps!r} is invalid: must be a positive int")
-    return chunk_steps
-
-
 # ------------------------------------------------------------------------ checkpoints
-
-
-@dataclass(frozen=True)
-class _Saved:
-    """A checkpoint read and checked before a resumed run compiles anything."""
-
-    path: str
-    done: int  # decisions made
-    leaves: list  # the runner's leaves (real seeds only)
-    steps: dict  # per-decision outputs so far, [n_real, done] per field
-
-
-def config_difference(have: dict, want: dict) -> str | None:
-    """The fields in which two ``Config.to_dict()`` differ, ``"name X there, Y asked"``
-    (None: none)."""
-    want = _jsonable(want)
-    fields = sorted(k for k in set(want) | set(have) if want.get(k) != have.get(k)
-                    and k != "resolved")
-    if not fields and have.get("resolved") != want.get("resolved"):
-        fields = ["resolved"]
-    if not fields:
-        return None
-    return "; ".join(f"{k} {have.get(k)!r} there, {want.get(k)!r} asked" for k in fields)
-
-
-def _identity_difference(have, want: dict) -> str | None:
-    if not isinstance(have, dict) or set(have) != {"config", "seeds"}:
-        return "a checkpoint of another version of jaxshield"
-    why = config_difference(have["config"], want["config"])
-    if why is None and have["seeds"] != _jsonable(want["seeds"]):
-        why = f"seeds {have['seeds']} there, {want['seeds']} asked"
-    return why
-
-
-def _read_saved(path: str, identity: dict, template, total: int, n_real: int) -> _Saved:
-    """Read and check the checkpoint at ``path`` against the run asked for: its
-    configuration and seeds, the runner's structure (``template``: shape structs), and
-    the per-decision outputs it holds. Any mismatch is a ``ValueError`` in one line."""
-    meta, leaves, steps = ckpt.read(path)
-    why = _identity_difference(meta.get("identity"), identity)
-    if why is not None:
-        raise ValueError(f"checkpoint {path!r} belongs to another configuration or seed "
-                         f"list ({why}); remove it, or resume with the configuration and "
-                         "seeds it was written for")
-    done = meta.get("done_steps")
-    if isinstance(done, bool) or not isinstance(done, int) or not 0 < done < total:
-        raise ValueError(f"checkpoint {path!r} is corrupt: it says {done!r} decisions were "
-                         f"made, of {total}")
-    ckpt.unpack(path, leaves, template)  # shapes and dtypes, before anything compiles
-    for k, dt in STEP_FIELDS.items():
-        v = steps.get(k)
-        if v is None or v.shape != (n_real, done) or v.dtype != np.dtype(dt):
-            raise ValueError(f"checkpoint {path!r} is corrupt: its outputs {k!r} do not "
-                             f"cover {done} decisions of {n_real} seeds")
-    return _Saved(path, done, leaves, {k: steps[k] for k in STEP_FIELDS})
 
 
 def resumable(cfg: Config, seeds: int | Sequence[int], checkpoint: str | os.PathLike,
@@ -413,24 +194,10 @@ def resumable(cfg: Config, seeds: int | Sequence[int], checkpoint: str | os.Path
     init, _ = make_parts(cfg)
     template = jax.eval_shape(jax.vmap(init), seed_keys(lay.local_seeds))
     identity = {"config": cfg.to_dict(), "seeds": lay.local_seeds.tolist()}
-    return _read_saved(path, identity, template, cfg.total_steps, n_real).done
+    return ckpt.read_saved(path, identity, template, cfg.total_steps, n_real, STEP_FIELDS).done
 
 
-def _check_checkpoint_path(path: str) -> None:
-    """A checkpoint path must not be a folder, and its folder must take new files."""
-    if os.path.isdir(path):
-        raise ValueError(f"checkpoint={path!r} is invalid: it is a folder; give a file path")
-    folder = os.path.dirname(os.path.abspath(path))
-    try:
-        os.makedirs(folder, exist_ok=True)
-        with tempfile.TemporaryFile(dir=folder):
-            pass
-    except OSError as e:
-        raise ValueError(f"checkpoint={path!r} is invalid: cannot write to {folder!r} "
-                         f"({e.strerror or e})") from None
-
-
-def _start(blocks: placement.BlockPool, init_fn, clock: _Clock) -> list:
+def _start(blocks: placement.BlockPool, init_fn, clock: Clock) -> list:
     """Every block's fresh runners, each on its block's device."""
     lay = blocks.layout
     keys = seed_keys(lay.padded[lay.local_rows])
@@ -442,7 +209,7 @@ def _start(blocks: placement.BlockPool, init_fn, clock: _Clock) -> list:
     return blocks.call(builds, keys)
 
 
-def _resume(blocks: placement.BlockPool, runner: list, saved: _Saved) -> list:
+def _resume(blocks: placement.BlockPool, runner: list, saved: ckpt.Saved) -> list:
     """Runners continued from a checkpoint already read and checked."""
     n_real = blocks.layout.local_seeds.size
     fresh = blocks.gather(runner)
@@ -460,8 +227,8 @@ def _join(pieces: list[dict], n_real: int, total: int) -> dict[str, np.ndarray]:
     return {k: np.concatenate([p[k] for p in pieces], axis=1) for k in STEP_FIELDS}
 
 
-def _train(blocks: placement.BlockPool, fns: tuple, total: int, chunk: int, clock: _Clock,
-           bar, saved: _Saved | None, checkpoint: str | None, identity: dict,
+def _train(blocks: placement.BlockPool, fns: tuple, total: int, chunk: int, clock: Clock,
+           bar, saved: ckpt.Saved | None, checkpoint: str | None, identity: dict,
            ) -> list[dict]:
     """Every chunk of the run on every block: ``-> per-decision outputs of each chunk``.
 
@@ -473,10 +240,10 @@ def _train(blocks: placement.BlockPool, fns: tuple, total: int, chunk: int, cloc
     n_real = blocks.layout.local_seeds.size
     if not n_real:
         return []
-    _status(bar, "compiling …")
+    status(bar, "compiling …")
     before = clock.compile
     runner, decided, pieces = _start(blocks, init_fn, clock), 0, []
-    _compiled(bar, clock.compile - before, clock.compile)
+    compile_done(bar, clock.compile - before, clock.compile)
     if saved is not None:
         runner, decided, pieces = _resume(blocks, runner, saved), saved.done, [saved.steps]
     compiled: dict[int, list] = {}
@@ -484,11 +251,11 @@ def _train(blocks: placement.BlockPool, fns: tuple, total: int, chunk: int, cloc
     while decided < total:
         n = min(chunk, total - decided)
         if n not in compiled:
-            _status(bar, "compiling …")
+            status(bar, "compiling …")
             before = clock.compile
             compiled[n] = clock.timed("compile", blocks.compile, chunk_fn, runner, n,
                                       np.int32(decided))
-            _compiled(bar, clock.compile - before, clock.compile)
+            compile_done(bar, clock.compile - before, clock.compile)
         outs = clock.timed("run", blocks.call, compiled[n], runner, np.int32(decided))
         runner = [r for r, _ in outs]
         m = blocks.gather([{k: getattr(mk, k) for k in STEP_FIELDS} for _, mk in outs])
@@ -568,7 +335,7 @@ def run(
         raise ValueError("resume=True is invalid without checkpoint=PATH: there is nothing "
                          "to resume from")
     if path is not None:
-        _check_checkpoint_path(path)
+        ckpt.check_path(path)
     lay = placement.layout(seed_arr, devices)
     if cfg.shield != "none":  # every seed of a device holds its tree at once
         env = spec(cfg.env_id)
@@ -583,11 +350,11 @@ def run(
     saved = None
     if resume and n_real and os.path.exists(path):
         template = jax.eval_shape(init_fn, seed_keys(lay.local_seeds))
-        saved = _read_saved(path, identity, template, total, n_real)
-    chunk = _chunk_length(chunk_steps, total,
+        saved = ckpt.read_saved(path, identity, template, total, n_real, STEP_FIELDS)
+    chunk = chunk_length(chunk_steps, total,
                           estimate(cfg, seed_arr, devices, saved.done if saved else 0))
 
-    clock = _Clock()
+    clock = Clock()
     with placement.BlockPool(lay) as blocks, \
             progress_bar(total, label or cfg.shield, progress and n_real > 0,
                          initial=saved.done if saved else 0) as bar:

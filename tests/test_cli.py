@@ -87,19 +87,20 @@ def _fresh_process_env() -> dict:
 def test_a_long_decision_makes_short_chunks():
     """The bar moves (and a checkpoint is written) every few seconds by the estimate: a
     deep tree gets chunks of a few decisions, a cheap run keeps its 10 chunks."""
-    from jaxshield.results import _chunk_length, estimate
+    from jaxshield.progress import chunk_length
+    from jaxshield.results import estimate
 
     deep = estimate(js.Config(depth=25, total_steps=500), 2)
     assert deep.nodes == 2**26 - 2 and deep.leaves == 2**25 and deep.seeds_per_device == 2
     assert deep.seconds > 60  # minutes, not a surprise
     line = deep.describe()
     assert "33,554,432 paths" in line and "GiB per seed" in line and "500 decisions" in line
-    n = _chunk_length(None, 500, deep)
+    n = chunk_length(None, 500, deep)
     assert 1 <= n <= 5 and n * deep.seconds_per_decision <= 3.0 + deep.seconds_per_decision
     cheap = estimate(js.Config(depth=4, total_steps=20_000), 8)
-    assert _chunk_length(None, 20_000, cheap) == 2_000
-    assert _chunk_length(None, 300, cheap) == 300
-    assert _chunk_length(7, 500, deep) == 7  # asked for: kept
+    assert chunk_length(None, 20_000, cheap) == 2_000
+    assert chunk_length(None, 300, cheap) == 300
+    assert chunk_length(7, 500, deep) == 7  # asked for: kept
     assert "no look-ahead" in estimate(js.Config(shield="none"), 1).describe()
 
 
