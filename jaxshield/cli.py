@@ -16,7 +16,6 @@ import argparse
 import json
 import os
 import sys
-import tempfile
 
 import numpy as np
 
@@ -36,7 +35,8 @@ from jaxshield.args import (
 from jaxshield.bench import DEFAULT_OUT
 from jaxshield.config import PRESETS, VIOLATION_MODES, Config
 from jaxshield.envs import SUPPORTED_ENVS
-from jaxshield.files import UnreadableFile, csv_text, read_npz, write_atomic, written_by_us
+from jaxshield.files import UnreadableFile, csv_text, write_atomic
+from jaxshield.outputs import check_checkpoint, check_output_file, save_or_rescue
 from jaxshield.shield import SHIELD_MODES
 
 # One set of defaults for a first run, Config's own: the command line shows them.
@@ -171,79 +171,6 @@ def _summary_line(name: str, res) -> str:
             f"solved {np.mean(~np.isnan(solved)):.0%}, violations {int(res.violations.sum())}, "
             f"backtracks {int(res.backtracks.sum())}, resets {int(res.resets.sum())}, "
             f"halted {int(res.halted.sum())}, {res.steps_per_second:,.0f} decisions/s")
-
-
-def check_output_file(path: str, force: bool, flag: str = "--out", ours=written_by_us,
-                      what: str = "a results file of jaxshield") -> str:
-    """Refuse, before any work, an output path that would fail or destroy a user's file.
-
-    An empty path, a folder, or an existing file this package did not write (``ours``
-    says; unless ``force``) is a :class:`UsageError`; the folder it goes in must be
-    writable.
-    """
-    if not path.strip():
-        raise UsageError(f"jaxshield: error: {flag} is empty; give a file path such as run.npz")
-    if os.path.isdir(path):
-        raise UsageError(f"jaxshield: error: {flag} {path!r} is a folder; give a file "
-                         "path such as run.npz")
-    if os.path.exists(path) and not force and not ours(path):
-        raise UsageError(f"jaxshield: error: {flag} {path!r} exists and is not {what}; "
-                         "choose another path or pass --force to replace it")
-    writable_folder(os.path.dirname(os.path.abspath(path)))
-    return path
-
-
-def check_checkpoint(path: str, resume: bool, force: bool, start_over: str,
-                     resumable=None) -> str | None:
-    """Before any work: the checkpoint a run will write, and maybe resume from.
-
-    A folder there is an error. An interrupted run's checkpoint is never overwritten
-    silently: without ``--resume`` it is an error unless ``force`` (``start_over``
-    names the flag that starts over). With ``--resume``, ``resumable(path)`` checks it
-    in full against the run asked for and returns the decisions it holds (a
-    ``ValueError`` naming any mismatch). Returns the line to show before the run (None:
-    nothing to say).
-    """
-    if os.path.isdir(path):
-        raise UsageError(f"jaxshield: error: the checkpoint path {path!r} is a folder; "
-                         "move it away or choose another --out")
-    if not os.path.exists(path):
-        return f"no checkpoint at {path!r} yet: starting from the beginning" if resume else None
-    if resume:
-        try:
-            done = resumable(path) if resumable is not None else None
-        except UnreadableFile as e:
-            raise UsageError(f"jaxshield: error: {e}; remove it, or pass {start_over} "
-                             "without --resume, to start over") from None
-        return f"resuming from {path!r}" + (f" ({done:,} decisions done)" if done else "")
-    if force:
-        return None
-    try:
-        meta, _ = read_npz(path, "checkpoint", arrays=False)
-    except UnreadableFile:
-        raise UsageError(f"jaxshield: error: {path!r} exists and is not a checkpoint "
-                         f"jaxshield can read; remove it, or pass {start_over} to replace "
-                         "it") from None
-    done = meta.get("done_steps")
-    what = f" ({done:,} decisions done)" if isinstance(done, int) else ""
-    raise UsageError(f"jaxshield: error: {path!r} holds the checkpoint of an interrupted "
-                     f"run{what}; pass --resume to continue it, or {start_over} to start "
-                     "over")
-
-
-def save_or_rescue(res, path: str) -> str:
-    """``res.save(path)``; if that fails now, save to a fresh file in the temporary
-    folder instead and say where, so that nothing computed is lost."""
-    try:
-        res.save(path)
-        return path
-    except OSError as e:
-        fd, rescue = tempfile.mkstemp(prefix="jaxshield-rescued-", suffix=".npz")
-        os.close(fd)
-        res.save(rescue)
-        sys.stderr.write(f"jaxshield: could not write {path!r} ({e.strerror or e}); the "
-                         f"results are saved in {rescue!r}\n")
-        return rescue
 
 
 def _say(args, line: str | None) -> None:
