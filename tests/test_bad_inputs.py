@@ -366,7 +366,7 @@ def flip_byte(data: bytes, at: int) -> bytes:
 def make_sources(folder: Path) -> dict[str, Path]:
     """Every kind of file an entry may ask for, made once: ``kind -> path``."""
     from jaxshield.results import summarise
-    from jaxshield.train import STEP_FIELDS
+    from jaxshield.runner import STEP_FIELDS
 
     folder.mkdir(parents=True, exist_ok=True)
     src = {k: folder / k for k in ("notes", "empty", "random", "pickled", "foreign",
