@@ -258,6 +258,8 @@ class NotAConfig(TypeError, ValueError):
     """
 
 
+# One flat list of field checks, in the order of the fields: longer than a function
+# should be, but each line is one rule and reads on its own.
 def _validate(cfg: Config) -> None:
     if isinstance(cfg.preset, dict):
         raise NotAConfig(f"Config.preset={cfg.preset!r} is invalid: a dict; to build a "

@@ -278,6 +278,8 @@ def _train(blocks: placement.BlockPool, fns: tuple, total: int, chunk: int, cloc
     return pieces
 
 
+# Long for its docstring (every argument of the public entry point) and its up-front
+# checks, which must all run before anything compiles; the work is in _train.
 def run(
     cfg: Config,
     seeds: int | Sequence[int] = 8,

@@ -93,6 +93,8 @@ def _table(rows: list[dict], columns: list[tuple[str, str, str]]) -> str:
     return "\n".join([head, rule, *body])
 
 
+# Long because it is the report's table of contents: each section is one call and one
+# Markdown paragraph, in the order the report reads.
 def main(args) -> int:
     """Run every benchmark and write ``args.out`` (JSON) and the Markdown beside it."""
     from jaxshield.bench import lookahead, training

@@ -104,6 +104,8 @@ def bench_throughput(preset: str, n_seeds: int, steps: int, depths, repeats: int
     return rows
 
 
+# Long because the three timed scans (the loop's learning call, the same without the
+# replay sample, a bare Adam step) must share one replay and one set of parameters.
 def bench_learn(preset: str, repeats: int) -> dict:
     """One learning call (:func:`jaxshield.train.learn`) against a bare adam update."""
     cfg = Config(preset=preset)

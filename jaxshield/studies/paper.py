@@ -244,6 +244,8 @@ def case_summary(per_seed: PerSeed, seeds: Sequence[int], env: EnvSpec) -> dict:
 # --------------------------------------------------------------------------- summary.md
 
 
+# Long because it assembles summary.md from its sections in reading order; each
+# section is computed by a function of paper_claims.
 def analyse(out: str, s: Settings, seeds: list[int], env: EnvSpec) -> tuple[str, dict]:
     """``summary.md``'s text and ``claims.json``'s content, from ``episodes.csv`` read
     back and the timings of the ``.npz`` files in ``out``."""
