@@ -21,7 +21,7 @@ import math
 from dataclasses import dataclass, field
 from typing import Any
 
-from jaxshield.envs import SUPPORTED_ENVS, spec
+from jaxshield.envs import DEFAULT_ENV, SUPPORTED_ENVS, spec
 from jaxshield.safety import Boxes, NonFinite, Predicate, Union
 from jaxshield.shield import SHIELD_MODES
 
@@ -134,7 +134,7 @@ class Config:
     """
 
     preset: str = "paper"
-    env_id: str = "CartPole-v1"
+    env_id: str = DEFAULT_ENV
     shield: str = "backtrack"
     depth: int = 4
     memory: int = 32

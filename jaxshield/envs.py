@@ -255,6 +255,7 @@ SPECS: dict[str, EnvSpec] = {
 # Discrete-action gymnax environments with a deterministic ``step_env`` and a vector
 # observation: the ones the look-ahead model is exact for.
 SUPPORTED_ENVS = tuple(SPECS)
+DEFAULT_ENV = SUPPORTED_ENVS[0]  # CartPole-v1, the paper's environment
 
 
 def spec(env_id: str) -> EnvSpec:

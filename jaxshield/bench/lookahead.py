@@ -1,4 +1,4 @@
-"""Benchmark: the look-ahead decision against the raw cost of its model steps (DESIGN §5).
+"""Benchmark: the look-ahead decision against the raw cost of its model steps (as a ratio).
 
 For each depth ``n`` it times one jitted ``jaxshield.admissible`` decision (CartPole-v1,
 random boxes from the CartPole region recipe), unbatched and ``vmap``-ped over 32 roots,
@@ -26,10 +26,10 @@ import jax
 
 import jaxshield
 from jaxshield.bench import machine
-from jaxshield.envs import model_step, observe, spec
+from jaxshield.envs import DEFAULT_ENV, model_step, observe, spec
 from jaxshield.safety import is_unsafe
 
-ENV_ID = "CartPole-v1"
+ENV_ID = DEFAULT_ENV
 BATCH = 32
 NUM_BOXES = 4
 
