@@ -226,13 +226,14 @@ class _Clock:
 
 # ------------------------------------------------------------------------------ cost
 
-# Rough costs on one CPU core, from the benchmarks (README, Speed): seconds per model step
-# of a look-ahead tree, and per decision of each preset's learner, as ``(once per
-# decision, per seed)``. They only size the chunks and the estimate shown before a run;
-# the progress bar measures the real rate.
+# Rough costs on one CPU core: seconds per model step of a look-ahead tree, and per
+# decision of each preset's learner, as ``(once per decision, per seed)``. They lie
+# between the benchmarks of an idle machine (README, Speed) and runs on a busy shared
+# one, which take several times longer; they only size the chunks and the estimate
+# shown before a run, and the progress bar measures the real rate.
 _SECONDS_PER_NODE = 20e-9
-_LEARNER_SECONDS = {"paper": (125e-6, 12e-6), "batched": (60e-6, 5e-6),
-                    "tuned": (35e-6, 26e-6)}
+_LEARNER_SECONDS = {"paper": (400e-6, 35e-6), "batched": (150e-6, 10e-6),
+                    "tuned": (100e-6, 40e-6)}
 # What one chunk of a long run should take: the bar and the checkpoint move at least
 # this often (by the estimate), while a short run stays in as few chunks as before.
 _CHUNK_SECONDS = 3.0
@@ -314,7 +315,7 @@ def estimate(cfg: Config, seeds: int | Sequence[int] = 8,
     nodes = tree_steps(env.num_actions, depth)
     if check and looks:
         check_fits(env.num_actions, env.obs_dim, depth, trees=per_device)
-    once, per_seed = _LEARNER_SECONDS[cfg.preset]
+    once, per_seed = _LEARNER_SECONDS.get(cfg.preset, _LEARNER_SECONDS["paper"])
     return Cost(
         shield=cfg.shield, depth=depth, leaves=env.num_actions**depth if depth else 0,
         nodes=nodes, tree_bytes=tree_bytes(env.num_actions, env.obs_dim, depth) if depth else 0,
