@@ -5,14 +5,15 @@ The public API:
 - environments: :func:`make_env`, :data:`SUPPORTED_ENVS`;
 - unsafe sets: :class:`Boxes`, :class:`NonFinite`, :class:`Predicate`, :func:`union`,
   :func:`random_boxes`;
-- look-ahead: :func:`admissible`, :func:`expand` (the whole tree);
+- look-ahead: :func:`admissible`, :func:`expand` (the whole tree), and
+  :mod:`jaxshield.canopy` (the tree carried from one decision to the next);
 - the functional ring buffer: :mod:`jaxshield.ring`;
 - the shield decision: :func:`decide`, :func:`backtrack`;
 - training: :class:`Config`, :func:`make_train` (``train(key)``, pure), :func:`run`
   (all seeds, host results), :class:`Results` and :func:`load`.
 """
 
-from jaxshield import metrics, ring
+from jaxshield import canopy, metrics, ring
 from jaxshield.config import Config, Hyper
 from jaxshield.envs import SUPPORTED_ENVS, invalid_observation, make_env
 from jaxshield.lookahead import Tree, admissible, expand, leaf_actions, tree_steps
@@ -42,6 +43,7 @@ __all__ = [
     "Visit",
     "admissible",
     "backtrack",
+    "canopy",
     "decide",
     "expand",
     "invalid_observation",

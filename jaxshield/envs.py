@@ -98,6 +98,31 @@ def model_step(env, params, state, action: jax.Array):
     return next_state, jnp.asarray(reward, jnp.float32), env.is_terminated(next_state, params)
 
 
+def successors(env, params, states):
+    """Every action from every state: ``states [F, ...] -> (next [A, F, ...], reward [A,
+    F], terminated [A, F])``, child ``a`` of state ``i`` at ``[a, i]``.
+
+    The one way this package steps a state, for the look-ahead's levels and the real
+    environment alike: a ``lax.map`` over the actions of one vectorised
+    :func:`model_step` of all the states. XLA contracts multiplies and adds into fused
+    multiply-adds depending on how a computation is laid out, so two layouts of the same
+    step can differ in the last bit; stepping every state the same way makes the state
+    the real environment reaches bit for bit the state the shield checked, and a tree
+    grown from a child equal to the same subtree of its parent's tree.
+    """
+    def under(action):
+        return jax.vmap(lambda s: model_step(env, params, s, action))(states)
+
+    return jax.lax.map(under, jnp.arange(num_actions(env)))
+
+
+def step_from(env, params, state, action: jax.Array):
+    """:func:`model_step` of one state, computed by :func:`successors` (so bit for bit
+    the look-ahead's child ``action``): ``-> (state', reward, terminated)``."""
+    one = jax.tree.map(lambda x: jnp.asarray(x)[None], state)
+    return jax.tree.map(lambda x: x[action, 0], successors(env, params, one))
+
+
 def is_truncated(env, params, state) -> jax.Array:
     """The time limit (``time >= max_steps_in_episode``)."""
     return state.time >= params.max_steps_in_episode

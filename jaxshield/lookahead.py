@@ -9,12 +9,13 @@ between levels needs a broadcast, never a gather. The whole tree costs
 ``A + A² + … + A**depth`` model steps (``2**(depth+1) - 2`` for CartPole).
 
 The ``A`` children of a level come from a ``lax.map`` over the actions (each one
-vectorised step of the whole frontier), not from a ``vmap``: the loop makes XLA store
-every level before the next one reads it. With a ``vmap``, XLA's CPU fusion inlines the
-cheap part of each step (``x + τ·ẋ``) into the next level's kernels, so every leaf
-recomputes its ancestry, once per unsafe-set comparison: 5–20× the raw cost of the
-steps at depth 10–14. (``lax.optimization_barrier`` does not help: the CPU pipeline
-drops it before fusion.)
+vectorised step of the whole frontier; :func:`jaxshield.envs.successors`, the one way
+the package steps a state, the real environment included), not from a ``vmap``: the
+loop makes XLA store every level before the next one reads it. With a ``vmap``, XLA's
+CPU fusion inlines the cheap part of each step (``x + τ·ẋ``) into the next level's
+kernels, so every leaf recomputes its ancestry, once per unsafe-set comparison: 5–20×
+the raw cost of the steps at depth 10–14. (``lax.optimization_barrier`` does not help:
+the CPU pipeline drops it before fusion.)
 
 A path is *safe* when none of its states ``s_1 … s_depth`` is unsafe; a path that ends
 naturally (gymnax ``is_terminated``) before ``depth`` is safe from there on, and a state
@@ -40,7 +41,8 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
-from jaxshield.envs import model_step, num_actions, observe
+from jaxshield.canopy import canopy_bytes
+from jaxshield.envs import num_actions, observe, successors
 from jaxshield.safety import Boxes, NonFinite, Predicate, Union, UnsafeSet, is_unsafe
 
 
@@ -124,22 +126,17 @@ def expand(env, params, state, unsafe: UnsafeSet | None, depth: int) -> Tree:
 def _expand(env, params, state, unsafe: UnsafeSet | None, depth: int) -> Tree:
     """:func:`expand` once its arguments are checked."""
     n_act = num_actions(env)
-    actions = jnp.arange(n_act)
-
-    def children(frontier, alive, failed, action):
-        """The children of every frontier node ``[F]`` under one ``action``."""
-        nxt, _, term = jax.vmap(lambda s: model_step(env, params, s, action))(frontier)
-        obs = jax.vmap(lambda s: observe(env, params, s))(nxt)
-        entered = alive & jax.vmap(lambda o: is_unsafe(unsafe, o))(obs)
-        return nxt, obs, term, entered, failed | entered, alive & ~entered & ~term
-
+    over_level = lambda f: jax.vmap(jax.vmap(f))  # noqa: E731  [A, F] nodes
     frontier = jax.tree.map(lambda x: jnp.asarray(x)[None], state)  # [1, ...]
     alive = jnp.ones((1,), bool)
     failed = jnp.zeros((1,), bool)
     levels_obs, levels_unsafe, levels_term, levels_alive = [], [], [], []
     for _ in range(depth):
-        # One loop iteration per action (see the module doc); leaves [A, F, ...].
-        level = jax.lax.map(functools.partial(children, frontier, alive, failed), actions)
+        # One loop iteration per action (successors; see the module doc): [A, F, ...].
+        nxt, _, term = successors(env, params, frontier)
+        obs = over_level(lambda s: observe(env, params, s))(nxt)
+        entered = alive & over_level(lambda o: is_unsafe(unsafe, o))(obs)
+        level = (nxt, obs, term, entered, failed | entered, alive & ~entered & ~term)
         frontier, obs, term, entered, failed, alive = jax.tree.map(_flatten_actions, level)
         levels_obs.append(obs)
         levels_unsafe.append(entered)
@@ -209,18 +206,24 @@ def memory_limit() -> int:
         return 8 << 30
 
 
-def check_fits(num_actions: int, obs_dim: int, depth: int, trees: int = 1) -> None:
+def check_fits(num_actions: int, obs_dim: int, depth: int, trees: int = 1,
+               carried: bool = False) -> None:
     """Refuse, before anything is traced, a depth whose trees do not fit in memory.
 
     Args:
       num_actions, obs_dim: the environment's sizes.
       depth: the look-ahead depth.
       trees: trees held at once (one per seed on a device).
+      carried: each seed also carries its tree's deepest level from one decision to
+        the next (:func:`jaxshield.canopy.canopy_bytes`).
 
     Raises:
       ValueError: naming ``depth``, the memory needed and the memory available.
     """
-    need, limit = trees * tree_bytes(num_actions, obs_dim, depth), memory_limit()
+    per_tree = tree_bytes(num_actions, obs_dim, depth)
+    if carried:
+        per_tree += canopy_bytes(num_actions, obs_dim, depth)
+    need, limit = trees * per_tree, memory_limit()
     if need > limit:
         per = f" for {trees} seeds" if trees > 1 else " per seed"
         raise ValueError(

@@ -148,14 +148,25 @@ def _duration(s: float) -> str:
     return f"about {s / 86400:.1f} days"
 
 
+def _dividing(total: int, n: int) -> int:
+    """A chunk length near ``n`` (at most ``n``) for ``total`` decisions: one that divides
+    ``total`` if one lies in ``[n/2, n]`` (every chunk the same length, so one program
+    compiles), else chunks as equal as they come, the last one at most as long."""
+    for length in range(n, (n + 1) // 2 - 1, -1):
+        if total % length == 0:
+            return length
+    return -(-total // -(-total // n))
+
+
 def chunk_length(chunk_steps: int | None, total: int, cost: Cost | None = None) -> int:
     """``chunk_steps``, or by default ``total`` in at most 10 chunks, fewer decisions
-    when a chunk would take longer than :data:`_CHUNK_SECONDS` by the estimate."""
+    when a chunk would take longer than :data:`_CHUNK_SECONDS` by the estimate; when
+    it can, a length that divides ``total``, so that a run compiles one chunk."""
     if chunk_steps is None:
         n = -(-total // 10) if total > 10_000 else total
         if cost is not None and cost.seconds_per_decision * n > _CHUNK_SECONDS:
             n = max(1, int(_CHUNK_SECONDS / cost.seconds_per_decision))
-            n = -(-total // -(-total // n))  # equal chunks, the last one at most as long
+            n = _dividing(total, n)
         return n
     if isinstance(chunk_steps, bool) or not isinstance(chunk_steps, int) or chunk_steps < 1:
         raise ValueError(f"chunk_steps={chunk_steps!r} is invalid: must be a positive int")

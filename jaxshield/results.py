@@ -165,7 +165,8 @@ def estimate(cfg: Config, seeds: int | Sequence[int] = 8,
     depth = cfg.depth if looks else 0
     nodes = tree_steps(env.num_actions, depth)
     if check and looks:
-        check_fits(env.num_actions, env.obs_dim, depth, trees=per_device)
+        check_fits(env.num_actions, env.obs_dim, depth, trees=per_device,
+                   carried=depth > 0)
     once, per_seed = _LEARNER_SECONDS.get(cfg.preset, _LEARNER_SECONDS["paper"])
     return Cost(
         shield=cfg.shield, depth=depth, leaves=env.num_actions**depth if depth else 0,
@@ -343,7 +344,7 @@ def run(
     if cfg.shield != "none":  # every seed of a device holds its tree at once
         env = spec(cfg.env_id)
         check_fits(env.num_actions, env.obs_dim, cfg.depth,
-                   trees=max(b.stop - b.start for _, b in lay.blocks))
+                   trees=max(b.stop - b.start for _, b in lay.blocks), carried=cfg.depth > 0)
     n_real = lay.local_seeds.size  # this process's real seeds: the first rows of its blocks
     init, advance = make_parts(cfg)
     init_fn = jax.jit(jax.vmap(init))

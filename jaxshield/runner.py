@@ -1,7 +1,8 @@
 """What one seed's training carries from one decision to the next, and how it starts.
 
 A :class:`Runner` is the whole state of one seed's run (network, optimiser, the real
-environment's state, the two rings, its unsafe set, counters); :class:`StepMetrics`
+environment's state, the two rings, its unsafe set, counters, and the look-ahead it
+carries); :class:`StepMetrics`
 is what one decision reports. A :class:`Loop` is the static half: the configuration,
 its resolved hyperparameters, the environment, the network and the optimiser, bound
 once by :func:`make_loop`. :func:`init_runner` builds a fresh seed from its key.
@@ -25,6 +26,7 @@ import optax
 from flax import struct
 
 from jaxshield import ring
+from jaxshield.canopy import plant
 from jaxshield.config import Config, Hyper
 from jaxshield.dqn import QNetwork, make_optimizer
 from jaxshield.envs import make_env, observe, spec
@@ -52,6 +54,7 @@ class Runner:
     episode_length: jax.Array  # int32 [], real steps taken this episode (undone ones too)
     episode_backtracks: jax.Array  # int32 [], backtracks this episode
     halted: jax.Array  # bool [], a violation under on_violation="halt" stopped the run
+    canopy: Any = None  # the carried look-ahead of env_state (jaxshield.canopy), if any
 
 
 @struct.dataclass
@@ -91,23 +94,39 @@ class Loop:
     env_params: Any
     net: QNetwork
     tx: optax.GradientTransformation
+    reuse_tree: bool = True  # carry the look-ahead from one decision to the next
 
     @property
     def num_actions(self) -> int:
         return int(self.env.num_actions)
 
     @property
+    def carries_tree(self) -> bool:
+        """The runner carries its look-ahead (:mod:`jaxshield.canopy`) instead of
+        growing the whole tree at every decision."""
+        return self.reuse_tree and self.cfg.shield != "none" and self.cfg.depth > 0
+
+    @property
     def has_target(self) -> bool:
         return self.h.target_every > 0
 
 
-def make_loop(cfg: Config) -> Loop:
-    """Resolve ``cfg`` into its :class:`Loop`: environment, network and optimiser."""
+def make_loop(cfg: Config, reuse_tree: bool = True) -> Loop:
+    """Resolve ``cfg`` into its :class:`Loop`: environment, network and optimiser.
+
+    ``reuse_tree``: carry the look-ahead tree from one decision to the next
+    (:mod:`jaxshield.canopy`); ``False`` grows the whole tree at every decision. The
+    two give bit-identical runs; carrying it steps ``A**depth`` states per decision
+    instead of ``A + … + A**depth``.
+    """
     h = cfg.hyper()
     env, env_params = make_env(cfg.env_id)
     net = QNetwork(hidden=h.hidden, num_actions=int(env.num_actions), kernel_init=h.kernel_init)
     tx = make_optimizer(h, max(cfg.total_steps // h.train_every, 1))
-    return Loop(cfg=cfg, h=h, env=env, env_params=env_params, net=net, tx=tx)
+    if not isinstance(reuse_tree, bool):
+        raise ValueError(f"reuse_tree={reuse_tree!r} is invalid: must be True or False")
+    return Loop(cfg=cfg, h=h, env=env, env_params=env_params, net=net, tx=tx,
+                reuse_tree=reuse_tree)
 
 
 # ----------------------------------------------------------------------------- start
@@ -136,11 +155,14 @@ def init_runner(loop: Loop, key: jax.Array) -> Runner:
     transition = Transition(obs=obs, action=jnp.int32(0), reward=jnp.float32(0),
                             next_obs=obs, done=jnp.zeros((), bool))
     zero = jnp.int32(0)
+    unsafe = seed_unsafe(loop.cfg, k_regions)
+    canopy = (plant(env, env_params, env_state, unsafe, loop.cfg.depth)
+              if loop.carries_tree else None)
     return Runner(
         params=net_params, target_params=net_params, opt_state=loop.tx.init(net_params),
         env_state=env_state, banned=no_ban, history=ring.init(visit, loop.cfg.memory),
         replay=ring.init(transition, loop.h.buffer_size),
-        unsafe=seed_unsafe(loop.cfg, k_regions), key=k_loop, t=zero, updates=zero,
+        unsafe=unsafe, key=k_loop, t=zero, updates=zero,
         episode=zero, episode_return=jnp.float32(0), episode_length=zero,
-        episode_backtracks=zero, halted=jnp.zeros((), bool),
+        episode_backtracks=zero, halted=jnp.zeros((), bool), canopy=canopy,
     )

@@ -32,9 +32,10 @@ import jax
 import jax.numpy as jnp
 
 from jaxshield import ring
+from jaxshield.canopy import FOLLOW, KEEP, REPLANT, canopy_admissible, renew
 from jaxshield.config import Config
 from jaxshield.dqn import epsilon, fit_sequence, sample_batches
-from jaxshield.envs import invalid_observation, is_truncated, model_step, observe, spec
+from jaxshield.envs import invalid_observation, is_truncated, observe, spec, step_from
 from jaxshield.lookahead import admissible, check_fits
 from jaxshield.memory import Transition, Visit, backtrack
 from jaxshield.runner import Loop, Runner, StepMetrics, init_runner, make_loop
@@ -63,6 +64,8 @@ def act(loop: Loop, runner: Runner, key: jax.Array) -> tuple[Decision, jax.Array
     eps = epsilon(h, runner.t, runner.updates)
     if cfg.shield == "none":
         mask = jnp.ones((loop.num_actions,), bool)
+    elif loop.carries_tree:
+        mask = canopy_admissible(runner.canopy, loop.num_actions)
     else:
         mask = admissible(loop.env, loop.env_params, state, unsafe, cfg.depth)
     can_back = (runner.history.size >= cfg.thresh) & (
@@ -91,7 +94,7 @@ def real_step(loop: Loop, runner: Runner, obs_agent: jax.Array, d: Decision,
     """Step the environment with ``d.action``: the stored reward, transition and visit."""
     cfg, h, env, env_params = loop.cfg, loop.h, loop.env, loop.env_params
     state, unsafe = runner.env_state, runner.unsafe
-    next_state, env_reward, terminated = model_step(env, env_params, state, d.action)
+    next_state, env_reward, terminated = step_from(env, env_params, state, d.action)
     truncated = is_truncated(env, env_params, next_state)
     next_obs = observe(env, env_params, next_state)
     violation = stepped & is_unsafe(unsafe, next_obs)
@@ -241,6 +244,25 @@ def copy_target(loop: Loop, runner: Runner, params: Any, active: jax.Array) -> A
                         runner.target_params)
 
 
+# ------------------------------------------------------------------------ look ahead
+
+
+def look_ahead(loop: Loop, runner: Runner, moved: Runner, d: Decision, followed: jax.Array,
+               active: jax.Array) -> Any:
+    """The carried look-ahead of the next decision's state (``moved.env_state``).
+
+    ``followed``: the real step was taken and the episode goes on, so the new state is
+    the old one's child ``d.action`` and the tree only grows one level; a halted run
+    keeps its tree; any other move (a reset, a backtrack, a new episode) replants it
+    (:func:`jaxshield.canopy.renew`). ``None`` when the loop carries no tree.
+    """
+    if not loop.carries_tree:
+        return runner.canopy
+    how = jnp.where(~active, KEEP, jnp.where(followed, FOLLOW, REPLANT))
+    return renew(loop.env, loop.env_params, runner.canopy, runner.unsafe, moved.env_state,
+                 d.action, how, loop.cfg.depth)
+
+
 # -------------------------------------------------------------------------- decision
 
 
@@ -271,6 +293,7 @@ def decision(loop: Loop, runner: Runner, clock: jax.Array | None,
     params, opt_state, loss = learn_when_due(
         loop, runner.replace(replay=moved.replay), due, k_learn, clock)
     new = moved.replace(
+        canopy=look_ahead(loop, runner, moved, d, stepped & ~ends, active),
         params=params, target_params=copy_target(loop, runner, params, active),
         opt_state=opt_state, t=runner.t + 1, updates=runner.updates + due.astype(jnp.int32),
         episode=runner.episode + ends.astype(jnp.int32), halted=runner.halted | halt,
@@ -298,7 +321,7 @@ class Parts(NamedTuple):
     advance: Callable[..., tuple[Runner, StepMetrics]]
 
 
-def make_parts(cfg: Config) -> Parts:
+def make_parts(cfg: Config, reuse_tree: bool = True) -> Parts:
     """``Parts(init(key) -> Runner, advance(runner, decisions, clock=None))``.
 
     ``advance`` scans ``decisions`` (static: it jits once per chunk length) decisions
@@ -311,9 +334,10 @@ def make_parts(cfg: Config) -> Parts:
     learning call can be due (``train_every > 1``) skip its computation, not only its
     result; the outputs are the same either way.
     """
-    loop = make_loop(cfg)
+    loop = make_loop(cfg, reuse_tree)
     if cfg.shield != "none":
-        check_fits(loop.num_actions, spec(cfg.env_id).obs_dim, cfg.depth)
+        check_fits(loop.num_actions, spec(cfg.env_id).obs_dim, cfg.depth,
+                   carried=loop.carries_tree)
 
     def advance(runner: Runner, decisions: int, clock: jax.Array | int | None = None,
                 ) -> tuple[Runner, StepMetrics]:
@@ -324,16 +348,19 @@ def make_parts(cfg: Config) -> Parts:
     return Parts(lambda key: init_runner(loop, key), advance)
 
 
-def make_train(cfg: Config) -> Callable[[jax.Array], tuple[Runner, StepMetrics]]:
+def make_train(cfg: Config, reuse_tree: bool = True,
+               ) -> Callable[[jax.Array], tuple[Runner, StepMetrics]]:
     """``train(key) -> (runner, metrics)``: the whole run for one seed, pure.
 
     ``metrics`` fields have a leading axis of ``cfg.total_steps`` decisions. ``jit``
-    it, and ``vmap`` it over a batch of keys for many seeds.
+    it, and ``vmap`` it over a batch of keys for many seeds. ``reuse_tree``: carry the
+    look-ahead from one decision to the next (the default) or grow it whole at every
+    decision; the two runs are bit-identical (:func:`jaxshield.runner.make_loop`).
     """
     if not isinstance(cfg, Config):
         raise TypeError(f"cfg={cfg!r} is invalid: make_train takes a jaxshield.Config "
                         f"(got {type(cfg).__name__})")
-    init, advance = make_parts(cfg)
+    init, advance = make_parts(cfg, reuse_tree)
 
     def train(key: jax.Array) -> tuple[Runner, StepMetrics]:
         return advance(init(key), cfg.total_steps, clock=0)

@@ -101,6 +101,11 @@ def test_a_long_decision_makes_short_chunks():
     assert chunk_length(None, 20_000, cheap) == 2_000
     assert chunk_length(None, 300, cheap) == 300
     assert chunk_length(7, 500, deep) == 7  # asked for: kept
+    # A chunk cut by the estimate divides the run where it can: one program compiles.
+    import dataclasses
+    slow = dataclasses.replace(cheap, seconds_per_decision=3.0 / 1819.5)
+    assert chunk_length(None, 20_000, slow) == 1_250  # 16 of them, not 11 of 1 819 and less
+    assert chunk_length(None, 20_011, slow) == 1_668  # no divisor near: 11 full, one shorter
     assert "no look-ahead" in estimate(js.Config(shield="none"), 1).describe()
 
 

@@ -2,8 +2,11 @@
 
 ``jaxshield bench`` writes ``results/bench.json`` and ``results/bench.md`` with:
 
-- the look-ahead decision against the raw cost of its ``2**(n+1) - 2`` model steps,
-- shielded against unshielded training per decision,
+- the look-ahead decision against the raw cost of its ``2**(n+1) - 2`` model steps, and
+  its compile time per depth,
+- the carried tree's decision (one new level) against the raw cost of its steps,
+- shielded against unshielded training per decision, and the carried tree against the
+  whole tree inside training,
 - seeds per minute of a sweep for 1, 8, 32 and 128 seeds,
 - scaling of one sweep over 1, 2 and 4 (forced host) devices.
 
@@ -86,6 +89,13 @@ def device_scaling(device_counts=(1, 2, 4), seeds: int = 32, steps: int = 2_000)
     return rows
 
 
+def raw_rates(lookahead_rows: list[dict]) -> dict[int, float]:
+    """Raw fused model steps per second on distinct states, by root count (1, 32), at
+    the deepest benchmarked depth (the largest batch: the best rate)."""
+    deepest = max(lookahead_rows, key=lambda r: r["depth"])
+    return {1: deepest["raw_steps_per_s"], 32: deepest["batch_raw_steps_per_s"]}
+
+
 def _table(rows: list[dict], columns: list[tuple[str, str, str]]) -> str:
     head = "| " + " | ".join(c[1] for c in columns) + " |"
     rule = "|" + "---:|" * len(columns)
@@ -106,7 +116,7 @@ def main(args) -> int:
     report["lookahead"] = lookahead.lookahead_rows(
         depths=(4, 8) if quick else (4, 6, 8, 10, 12, 14), repeats=5 if quick else 30)
     print("training speed …", flush=True)
-    depths = (4, 8) if quick else (4, 8, 10)
+    depths = (4, 8) if quick else (4, 8, 12)
     report["training"], report["learn"] = training.training_report(
         presets=("paper",) if quick else ("paper", "tuned"),
         seeds=(1, 8) if quick else (1, 8, 32), steps=300 if quick else 1000,
@@ -134,9 +144,20 @@ def main(args) -> int:
           "paired, measured in one process, compile excluded.", "",
           "Look-ahead decision (µs) against the raw cost of its 2^(n+1) − 2 model steps:", "",
           lookahead.markdown(report["lookahead"]),
-          "", "Training, decisions per second (shield `backtrack`, one region per seed; in "
-          "brackets the cost against the unshielded run):", "",
+          "", "The carried tree's decision (follow the action taken, grow the new deepest "
+          "level of A^n states, mask) against the raw cost of its A^n model steps, and the "
+          "whole tree's decision over it:", "",
+          lookahead.regrow_markdown(report["lookahead"]),
+          "", "Training, decisions per second (shield `backtrack`, one region per seed, the "
+          "tree carried from one decision to the next; in brackets the cost against the "
+          "unshielded run):", "",
           training.markdown(report["training"], report["learn"], depths),
+          "", "Inside training, the carried tree against the whole tree grown at every "
+          "decision (the same runs, bit for bit), and the look-ahead's share of a carried "
+          "decision (its time less the unshielded one's, all seeds) against the raw cost of "
+          "the whole tree's model steps for those seeds (fused steps on distinct states, "
+          "from the look-ahead rows at their deepest depth):", "",
+          training.reuse_markdown(report["training"], raw_rates(report["lookahead"])),
           "", "The published learner (`paper`: 20 sequential single-sample steps per "
           "decision) against one batch step (`batched`), unshielded, decisions per second "
           "over all seeds:", "",

@@ -26,6 +26,7 @@ import jax
 
 import jaxshield
 from jaxshield.bench import machine
+from jaxshield.canopy import canopy_admissible, follow, grow, plant
 from jaxshield.envs import DEFAULT_ENV, model_step, observe, spec
 from jaxshield.safety import is_unsafe
 
@@ -94,6 +95,8 @@ def bench_depth(env, params, depth: int, repeats: int, key) -> dict:
         return bad, term
 
     raw = jax.jit(raw)
+    compile_s = _compile_seconds(decide1, root, boxes)
+    compile_batch_s = _compile_seconds(decideb, roots, boxes)
     steps = jaxshield.tree_steps(env.num_actions, depth)
     states1 = _random_states(env, params, k_raw, steps)
     statesb = _random_states(env, params, k_rawb, steps * BATCH)
@@ -102,6 +105,24 @@ def bench_depth(env, params, depth: int, repeats: int, key) -> dict:
 
     t1, r1, ratio1 = _time_pair(decide1, (root, boxes), raw, (states1, acts1, boxes), repeats)
     tb, rb, ratiob = _time_pair(decideb, (roots, boxes), raw, (statesb, actsb, boxes), repeats)
+
+    # The carried tree's decision: follow one action, grow the new deepest level, mask.
+    def regrow(canopy, action, unsafe):
+        grown = grow(env, params, follow(canopy, action, env.num_actions), unsafe, depth)
+        return grown, canopy_admissible(grown, env.num_actions)
+
+    leaves = env.num_actions**depth
+    canopy1 = jax.jit(lambda s, u: plant(env, params, s, u, depth))(root, boxes)
+    canopyb = jax.jit(jax.vmap(lambda s, u: plant(env, params, s, u, depth),
+                               in_axes=(0, None)))(roots, boxes)
+    regrow1 = jax.jit(regrow)
+    regrowb = jax.jit(jax.vmap(regrow, in_axes=(0, 0, None)))
+    acts = jax.random.randint(k_act, (BATCH,), 0, env.num_actions)
+    g1, gr1, gratio1 = _time_pair(regrow1, (canopy1, acts[0], boxes), raw,
+                                  (states1[:leaves], acts1[:leaves], boxes), repeats)
+    gb, grb, gratiob = _time_pair(regrowb, (canopyb, acts, boxes), raw,
+                                  (statesb[:leaves * BATCH], actsb[:leaves * BATCH], boxes),
+                                  repeats)
     return {
         "depth": depth,
         "steps": steps,
@@ -115,7 +136,23 @@ def bench_depth(env, params, depth: int, repeats: int, key) -> dict:
         "batch_ratio": ratiob,
         "raw_steps_per_s": steps / r1,
         "batch_raw_steps_per_s": steps * BATCH / rb,
+        "compile_s": compile_s,
+        "compile_batch_s": compile_batch_s,
+        "regrow_steps": leaves,
+        "regrow_us": g1 * 1e6,
+        "regrow_raw_us": gr1 * 1e6,
+        "regrow_ratio": gratio1,
+        "regrow_batch_us": gb * 1e6,
+        "regrow_batch_raw_us": grb * 1e6,
+        "regrow_batch_ratio": gratiob,
     }
+
+
+def _compile_seconds(fn, *args) -> float:
+    """Seconds to trace and compile ``fn`` for ``args`` (each depth is a new program)."""
+    t0 = time.perf_counter()
+    fn.lower(*args).compile()
+    return time.perf_counter() - t0
 
 
 def _targets(rows) -> dict:
@@ -144,12 +181,31 @@ def lookahead_rows(depths=(4, 6, 8, 10, 12, 14), repeats: int = 30) -> list[dict
 
 def markdown(rows: list[dict]) -> str:
     lines = ["| depth | steps | µs/decision | raw µs | ratio | batch-32 µs | µs/root "
-             "| batch raw µs | batch ratio |", "|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
+             "| batch raw µs | batch ratio | compile s (1 / 32 roots) |",
+             "|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
     for r in rows:
         lines.append(
             f"| {r['depth']} | {r['steps']} | {r['us_per_decision']:.1f} | {r['raw_us']:.1f} "
             f"| {r['ratio']:.2f} | {r['batch_us']:.1f} | {r['batch_us_per_root']:.2f} "
-            f"| {r['batch_raw_us']:.1f} | {r['batch_ratio']:.2f} |"
+            f"| {r['batch_raw_us']:.1f} | {r['batch_ratio']:.2f} "
+            f"| {r['compile_s']:.2f} / {r['compile_batch_s']:.2f} |"
+        )
+    return "\n".join(lines)
+
+
+def regrow_markdown(rows: list[dict]) -> str:
+    """The carried tree's decision (follow, grow one level, mask) against the raw cost
+    of its ``A**n`` model steps and against the whole tree's decision."""
+    lines = ["| depth | new steps | µs (1 root) | raw µs | ratio | whole tree / carried "
+             "| batch-32 µs | batch raw µs | batch ratio | whole tree / carried (32) |",
+             "|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
+    for r in rows:
+        lines.append(
+            f"| {r['depth']} | {r['regrow_steps']} | {r['regrow_us']:.1f} "
+            f"| {r['regrow_raw_us']:.1f} | {r['regrow_ratio']:.2f} "
+            f"| {r['us_per_decision'] / r['regrow_us']:.2f} | {r['regrow_batch_us']:.1f} "
+            f"| {r['regrow_batch_raw_us']:.1f} | {r['regrow_batch_ratio']:.2f} "
+            f"| {r['batch_us'] / r['regrow_batch_us']:.2f} |"
         )
     return "\n".join(lines)
 
@@ -179,6 +235,8 @@ def main(argv=None) -> dict:
           f"{args.repeats} interleaved repeats; ratio = median of paired ratios")
     print()
     print(markdown(rows))
+    print()
+    print(regrow_markdown(rows))
     for name, t in result["targets"].items():
         print(f"target {name}: {t['got']:.2f} (limit {t['max']}) {'met' if t['met'] else 'MISSED'}")
     print(f"\nwritten to {args.out}")

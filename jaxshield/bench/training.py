@@ -54,8 +54,8 @@ class _Chunk:
     """One compiled chunk of ``steps`` decisions for ``n_seeds`` seeds; each call goes on
     from the runner the last call returned (donated, so no call copies the replay)."""
 
-    def __init__(self, cfg: Config, n_seeds: int, steps: int):
-        init, run = make_parts(cfg)
+    def __init__(self, cfg: Config, n_seeds: int, steps: int, reuse_tree: bool = True):
+        init, run = make_parts(cfg, reuse_tree=reuse_tree)
         self.runner = jax.jit(jax.vmap(init))(seed_keys(np.arange(n_seeds)))
         self.steps, self.clock = steps, 0  # the clock: decisions so far, as `run` takes it
         chunk = jax.jit(jax.vmap(run, in_axes=(0, None, None)), static_argnums=1,
@@ -78,26 +78,36 @@ def _timed(fn, *args) -> float:
 
 
 def bench_throughput(preset: str, n_seeds: int, steps: int, depths, repeats: int) -> list[dict]:
-    """Decisions per second of the unshielded run and of each shielded depth."""
+    """Decisions per second of the unshielded run and of each shielded depth, the tree
+    carried from one decision to the next (the default) and grown whole every decision.
+
+    ``ratio_vs_unshielded``: shielded time over unshielded (median of paired ratios);
+    ``ratio_vs_rebuild`` (carried rows): the carried run's time over the whole-tree
+    run's at the same depth.
+    """
     base_cfg = Config(preset=preset, shield="none", invalid_regions=1, total_steps=steps)
-    variants = [("none", 0, base_cfg)] + [
-        ("backtrack", d, base_cfg.replace(shield="backtrack", depth=d)) for d in depths
+    variants = [("none", 0, True)] + [
+        ("backtrack", d, reuse) for d in depths for reuse in (True, False)
     ]
-    built = [(name, d, _Chunk(cfg, n_seeds, steps)) for name, d, cfg in variants]
+    built = [(name, d, reuse, _Chunk(base_cfg.replace(shield=name, depth=d), n_seeds, steps,
+                                     reuse_tree=reuse))
+             for name, d, reuse in variants]
     times = {i: [] for i in range(len(built))}
     for _ in range(repeats):
-        for i, (_, _, chunk) in enumerate(built):
+        for i, (_, _, _, chunk) in enumerate(built):
             times[i].append(_timed(chunk))
+    paired = lambda a, b: statistics.median(x / y for x, y in zip(a, b, strict=True))  # noqa: E731
     rows = []
-    for i, (name, d, chunk) in enumerate(built):
+    for i, (name, d, reuse, chunk) in enumerate(built):
         t = statistics.median(times[i])
-        ratio = statistics.median(a / b for a, b in zip(times[i], times[0], strict=True))
         rows.append({
             "preset": preset, "seeds": n_seeds, "shield": name, "depth": d,
+            "reuse_tree": reuse,
             "tree_steps": tree_steps(spec(base_cfg.env_id).num_actions, d) if d else 0,
             "steps_per_second": n_seeds * steps / t,
             "us_per_decision": 1e6 * t / (n_seeds * steps),
-            "ratio_vs_unshielded": ratio,
+            "ratio_vs_unshielded": paired(times[i], times[0]),
+            "ratio_vs_rebuild": paired(times[i], times[i + 1]) if d and reuse else None,
             "compile_s": chunk.compile_s,
             "times_s": times[i],
         })
@@ -182,7 +192,8 @@ def markdown(rows: list[dict], learn: list[dict], depths) -> str:
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     keys = sorted({(r["preset"], r["seeds"]) for r in rows}, key=lambda k: (k[0], k[1]))
     for preset, n in keys:
-        mine = {r["depth"]: r for r in rows if r["preset"] == preset and r["seeds"] == n}
+        mine = {r["depth"]: r for r in rows if r["preset"] == preset and r["seeds"] == n
+                and r.get("reuse_tree", True)}
         cells = [preset, str(n), f"{mine[0]['steps_per_second']:,.0f}"]
         cells += [f"{mine[d]['steps_per_second']:,.0f} ({mine[d]['ratio_vs_unshielded']:.2f}×)"
                   for d in depths]
@@ -193,6 +204,31 @@ def markdown(rows: list[dict], learn: list[dict], depths) -> str:
         lines.append(f"| {r['preset']} | {r['batch_size']} | {r['learn_us']:.1f} | "
                      f"{r['learn_fixed_batch_us']:.1f} | {r['floor_us']:.1f} | "
                      f"{r['ratio']:.2f}× |")
+    return "\n".join(lines)
+
+
+def reuse_markdown(rows: list[dict], raw_steps_per_s: dict[int, float]) -> str:
+    """The carried tree against the whole tree inside training, with the look-ahead's
+    share of a carried decision (its time less the unshielded one's) against the raw
+    cost of the whole tree's model steps (``raw_steps_per_s``: fused steps per second
+    on distinct states, from the look-ahead bench, by root count 1 or 32)."""
+    lines = ["| preset | seeds | depth | carried steps/s | whole tree steps/s | carried / whole "
+             "time | look-ahead share µs | whole tree raw µs | share / raw |",
+             "|---|---:|---:|---:|---:|---:|---:|---:|---:|"]
+    for r in rows:
+        if not r["depth"] or not r["reuse_tree"]:
+            continue
+        whole = next(w for w in rows if w["preset"] == r["preset"] and w["seeds"] == r["seeds"]
+                     and w["depth"] == r["depth"] and not w["reuse_tree"])
+        none = next(w for w in rows if w["preset"] == r["preset"] and w["seeds"] == r["seeds"]
+                    and not w["depth"])
+        share = (r["us_per_decision"] - none["us_per_decision"]) * r["seeds"]
+        rate = raw_steps_per_s.get(1 if r["seeds"] == 1 else 32)
+        raw = r["tree_steps"] * r["seeds"] / rate * 1e6 if rate else float("nan")
+        lines.append(f"| {r['preset']} | {r['seeds']} | {r['depth']} | "
+                     f"{r['steps_per_second']:,.0f} | {whole['steps_per_second']:,.0f} | "
+                     f"{r['ratio_vs_rebuild']:.2f} | {share:,.0f} | {raw:,.0f} | "
+                     f"{share / raw:.2f} |")
     return "\n".join(lines)
 
 
@@ -311,9 +347,10 @@ def training_report(presets=("paper", "tuned"), seeds=(1, 8, 32), steps: int = 1
     for preset in presets:
         for n in seeds:
             rows += bench_throughput(preset, n, steps, depths, repeats)
-            done = rows[-1 - len(depths):]
+            done = rows[-1 - 2 * len(depths):]
             print(f"{preset:6s} {n:3d} seeds: "
-                  + ", ".join(f"{r['shield']}/{r['depth']} {r['steps_per_second']:,.0f}/s "
+                  + ", ".join(f"{r['shield']}/{r['depth']}{'' if r['reuse_tree'] else ' whole'} "
+                              f"{r['steps_per_second']:,.0f}/s "
                               f"({r['ratio_vs_unshielded']:.2f}×)" for r in done), flush=True)
         learn.append(bench_learn(preset, repeats))
     return rows, learn
@@ -345,7 +382,7 @@ def main(argv=None) -> int:
         "depth8_target": {
             "ratio_at_most": 1.3,
             "met": {f"{r['preset']}/{r['seeds']}": r["ratio_vs_unshielded"] <= 1.3
-                    for r in rows if r["depth"] == 8},
+                    for r in rows if r["depth"] == 8 and r["reuse_tree"]},
         },
         "learn": learn,
         "markdown": table,

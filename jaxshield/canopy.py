@@ -1,0 +1,240 @@
+"""The look-ahead carried from one decision to the next: only the new deepest level is
+stepped.
+
+After a real step with action ``a`` the next root is the old tree's child ``a``, and the
+next tree's levels ``1 … n−1`` are the old subtree under ``a`` (its levels ``2 … n``).
+What a decision needs of that subtree is its deepest level: the states of its leaves and,
+per leaf path, which of its states were unsafe and which ended the episode. A
+:class:`Canopy` holds exactly that, with the per-level flags packed as bits (bit ``l−1``
+for level ``l``). Moving to child ``a`` (:func:`follow`) keeps the leaves under ``a`` and
+shifts their bits down one level; growing (:func:`grow`) steps every leaf with every
+action and sets the new level's bit: ``A**n`` model steps per decision instead of
+``A + … + A**n``. :func:`plant` builds a canopy from a root, level by level, with the
+same :func:`grow`.
+
+The leaves are laid out as in :mod:`jaxshield.lookahead` (path ``i`` has first action
+``i % A``), so the leaves under ``a`` are every ``A``-th one from ``a`` and a grown
+level puts the children under action ``b`` at ``b·A**(n−1) + i``: a followed-and-grown
+canopy is laid out exactly as a planted one.
+
+A path is safe when no unsafe state comes at or before its first natural end, the rule of
+:func:`jaxshield.lookahead.expand`: with ``u`` its unsafe bits and ``t`` its end bits,
+``t ^ (t − 1)`` keeps the levels up to its first end (all of them when it never ends),
+and the path is safe iff ``u`` has none of them.
+
+Under ``vmap`` over seeds, :func:`renew` (a ``custom_vmap``) sees the seed axis: the
+seeds that follow their action share one grown level; the seeds that need a new tree (a
+reset, a backtrack, an episode's end) are gathered, up to a few rows at a time, and
+replanted only when some seed needs it, so one seed's reset does not make every seed
+rebuild on every decision.
+
+>>> import jax, jax.numpy as jnp
+>>> from jaxshield import make_env, Boxes, admissible
+>>> env, params = make_env("CartPole-v1")
+>>> _, state = env.reset_env(jax.random.key(0), params)
+>>> pole_right = Boxes(low=jnp.array([[-jnp.inf, -jnp.inf, 0.05, -jnp.inf]]),
+...                    high=jnp.array([[jnp.inf, jnp.inf, jnp.inf, jnp.inf]]))
+>>> canopy = plant(env, params, state, pole_right, depth=6)
+>>> canopy.unsafe.shape
+(64,)
+>>> (canopy_admissible(canopy, 2) == admissible(env, params, state, pole_right, 6)).all()
+Array(True, dtype=bool)
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+from jaxshield.envs import num_actions, observe, successors
+from jaxshield.safety import UnsafeSet, is_unsafe
+
+# Bits per path: the deepest look-ahead a canopy can carry.
+MAX_DEPTH = 32
+
+# ``renew``'s ways forward for one seed.
+KEEP, FOLLOW, REPLANT = 0, 1, 2
+
+
+@struct.dataclass
+class Canopy:
+    """The deepest level of one root's look-ahead tree (``L = A**depth`` leaves)."""
+
+    state: Any  # EnvState, leaves [L, ...]: the state at the end of each path
+    unsafe: jax.Array  # uint32 [L]: bit l-1 set iff the path's state at level l is unsafe
+    ended: jax.Array  # uint32 [L]: bit l-1 set iff that state is a natural end
+
+
+def _flatten_actions(x: jax.Array) -> jax.Array:
+    """``[A, F, ...] -> [A·F, ...]``: child ``a`` of node ``i`` lands at ``a·F + i``."""
+    return x.reshape(x.shape[0] * x.shape[1], *x.shape[2:])
+
+
+def seedling(state) -> Canopy:
+    """The canopy of depth 0: the root itself, one leaf, no flags."""
+    zero = jnp.zeros((1,), jnp.uint32)
+    return Canopy(state=jax.tree.map(lambda x: jnp.asarray(x)[None], state), unsafe=zero,
+                  ended=zero)
+
+
+def grow(env, params, canopy: Canopy, unsafe: UnsafeSet | None, level: int) -> Canopy:
+    """Step every leaf with every action: the canopy one level deeper (``level``, static).
+
+    ``[L] -> [A·L]`` leaves; bit ``level − 1`` marks the new states that are unsafe or
+    end the episode. The children come from :func:`jaxshield.envs.successors`, as in
+    :func:`jaxshield.lookahead.expand` (whose module doc says why it is a loop).
+    """
+    bit, zero = jnp.uint32(1 << (level - 1)), jnp.uint32(0)
+    nxt, _, term = successors(env, params, canopy.state)  # [A, L, ...]
+    bad = jax.vmap(jax.vmap(lambda s: is_unsafe(unsafe, observe(env, params, s))))(nxt)
+    return Canopy(
+        state=jax.tree.map(_flatten_actions, nxt),
+        unsafe=_flatten_actions(canopy.unsafe | jnp.where(bad, bit, zero)),
+        ended=_flatten_actions(canopy.ended | jnp.where(term, bit, zero)),
+    )
+
+
+def check_depth(depth: int) -> None:
+    """Refuse a depth a canopy cannot carry (more levels than bits)."""
+    if isinstance(depth, bool) or not isinstance(depth, int) or not 0 <= depth <= MAX_DEPTH:
+        raise ValueError(f"depth={depth!r} is invalid: a carried look-ahead holds depths "
+                         f"0 … {MAX_DEPTH}")
+
+
+def plant(env, params, state, unsafe: UnsafeSet | None, depth: int) -> Canopy:
+    """The canopy of the full tree of ``depth`` levels (static) from root ``state``.
+
+    ``A + … + A**depth`` model steps; leaves ``[A**depth]``. Pure; ``vmap`` for many roots.
+    """
+    check_depth(depth)
+    canopy = seedling(state)
+    for level in range(1, depth + 1):
+        canopy = grow(env, params, canopy, unsafe, level)
+    return canopy
+
+
+def follow(canopy: Canopy, action: jax.Array, num_actions: int) -> Canopy:
+    """The subtree under first action ``action``, one level shorter: ``[L] -> [L / A]``.
+
+    Its leaves are the old ones whose path starts with ``action``, in their order, and
+    their bits move down one level (the old level 1 is the new root, never tested).
+    """
+    def under(x):
+        rows = x.reshape(x.shape[0] // num_actions, num_actions, *x.shape[1:])
+        return jax.lax.dynamic_index_in_dim(rows, action, axis=1, keepdims=False)
+
+    return Canopy(state=jax.tree.map(under, canopy.state), unsafe=under(canopy.unsafe) >> 1,
+                  ended=under(canopy.ended) >> 1)
+
+
+def canopy_admissible(canopy: Canopy, num_actions: int) -> jax.Array:
+    """``bool [A]``: some safe path of the canopy starts with action ``a``.
+
+    A path is safe when none of its unsafe bits comes at or before its first end bit
+    (module doc). For a canopy of depth 0 (one leaf) every action is admissible.
+    """
+    if canopy.unsafe.shape[-1] == 1:
+        return jnp.ones((num_actions,), bool)
+    up_to_end = canopy.ended ^ (canopy.ended - jnp.uint32(1))
+    safe = (canopy.unsafe & up_to_end) == 0
+    return jnp.any(safe.reshape(-1, num_actions), axis=0)
+
+
+def canopy_bytes(num_actions: int, obs_dim: int, depth: int) -> int:
+    """Memory one carried canopy holds: ``A**depth`` states (about ``obs_dim + 1`` words
+    each: the observation's elements and a step counter) and two words of flags."""
+    return num_actions**depth * (obs_dim + 3) * 4
+
+
+# ----------------------------------------------------------------------------- renew
+
+
+def rows_at_once(seeds: int) -> int:
+    """How many seeds :func:`renew` replants through its small branch: an eighth of
+    them (at least one); more than that at once replants every row."""
+    return max(1, seeds // 8)
+
+
+def _renewal(env, params, depth: int):
+    """:func:`renew` for one environment and depth: a ``custom_vmap`` (module doc).
+
+    ``params`` stay constants of the computation, as in :func:`plant` and the real
+    step: a batched copy would compile to other roundings (XLA rewrites a division by a
+    constant as a multiplication), and the carried tree would drift from the fresh one.
+    """
+    n_act = num_actions(env)
+
+    def shorter(state, unsafe):  # the tree's levels 1 … depth-1 from a root
+        canopy = seedling(state)
+        for level in range(1, depth):
+            canopy = grow(env, params, canopy, unsafe, level)
+        return canopy
+
+    @jax.custom_batching.custom_vmap
+    def renewal(unsafe, canopy, root, action, how):
+        base = jax.lax.cond(how == REPLANT, lambda: shorter(root, unsafe),
+                            lambda: follow(canopy, action, n_act))
+        grown = grow(env, params, base, unsafe, depth)
+        return jax.tree.map(lambda old, new: jnp.where(how == KEEP, old, new), canopy, grown)
+
+    @renewal.def_vmap
+    def _batched(seeds, in_batched, unsafe, canopy, root, action, how):
+        args = [unsafe, canopy, root, action, how]
+        unsafe, canopy, root, action, how = (
+            jax.tree.map(lambda x, b: x if b else jnp.broadcast_to(x, (seeds, *jnp.shape(x))),
+                         arg, batched)
+            for arg, batched in zip(args, in_batched, strict=True)
+        )
+        replant = how == REPLANT
+        count = jnp.sum(replant)
+        followed = jax.vmap(lambda c, a: follow(c, a, n_act))(canopy, action)
+        few = rows_at_once(seeds)
+
+        def replant_none():
+            return followed
+
+        def replant_few():
+            rows = jnp.nonzero(replant, size=few, fill_value=seeds)[0]  # seeds: no row
+            take = lambda x: x[jnp.minimum(rows, seeds - 1)]
+            fresh = jax.vmap(shorter)(jax.tree.map(take, root), jax.tree.map(take, unsafe))
+            return jax.tree.map(lambda old, new: old.at[rows].set(new, mode="drop"),
+                                followed, fresh)
+
+        def replant_all():
+            fresh = jax.vmap(shorter)(root, unsafe)
+            pick = lambda new, old: jnp.where(
+                replant.reshape(-1, *(1,) * (new.ndim - 1)), new, old)
+            return jax.tree.map(pick, fresh, followed)
+
+        branches = [replant_none, replant_few, replant_all]
+        which = jnp.where(count == 0, 0, jnp.where(count <= few, 1, 2))
+        if few >= seeds:
+            branches, which = [replant_none, replant_all], jnp.minimum(which, 1)
+        base = jax.lax.switch(which, branches)
+        grown = jax.vmap(lambda c, u: grow(env, params, c, u, depth))(base, unsafe)
+        keep = how == KEEP
+        out = jax.tree.map(
+            lambda old, new: jnp.where(keep.reshape(-1, *(1,) * (new.ndim - 1)), old, new),
+            canopy, grown)
+        return out, jax.tree.map(lambda _: True, out)
+
+    return renewal
+
+
+def renew(env, params, canopy: Canopy, unsafe: UnsafeSet | None, root, action: jax.Array,
+          how: jax.Array, depth: int) -> Canopy:
+    """The canopy of the next decision's root (``depth >= 1``, static).
+
+    ``how`` (int32): :data:`KEEP` the root did not move (the canopy is returned as it
+    is); :data:`FOLLOW` the root is the old root's child ``action`` (follow it, grow one
+    level: ``A**depth`` model steps); :data:`REPLANT` the root is ``root``, anywhere (a
+    reset, a backtrack, a new episode: the whole tree). Under ``vmap`` the seeds share
+    the grown level and only the rows that need it are replanted (module doc). The
+    result equals ``plant(env, params, root, unsafe, depth)`` exactly whenever
+    ``root`` is the old root's child ``action`` and ``how`` is not ``KEEP``.
+    """
+    return _renewal(env, params, depth)(unsafe, canopy, root, jnp.asarray(action, jnp.int32),
+                                        jnp.asarray(how, jnp.int32))

@@ -1,0 +1,244 @@
+"""The carried look-ahead (:mod:`jaxshield.canopy`): exact against the full tree.
+
+The full tree (:func:`jaxshield.admissible`, itself checked against a brute-force
+enumerator with gymnasium's CartPole in ``test_lookahead``) is the reference: a canopy
+followed and grown decision after decision must give its masks, bit for bit, and a
+training run that carries its tree must equal one that grows it whole every decision.
+"""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from jaxshield import Config, admissible, expand, make_env, random_boxes
+from jaxshield.canopy import (
+    FOLLOW,
+    KEEP,
+    REPLANT,
+    Canopy,
+    canopy_admissible,
+    canopy_bytes,
+    follow,
+    grow,
+    plant,
+    renew,
+    rows_at_once,
+)
+from jaxshield.envs import observe, spec, step_from
+from jaxshield.lookahead import check_fits, memory_limit, tree_bytes
+from jaxshield.results import seed_keys
+from jaxshield.runner import make_loop
+from jaxshield.train import decision, make_parts
+
+ENV, PARAMS = make_env("CartPole-v1")
+SPEC = spec("CartPole-v1")
+
+
+def _roots_and_regions(n: int, seed: int = 0, regions: int = 2):
+    keys = jax.random.split(jax.random.key(seed), n)
+    roots = jax.vmap(lambda k: SPEC.sample_states(ENV, PARAMS, k, 1))(keys)
+    roots = jax.tree.map(lambda x: x[:, 0], roots)
+    boxes = jax.vmap(lambda k: random_boxes(k, regions, *SPEC.regions.arrays()))(keys)
+    return roots, boxes
+
+
+def _leaves_equal(a, b) -> bool:
+    return all(np.array_equal(np.asarray(x), np.asarray(y))
+               for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b), strict=True))
+
+
+# ---------------------------------------------------------------------------- rules
+
+
+def test_the_safe_rule_on_hand_made_bits():
+    """Bit ``l-1`` = level ``l``: unsafe at or before the first end fails the path."""
+    u = jnp.array([0b0000, 0b0100, 0b0010, 0b0001, 0b1000, 1 << 31, 0b0110], jnp.uint32)
+    t = jnp.array([0b0000, 0b0010, 0b0010, 0b0000, 0b0000, 0b0000, 0b0100], jnp.uint32)
+    #              safe    ends first  same level  unsafe  unsafe  deepest  unsafe first
+    want_safe = np.array([True, True, False, False, False, False, False])
+    # Two actions, pair each path with a path that fails, so admissible[a] is its safety.
+    fails = jnp.uint32(1)
+    for i, safe in enumerate(want_safe):
+        canopy = Canopy(state=None, unsafe=jnp.stack([u[i], fails]),
+                        ended=jnp.stack([t[i], jnp.uint32(0)]))
+        assert canopy_admissible(canopy, 2).tolist() == [bool(safe), False], i
+
+
+def test_a_planted_canopy_is_the_full_tree():
+    """Its masks are ``admissible``'s, its leaves the tree's deepest level, its bits the
+    tree's per-level flags, for many roots and random regions.
+
+    The two are compiled as different programs, and XLA may contract a multiply-add
+    differently in each, so the leaves are compared to float32 rounding; the masks and
+    flags exactly (a flag could only flip for a state within a rounding of a box's edge).
+    """
+    roots, boxes = _roots_and_regions(64)
+    for depth in (1, 2, 5, 7):
+        canopy = jax.jit(jax.vmap(lambda s, u, d=depth: plant(ENV, PARAMS, s, u, d)))(roots, boxes)
+        full = jax.jit(jax.vmap(lambda s, u, d=depth: admissible(ENV, PARAMS, s, u, d)))(
+            roots, boxes)
+        np.testing.assert_array_equal(jax.vmap(lambda c: canopy_admissible(c, 2))(canopy), full)
+        tree = jax.jit(jax.vmap(lambda s, u, d=depth: expand(ENV, PARAMS, s, u, d)))(roots, boxes)
+        leaf_obs = jax.vmap(jax.vmap(lambda s: observe(ENV, PARAMS, s)))(canopy.state)
+        np.testing.assert_allclose(leaf_obs, tree.obs[-1], rtol=1e-5, atol=1e-6)
+        ended = np.asarray(canopy.ended)
+        for level in range(1, depth + 1):  # a node ends iff its leaves' bit says so
+            term = np.asarray(tree.terminated[level - 1])  # [S, A**level]
+            per_leaf = np.tile(term, (1, 2 ** (depth - level)))
+            np.testing.assert_array_equal((ended >> (level - 1)) & 1, per_leaf)
+    assert 0.05 < 1 - full.mean() < 0.95  # the regions forbid some actions, not all
+
+
+@pytest.mark.parametrize("depth", [1, 3, 6])
+def test_follow_then_grow_is_the_childs_tree(depth):
+    """Following action ``a`` and growing one level equals planting at the real child,
+    states and bits, bit for bit."""
+    roots, boxes = _roots_and_regions(128, seed=3)
+    actions = jax.random.bernoulli(jax.random.key(4), 0.5, (128,)).astype(jnp.int32)
+
+    @jax.jit
+    @jax.vmap
+    def both(s, u, a):
+        canopy = plant(ENV, PARAMS, s, u, depth)
+        grown = grow(ENV, PARAMS, follow(canopy, a, 2), u, depth)
+        child, _, _ = step_from(ENV, PARAMS, s, a)
+        return grown, plant(ENV, PARAMS, child, u, depth)
+
+    grown, fresh = both(roots, boxes, actions)
+    assert _leaves_equal(grown, fresh)
+
+
+def test_renew_under_vmap_takes_every_branch_exactly():
+    """The batched rule (seed axis explicit): no replant, a few rows, every row; each
+    seed's canopy is the old one for KEEP and otherwise the tree of its new root, as a
+    batched plant computes it and (to float32 rounding) as the unbatched rule does."""
+    seeds, depth = 32, 4
+    assert rows_at_once(seeds) == 4
+    roots, boxes = _roots_and_regions(seeds, seed=5)
+    actions = jax.random.bernoulli(jax.random.key(6), 0.5, (seeds,)).astype(jnp.int32)
+    planted = jax.jit(jax.vmap(lambda s, u: plant(ENV, PARAMS, s, u, depth)))
+    canopy = planted(roots, boxes)
+    children = jax.vmap(lambda s, a: step_from(ENV, PARAMS, s, a)[0])(roots, actions)
+    anywhere, _ = _roots_and_regions(seeds, seed=7)
+    batched = jax.jit(jax.vmap(lambda c, u, r, a, h: renew(ENV, PARAMS, c, u, r, a, h, depth)))
+    one = jax.jit(lambda c, u, r, a, h: renew(ENV, PARAMS, c, u, r, a, h, depth))
+    rng = np.random.default_rng(0)
+    for replants in (0, 3, 4, 5, 32):
+        how = np.full(seeds, FOLLOW)
+        how[rng.choice(seeds, replants, replace=False)] = REPLANT
+        how[rng.choice(np.flatnonzero(how == FOLLOW), min(2, (how == FOLLOW).sum()),
+                       replace=False)] = KEEP
+        new_roots = jax.tree.map(lambda f, c, h=how: jnp.where(h == REPLANT, f, c),
+                                 anywhere, children)
+        got = batched(canopy, boxes, new_roots, actions, jnp.asarray(how))
+        want = planted(new_roots, boxes)
+        for s in range(seeds):
+            mine = jax.tree.map(lambda x, i=s: x[i], got)
+            ref = jax.tree.map(lambda x, i=s: x[i], canopy if how[s] == KEEP else want)
+            assert _leaves_equal(mine, ref), (replants, s, how[s])
+            alone = one(jax.tree.map(lambda x, i=s: x[i], canopy),
+                        jax.tree.map(lambda x, i=s: x[i], boxes),
+                        jax.tree.map(lambda x, i=s: x[i], new_roots), actions[s], how[s])
+            # A separate, unbatched program: its states may round a multiply-add
+            # differently (module doc of jaxshield.canopy); its flags may not differ.
+            assert _leaves_equal((alone.unsafe, alone.ended), (ref.unsafe, ref.ended))
+            for x, y in zip(jax.tree.leaves(alone.state), jax.tree.leaves(ref.state),
+                            strict=True):
+                np.testing.assert_allclose(x, y, rtol=1e-5, atol=1e-6)
+
+
+def test_a_depth_beyond_the_bits_is_refused():
+    with pytest.raises(ValueError, match="depth=33 is invalid"):
+        plant(ENV, PARAMS, SPEC.sample_states(ENV, PARAMS, jax.random.key(0), 1), None, 33)
+
+
+def test_the_memory_check_counts_the_carried_tree():
+    """A depth whose trees fit can be refused once every seed also carries its canopy."""
+    limit = memory_limit()
+    depth = 20
+    per = tree_bytes(2, 4, depth)
+    trees = limit // per  # as many full trees as fit ...
+    assert trees * per <= limit < trees * (per + canopy_bytes(2, 4, depth))
+    check_fits(2, 4, depth, trees=trees)
+    with pytest.raises(ValueError, match="depth=20 is invalid"):  # ... not with canopies
+        check_fits(2, 4, depth, trees=trees, carried=True)
+
+
+# ------------------------------------------------------------------------- training
+
+SEEDS = 32
+
+
+def _run(cfg: Config, reuse: bool):
+    init, advance = make_parts(cfg, reuse_tree=reuse)
+    runners = jax.jit(jax.vmap(init))(seed_keys(np.arange(SEEDS)))
+    return jax.jit(jax.vmap(advance, in_axes=(0, None, None)), static_argnums=1)(
+        runners, cfg.total_steps, 0)
+
+
+BASE = Config(preset="batched", invalid_regions=2, total_steps=1500, memory=8)
+CASES = {
+    "backtrack": BASE.replace(shield="backtrack", depth=1),
+    "reset": BASE.replace(shield="reset", depth=2),
+    "mask": BASE.replace(shield="mask", depth=2),
+    "halt": BASE.replace(shield="mask", depth=1, on_violation="halt", invalid_regions=4,
+                         realise_unsafe=False),
+}
+
+
+@pytest.mark.parametrize("case", sorted(CASES))
+def test_training_with_a_carried_tree_equals_the_full_tree(case):
+    """Every per-decision output and the final runner (the canopy aside) are identical,
+    with resets, backtracks, dead ends, episode ends and halts happening."""
+    cfg = CASES[case]
+    carried, c_steps = _run(cfg, True)
+    whole, w_steps = _run(cfg, False)
+    assert whole.canopy is None and carried.canopy is not None
+    for name in vars(w_steps):
+        np.testing.assert_array_equal(getattr(c_steps, name), getattr(w_steps, name),
+                                      err_msg=name)
+    assert _leaves_equal(carried.replace(canopy=None, key=None),
+                         whole.replace(canopy=None, key=None))
+    done = np.asarray(w_steps.done).sum()
+    assert done > SEEDS * (2 if case == "halt" else 5)  # many episode ends, each a replant
+    if case == "halt":
+        assert np.asarray(w_steps.halted[:, -1]).sum() > 0  # halted seeds keep their tree
+    else:
+        assert np.asarray(w_steps.dead_end).sum() > 0
+    if case == "backtrack":
+        assert np.asarray(w_steps.backtrack).sum() > 0 and np.asarray(w_steps.reset).sum() > 0
+
+
+def test_the_carried_mask_is_the_full_trees_at_every_decision():
+    """Decision by decision (32 seeds, batched), the mask the run reads from its canopy
+    equals ``admissible`` at its state, and the canopy equals a fresh plant there, bit
+    for bit (both computed in the program that made the decision)."""
+    cfg = CASES["backtrack"].replace(depth=2)
+    loop = make_loop(cfg)
+    init, _ = make_parts(cfg)
+    runner = jax.jit(jax.vmap(init))(seed_keys(np.arange(SEEDS)))
+
+    def check(r):
+        fresh = plant(ENV, PARAMS, r.env_state, r.unsafe, cfg.depth)
+        mask = canopy_admissible(r.canopy, 2)
+        full = admissible(ENV, PARAMS, r.env_state, r.unsafe, cfg.depth)
+        same = jnp.all(jnp.array([jnp.all(a == b) for a, b in
+                                  zip(jax.tree.leaves(fresh), jax.tree.leaves(r.canopy))]))
+        return jnp.all(mask == full), same
+
+    @jax.jit
+    @jax.vmap
+    def step(r):
+        r, m = decision(loop, r, None)
+        return r, m, check(r)
+
+    masks_equal, canopies_equal = jax.jit(jax.vmap(check))(runner)
+    assert bool(masks_equal.all())
+    moves = {"backtrack": 0, "reset": 0, "dead_end": 0}
+    for t in range(600):
+        runner, m, (masks_equal, canopies_equal) = step(runner)
+        assert bool(masks_equal.all()) and bool(canopies_equal.all()), t
+        for k in moves:
+            moves[k] += int(np.asarray(getattr(m, k)).sum())
+    assert min(moves.values()) > 0, moves
