@@ -22,6 +22,11 @@ A path is safe when no unsafe state comes at or before its first natural end, th
 ``t ^ (t − 1)`` keeps the levels up to its first end (all of them when it never ends),
 and the path is safe iff ``u`` has none of them.
 
+Every state is stepped by :func:`jaxshield.envs.successors`, the real environment's
+included, so within one compiled program a followed-and-grown canopy is bit for bit
+the canopy planted at the real child (see that function for why the layout matters,
+and why nothing is promised across programs).
+
 Under ``vmap`` over seeds, :func:`renew` (a ``custom_vmap``) sees the seed axis: the
 seeds that follow their action share one grown level; the seeds that need a new tree (a
 reset, a backtrack, an episode's end) are gathered, up to a few rows at a time, and
@@ -232,9 +237,9 @@ def renew(env, params, canopy: Canopy, unsafe: UnsafeSet | None, root, action: j
     is); :data:`FOLLOW` the root is the old root's child ``action`` (follow it, grow one
     level: ``A**depth`` model steps); :data:`REPLANT` the root is ``root``, anywhere (a
     reset, a backtrack, a new episode: the whole tree). Under ``vmap`` the seeds share
-    the grown level and only the rows that need it are replanted (module doc). The
-    result equals ``plant(env, params, root, unsafe, depth)`` exactly whenever
-    ``root`` is the old root's child ``action`` and ``how`` is not ``KEEP``.
+    the grown level and only the rows that need it are replanted (module doc). Unless
+    ``how`` is ``KEEP``, the result is ``plant(env, params, root, unsafe, depth)``
+    (bit for bit within one program) when ``root`` is the old root's child ``action``.
     """
     return _renewal(env, params, depth)(unsafe, canopy, root, jnp.asarray(action, jnp.int32),
                                         jnp.asarray(how, jnp.int32))

@@ -104,11 +104,14 @@ def successors(env, params, states):
 
     The one way this package steps a state, for the look-ahead's levels and the real
     environment alike: a ``lax.map`` over the actions of one vectorised
-    :func:`model_step` of all the states. XLA contracts multiplies and adds into fused
-    multiply-adds depending on how a computation is laid out, so two layouts of the same
-    step can differ in the last bit; stepping every state the same way makes the state
-    the real environment reaches bit for bit the state the shield checked, and a tree
-    grown from a child equal to the same subtree of its parent's tree.
+    :func:`model_step` of all the states. XLA on the CPU contracts multiplies and adds
+    into fused multiply-adds depending on how a computation is laid out, so two layouts
+    of the same step can differ in the last bit (a plain ``vmap`` of the step and this
+    loop differ in about one state in five). Stepping every state the same way makes,
+    within one compiled program, the state the real environment reaches the state the
+    shield checked, and a tree grown from a child the same as its parent's subtree, bit
+    for bit. Across programs XLA promises nothing: compiled elsewhere, the same step can
+    round one multiply-add differently.
     """
     def under(action):
         return jax.vmap(lambda s: model_step(env, params, s, action))(states)

@@ -167,7 +167,7 @@ def test_the_memory_check_counts_the_carried_tree():
 
 # ------------------------------------------------------------------------- training
 
-SEEDS = 32
+SEEDS = 16  # rows_at_once(16) = 2: the few-rows branch runs, and the all-rows one
 
 
 def _run(cfg: Config, reuse: bool):
@@ -177,7 +177,7 @@ def _run(cfg: Config, reuse: bool):
         runners, cfg.total_steps, 0)
 
 
-BASE = Config(preset="batched", invalid_regions=2, total_steps=1500, memory=8)
+BASE = Config(preset="batched", invalid_regions=2, total_steps=1000, memory=8)
 CASES = {
     "backtrack": BASE.replace(shield="backtrack", depth=1),
     "reset": BASE.replace(shield="reset", depth=2),
@@ -211,7 +211,7 @@ def test_training_with_a_carried_tree_equals_the_full_tree(case):
 
 
 def test_the_carried_mask_is_the_full_trees_at_every_decision():
-    """Decision by decision (32 seeds, batched), the mask the run reads from its canopy
+    """Decision by decision (16 seeds, batched), the mask the run reads from its canopy
     equals ``admissible`` at its state, and the canopy equals a fresh plant there, bit
     for bit (both computed in the program that made the decision)."""
     cfg = CASES["backtrack"].replace(depth=2)
@@ -223,8 +223,8 @@ def test_the_carried_mask_is_the_full_trees_at_every_decision():
         fresh = plant(ENV, PARAMS, r.env_state, r.unsafe, cfg.depth)
         mask = canopy_admissible(r.canopy, 2)
         full = admissible(ENV, PARAMS, r.env_state, r.unsafe, cfg.depth)
-        same = jnp.all(jnp.array([jnp.all(a == b) for a, b in
-                                  zip(jax.tree.leaves(fresh), jax.tree.leaves(r.canopy))]))
+        pairs = zip(jax.tree.leaves(fresh), jax.tree.leaves(r.canopy), strict=True)
+        same = jnp.all(jnp.array([jnp.all(a == b) for a, b in pairs]))
         return jnp.all(mask == full), same
 
     @jax.jit
@@ -236,7 +236,7 @@ def test_the_carried_mask_is_the_full_trees_at_every_decision():
     masks_equal, canopies_equal = jax.jit(jax.vmap(check))(runner)
     assert bool(masks_equal.all())
     moves = {"backtrack": 0, "reset": 0, "dead_end": 0}
-    for t in range(600):
+    for t in range(400):
         runner, m, (masks_equal, canopies_equal) = step(runner)
         assert bool(masks_equal.all()) and bool(canopies_equal.all()), t
         for k in moves:

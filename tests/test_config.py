@@ -10,6 +10,7 @@ import pytest
 
 import jaxshield
 from jaxshield import Boxes, Config, Hyper
+from jaxshield.canopy import canopy_bytes
 from jaxshield.config import PRESET_HYPER
 from jaxshield.lookahead import tree_bytes
 
@@ -86,7 +87,8 @@ def test_huge_depth_says_how_much_memory_it_needs():
     with pytest.raises(ValueError, match=r"depth=40 is invalid") as e:
         jaxshield.run(cfg, seeds=1, progress=False)  # refused before anything is traced
     msg = str(e.value)
-    need = tree_bytes(2, 4, 40) / 2**30  # CartPole: 2 actions, 4 observations
+    # CartPole: 2 actions, 4 observations; the tree and the canopy the run carries.
+    need = (tree_bytes(2, 4, 40) + canopy_bytes(2, 4, 40)) / 2**30
     assert f"{need:.1f} GiB" in msg
     assert "lower depth" in msg
 

@@ -23,6 +23,7 @@ import time
 from pathlib import Path
 
 import jax
+import jax.numpy as jnp
 
 import jaxshield
 from jaxshield.bench import machine
@@ -107,9 +108,12 @@ def bench_depth(env, params, depth: int, repeats: int, key) -> dict:
     tb, rb, ratiob = _time_pair(decideb, (roots, boxes), raw, (statesb, actsb, boxes), repeats)
 
     # The carried tree's decision: follow one action, grow the new deepest level, mask.
+    # It returns the mask and a sum over the new states (which the training loop keeps),
+    # not the states themselves: a call's dispatch costs per output buffer.
     def regrow(canopy, action, unsafe):
         grown = grow(env, params, follow(canopy, action, env.num_actions), unsafe, depth)
-        return grown, canopy_admissible(grown, env.num_actions)
+        kept = sum(jnp.sum(x) for x in jax.tree.leaves(grown))
+        return canopy_admissible(grown, env.num_actions), kept
 
     leaves = env.num_actions**depth
     canopy1 = jax.jit(lambda s, u: plant(env, params, s, u, depth))(root, boxes)
@@ -118,11 +122,12 @@ def bench_depth(env, params, depth: int, repeats: int, key) -> dict:
     regrow1 = jax.jit(regrow)
     regrowb = jax.jit(jax.vmap(regrow, in_axes=(0, 0, None)))
     acts = jax.random.randint(k_act, (BATCH,), 0, env.num_actions)
+    first = lambda tree, n: jax.tree.map(lambda x: x[:n], tree)  # noqa: E731
     g1, gr1, gratio1 = _time_pair(regrow1, (canopy1, acts[0], boxes), raw,
-                                  (states1[:leaves], acts1[:leaves], boxes), repeats)
+                                  (first(states1, leaves), acts1[:leaves], boxes), repeats)
     gb, grb, gratiob = _time_pair(regrowb, (canopyb, acts, boxes), raw,
-                                  (statesb[:leaves * BATCH], actsb[:leaves * BATCH], boxes),
-                                  repeats)
+                                  (first(statesb, leaves * BATCH), actsb[:leaves * BATCH],
+                                   boxes), repeats)
     return {
         "depth": depth,
         "steps": steps,
