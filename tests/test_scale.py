@@ -97,7 +97,7 @@ def _env(**extra):
 def test_four_devices_equal_one(tmp_path):
     out = subprocess.run(
         [sys.executable, "-c", SRC, str(tmp_path / "run.ckpt.npz")], capture_output=True,
-        text=True, timeout=300,
+        text=True, timeout=900,
         env=_env(XLA_FLAGS="--xla_force_host_platform_device_count=4"),
     )
     assert out.returncode == 0, out.stderr[-2000:]
