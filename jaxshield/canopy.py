@@ -54,7 +54,7 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
-from jaxshield.envs import num_actions, observe, successors
+from jaxshield.envs import flatten_actions, num_actions, observe, successors
 from jaxshield.safety import UnsafeSet, is_unsafe
 
 # Bits per path: the deepest look-ahead a canopy can carry.
@@ -71,11 +71,6 @@ class Canopy:
     state: Any  # EnvState, leaves [L, ...]: the state at the end of each path
     unsafe: jax.Array  # uint32 [L]: bit l-1 set iff the path's state at level l is unsafe
     ended: jax.Array  # uint32 [L]: bit l-1 set iff that state is a natural end
-
-
-def _flatten_actions(x: jax.Array) -> jax.Array:
-    """``[A, F, ...] -> [A·F, ...]``: child ``a`` of node ``i`` lands at ``a·F + i``."""
-    return x.reshape(x.shape[0] * x.shape[1], *x.shape[2:])
 
 
 def seedling(state) -> Canopy:
@@ -96,9 +91,9 @@ def grow(env, params, canopy: Canopy, unsafe: UnsafeSet | None, level: int) -> C
     nxt, _, term = successors(env, params, canopy.state)  # [A, L, ...]
     bad = jax.vmap(jax.vmap(lambda s: is_unsafe(unsafe, observe(env, params, s))))(nxt)
     return Canopy(
-        state=jax.tree.map(_flatten_actions, nxt),
-        unsafe=_flatten_actions(canopy.unsafe | jnp.where(bad, bit, zero)),
-        ended=_flatten_actions(canopy.ended | jnp.where(term, bit, zero)),
+        state=jax.tree.map(flatten_actions, nxt),
+        unsafe=flatten_actions(canopy.unsafe | jnp.where(bad, bit, zero)),
+        ended=flatten_actions(canopy.ended | jnp.where(term, bit, zero)),
     )
 
 
@@ -163,6 +158,12 @@ def rows_at_once(seeds: int) -> int:
     return max(1, seeds // 8)
 
 
+def rows_where(cond: jax.Array, a: Any, b: Any) -> Any:
+    """Row ``s`` of ``a`` where ``cond[s]``, else of ``b`` (pytrees, leading axis ``[S]``)."""
+    return jax.tree.map(lambda x, y: jnp.where(cond.reshape(-1, *(1,) * (x.ndim - 1)), x, y),
+                        a, b)
+
+
 def _renewal(env, params, depth: int):
     """:func:`renew` for one environment and depth: a ``custom_vmap`` (module doc).
 
@@ -209,10 +210,7 @@ def _renewal(env, params, depth: int):
                                 followed, fresh)
 
         def replant_all():
-            fresh = jax.vmap(shorter)(root, unsafe)
-            pick = lambda new, old: jnp.where(
-                replant.reshape(-1, *(1,) * (new.ndim - 1)), new, old)
-            return jax.tree.map(pick, fresh, followed)
+            return rows_where(replant, jax.vmap(shorter)(root, unsafe), followed)
 
         branches = [replant_none, replant_few, replant_all]
         which = jnp.where(count == 0, 0, jnp.where(count <= few, 1, 2))
@@ -220,10 +218,7 @@ def _renewal(env, params, depth: int):
             branches, which = [replant_none, replant_all], jnp.minimum(which, 1)
         base = jax.lax.switch(which, branches)
         grown = jax.vmap(lambda c, u: grow(env, params, c, u, depth))(base, unsafe)
-        keep = how == KEEP
-        out = jax.tree.map(
-            lambda old, new: jnp.where(keep.reshape(-1, *(1,) * (new.ndim - 1)), old, new),
-            canopy, grown)
+        out = rows_where(how == KEEP, canopy, grown)
         return out, jax.tree.map(lambda _: True, out)
 
     return renewal

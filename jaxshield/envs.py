@@ -119,6 +119,12 @@ def successors(env, params, states):
     return jax.lax.map(under, jnp.arange(num_actions(env)))
 
 
+def flatten_actions(x: jax.Array) -> jax.Array:
+    """``[A, F, ...] -> [A·F, ...]`` (a :func:`successors` output): child ``a`` of state
+    ``i`` lands at ``a·F + i``."""
+    return x.reshape(x.shape[0] * x.shape[1], *x.shape[2:])
+
+
 def step_from(env, params, state, action: jax.Array):
     """:func:`model_step` of one state, computed by :func:`successors` (so bit for bit
     the look-ahead's child ``action``): ``-> (state', reward, terminated)``."""

@@ -42,7 +42,7 @@ import jax.numpy as jnp
 from flax import struct
 
 from jaxshield.canopy import canopy_bytes
-from jaxshield.envs import num_actions, observe, successors
+from jaxshield.envs import flatten_actions, num_actions, observe, successors
 from jaxshield.safety import Boxes, NonFinite, Predicate, Union, UnsafeSet, is_unsafe
 
 
@@ -61,11 +61,6 @@ class Tree:
     alive: tuple  # level l: bool [A**l]
     safe: jax.Array  # bool [A**depth]: the path through this leaf never enters U
     admissible: jax.Array  # bool [A]
-
-
-def _flatten_actions(x: jax.Array) -> jax.Array:
-    """``[A, F, ...] -> [A·F, ...]``: child ``a`` of node ``i`` lands at ``a·F + i``."""
-    return x.reshape(x.shape[0] * x.shape[1], *x.shape[2:])
 
 
 @functools.cache
@@ -137,7 +132,7 @@ def _expand(env, params, state, unsafe: UnsafeSet | None, depth: int) -> Tree:
         obs = over_level(lambda s: observe(env, params, s))(nxt)
         entered = alive & over_level(lambda o: is_unsafe(unsafe, o))(obs)
         level = (nxt, obs, term, entered, failed | entered, alive & ~entered & ~term)
-        frontier, obs, term, entered, failed, alive = jax.tree.map(_flatten_actions, level)
+        frontier, obs, term, entered, failed, alive = jax.tree.map(flatten_actions, level)
         levels_obs.append(obs)
         levels_unsafe.append(entered)
         levels_term.append(term)
