@@ -10,18 +10,25 @@ The public API:
 - the functional ring buffer: :mod:`jaxshield.ring`;
 - the shield decision: :func:`decide`, :func:`backtrack`;
 - training: :class:`Config`, :func:`make_train` (``train(key)``, pure), :func:`run`
-  (all seeds, host results), :class:`Results` and :func:`load`.
+  (all seeds, host results), :class:`Results` and :func:`load`;
+- reproducible rounding on the CPU: :mod:`jaxshield.rounding` (imported first: it caps
+  XLA's CPU instruction set so that no multiply and add are fused, before any backend
+  starts).
 """
 
-from jaxshield import canopy, metrics, ring
-from jaxshield.config import Config, Hyper
-from jaxshield.envs import SUPPORTED_ENVS, invalid_observation, make_env
-from jaxshield.lookahead import Tree, admissible, expand, leaf_actions, tree_steps
-from jaxshield.memory import Transition, Visit, backtrack
-from jaxshield.results import Results, load, run
-from jaxshield.safety import Boxes, NonFinite, Predicate, Union, is_unsafe, random_boxes, union
-from jaxshield.shield import SHIELD_MODES, Decision, decide
-from jaxshield.train import make_train
+from jaxshield import rounding
+
+rounding.cap_cpu_isa()
+
+from jaxshield import canopy, metrics, ring  # noqa: E402
+from jaxshield.config import Config, Hyper  # noqa: E402
+from jaxshield.envs import SUPPORTED_ENVS, invalid_observation, make_env  # noqa: E402
+from jaxshield.lookahead import Tree, admissible, expand, leaf_actions, tree_steps  # noqa: E402
+from jaxshield.memory import Transition, Visit, backtrack  # noqa: E402
+from jaxshield.results import Results, load, run  # noqa: E402
+from jaxshield.safety import Boxes, NonFinite, Predicate, Union, is_unsafe, random_boxes, union  # noqa: E402
+from jaxshield.shield import SHIELD_MODES, Decision, decide  # noqa: E402
+from jaxshield.train import make_train  # noqa: E402
 
 __all__ = [
     "Config",
@@ -44,6 +51,7 @@ __all__ = [
     "admissible",
     "backtrack",
     "canopy",
+    "rounding",
     "decide",
     "expand",
     "invalid_observation",

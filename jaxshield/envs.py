@@ -104,14 +104,14 @@ def successors(env, params, states):
 
     The one way this package steps a state, for the look-ahead's levels and the real
     environment alike: a ``lax.map`` over the actions of one vectorised
-    :func:`model_step` of all the states. XLA on the CPU contracts multiplies and adds
-    into fused multiply-adds depending on how a computation is laid out, so two layouts
-    of the same step can differ in the last bit (a plain ``vmap`` of the step and this
-    loop differ in about one state in five). Stepping every state the same way makes,
-    within one compiled program, the state the real environment reaches the state the
-    shield checked, and a tree grown from a child the same as its parent's subtree, bit
-    for bit. Across programs XLA promises nothing: compiled elsewhere, the same step can
-    round one multiply-add differently.
+    :func:`model_step` of all the states. Two layouts of the same step can round
+    differently (XLA rewrites and fuses by layout; with multiply-adds fused, a plain
+    ``vmap`` of the step and this loop differed in about one state in five). Stepping
+    every state the same way makes, within one compiled program, the state the real
+    environment reaches the state the shield checked, and a tree grown from a child the
+    same as its parent's subtree, bit for bit. :mod:`jaxshield.rounding` keeps the CPU
+    from fusing multiplies and adds, so a seed's row rounds the same whatever the
+    number of seeds beside it; beyond that XLA promises nothing across programs.
     """
     def under(action):
         return jax.vmap(lambda s: model_step(env, params, s, action))(states)

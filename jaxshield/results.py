@@ -20,6 +20,7 @@ import json
 import os
 import sys
 import time
+import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -28,7 +29,7 @@ import numpy as np
 
 from jaxshield import checkpoint as ckpt
 from jaxshield import metrics as M
-from jaxshield import placement
+from jaxshield import placement, rounding
 from jaxshield.config import Config, NotAConfig
 from jaxshield.envs import SolveRules, spec
 from jaxshield.files import UnreadableFile, read_npz, write_atomic
@@ -299,7 +300,8 @@ def run(
     seeds are padded to a multiple of the device count and the padding is dropped from
     the results. Every device runs the same single-device program on its block of seeds
     (:mod:`jaxshield.placement`), so the same seeds give bit-identical results on any
-    number of devices (tested on the CPU).
+    number of devices (tested on the CPU, where :mod:`jaxshield.rounding` keeps every
+    multiply and add rounded on its own).
 
     Every argument, the tree's memory and a checkpoint to resume from are checked
     before anything compiles; a mistake is a ``ValueError`` (``TypeError`` for a ``cfg``
@@ -341,6 +343,11 @@ def run(
     if path is not None:
         ckpt.check_path(path)
     lay = placement.layout(seed_arr, devices)
+    if any(d.platform == "cpu" for d, _ in lay.blocks) and rounding.contracts_multiply_add():
+        warnings.warn("this process's CPU backend fuses multiplies and adds (it started "
+                      "before jaxshield was imported, or XLA_FLAGS caps the ISA above AVX): "
+                      "a seed's results may depend on the seeds beside it on a device "
+                      "(see jaxshield.rounding)", stacklevel=2)
     if cfg.shield != "none":  # every seed of a device holds its tree at once
         env = spec(cfg.env_id)
         check_fits(env.num_actions, env.obs_dim, cfg.depth,

@@ -69,9 +69,11 @@ def test_a_planted_canopy_is_the_full_tree():
     """Its masks are ``admissible``'s, its leaves the tree's deepest level, its bits the
     tree's per-level flags, for many roots and random regions.
 
-    The two are compiled as different programs, and XLA may contract a multiply-add
-    differently in each, so the leaves are compared to float32 rounding; the masks and
-    flags exactly (a flag could only flip for a state within a rounding of a box's edge).
+    The two are different programs, and XLA promises no rounding across programs (even
+    with no multiply and add fused, :mod:`jaxshield.rounding`, some leaves differ in
+    their last bit), so the leaves are compared to float32 rounding;
+    the masks and flags exactly (a flag could only flip for a state within a rounding
+    of a box's edge).
     """
     roots, boxes = _roots_and_regions(64)
     for depth in (1, 2, 5, 7):
@@ -112,7 +114,7 @@ def test_follow_then_grow_is_the_childs_tree(depth):
 def test_renew_under_vmap_takes_every_branch_exactly():
     """The batched rule (seed axis explicit): no replant, a few rows, every row; each
     seed's canopy is the old one for KEEP and otherwise the tree of its new root, as a
-    batched plant computes it and (to float32 rounding) as the unbatched rule does."""
+    batched plant computes it and as the unbatched rule does, bit for bit."""
     seeds, depth = 32, 4
     assert rows_at_once(seeds) == 4
     roots, boxes = _roots_and_regions(seeds, seed=5)
@@ -140,12 +142,8 @@ def test_renew_under_vmap_takes_every_branch_exactly():
             alone = one(jax.tree.map(lambda x, i=s: x[i], canopy),
                         jax.tree.map(lambda x, i=s: x[i], boxes),
                         jax.tree.map(lambda x, i=s: x[i], new_roots), actions[s], how[s])
-            # A separate, unbatched program: its states may round a multiply-add
-            # differently (module doc of jaxshield.canopy); its flags may not differ.
-            assert _leaves_equal((alone.unsafe, alone.ended), (ref.unsafe, ref.ended))
-            for x, y in zip(jax.tree.leaves(alone.state), jax.tree.leaves(ref.state),
-                            strict=True):
-                np.testing.assert_allclose(x, y, rtol=1e-5, atol=1e-6)
+            # A separate, unbatched program rounds alike too (jaxshield.rounding).
+            assert _leaves_equal(alone, ref), (replants, s, how[s])
 
 
 def test_a_depth_beyond_the_bits_is_refused():

@@ -38,14 +38,10 @@ def test_seed_lists_are_taken_as_given(two_seeds, seed_five):
     alone, alone_steps = seed_five
     np.testing.assert_array_equal(res.seeds, [5, 7])
     np.testing.assert_array_equal(alone.seeds, [5])
-    # Seed 5 trains the same beside seed 7 as alone: every output, the TD loss to float32
-    # rounding (a program of one seed may round a multiply-add of the step or a matmul
-    # of the network differently from a program of two; see jaxshield.envs.successors).
+    # Seed 5 trains the same beside seed 7 as alone, every output bit for bit (the TD
+    # loss too: jaxshield.rounding keeps the step from rounding by batch size).
     for k in steps:
-        if k == "loss":
-            np.testing.assert_allclose(steps[k][0], alone_steps[k][0], rtol=1e-5, atol=1e-6)
-        else:
-            np.testing.assert_array_equal(steps[k][0], alone_steps[k][0], err_msg=k)
+        np.testing.assert_array_equal(steps[k][0], alone_steps[k][0], err_msg=k)
     n = int(alone.episodes[0])
     assert res.episodes[0] == n
     np.testing.assert_array_equal(res.episode_returns[0, :n], alone.episode_returns[0, :n])

@@ -47,16 +47,11 @@ SRC = textwrap.dedent("""
     assert ran_on and all(r == [{d} for d in jax.devices()] for r in ran_on), ran_on
     _, single = js.run(cfg, seeds, progress=False, devices=one, keep_steps=True)
     assert (single["loss"] != 0).sum() > 1000  # learning did happen
-    # Blocks of another size are another program, which may round a multiply-add of
-    # the step differently (jaxshield.envs.successors): the TD loss agrees to float32
-    # rounding, every other output exactly.
-    def same(a, b, k):
-        if k == "loss":
-            return np.allclose(a, b, rtol=1e-4, atol=1e-6)
-        return np.array_equal(a, b)
+    # Blocks of another size are another program; with no multiply and add fused
+    # (jaxshield.rounding) it rounds every seed as the single block does, bit for bit.
     for k in single:
         assert four[k].shape == single[k].shape == (3, 600), (k, four[k].shape)
-        assert same(four[k], single[k], k), k
+        assert np.array_equal(four[k], single[k]), k
 
     # Killed after its first checkpoint on 1 device, resumed on 4 (one padding row, which
     # restarts afresh): the same result.
@@ -74,7 +69,7 @@ SRC = textwrap.dedent("""
     _, resumed = js.run(cfg, seeds, progress=False, chunk_steps=250, checkpoint=path,
                         resume=True, keep_steps=True)
     for k in single:
-        assert same(resumed[k], single[k], k), k
+        assert np.array_equal(resumed[k], single[k]), k
 
     empty = js.Config(shield="none", invalid_regions=0, total_steps=300)  # no boxes at all
     on_one = js.run(empty, 3, progress=False, devices=one)
