@@ -101,7 +101,8 @@ class Cost:
     shield: str
     depth: int
     leaves: int  # leaves of one look-ahead tree (0: no look-ahead)
-    nodes: int  # model steps per decision per seed
+    nodes: int  # model steps of a decision that follows the carried tree, per seed
+    tree_nodes: int  # model steps of the whole tree (a replant), per seed
     tree_bytes: int  # rough peak memory of one tree
     seeds: int  # seeds of the run (all processes)
     seeds_per_device: int  # the largest block: trees held at once
@@ -119,7 +120,8 @@ class Cost:
         if self.leaves:
             trees = self.tree_bytes * self.seeds_per_device
             tree = (f"look-ahead depth {self.depth}: {self.leaves:,} paths, {self.nodes:,} "
-                    f"model steps per decision and seed, about {_size(self.tree_bytes)} "
+                    f"model steps per decision and seed ({self.tree_nodes:,} after a reset, "
+                    f"a backtrack or a new episode), about {_size(self.tree_bytes)} "
                     f"per seed ({_size(trees)} for the {self.seeds_per_device} seeds of a "
                     f"device, of {_size(self.memory_limit)} allowed)")
         else:

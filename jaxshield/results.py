@@ -149,7 +149,11 @@ def estimate(cfg: Config, seeds: int | Sequence[int] = 8,
              devices: Sequence[jax.Device] | None = None, done: int = 0,
              check: bool = False) -> Cost:
     """What ``run(cfg, seeds, devices=devices)`` will cost: the look-ahead tree, its
-    memory, and a rough time from the tree's size and the preset's learner.
+    memory, and a rough time from the model steps of a decision and the preset's learner.
+
+    A run carries its tree (:mod:`jaxshield.canopy`): a decision that follows it steps
+    the ``A**depth`` new leaves, and only a reset, a backtrack or a new episode steps the
+    whole tree again, so the time is priced at the leaves.
 
     Nothing is compiled or run; ``done`` decisions already made (a resume) are left out.
     ``check``: first refuse, as ``run`` does, trees that do not fit in memory
@@ -165,16 +169,17 @@ def estimate(cfg: Config, seeds: int | Sequence[int] = 8,
     looks = cfg.shield != "none"
     depth = cfg.depth if looks else 0
     nodes = tree_steps(env.num_actions, depth)
+    leaves = env.num_actions**depth if depth else 0
     if check and looks:
         check_fits(env.num_actions, env.obs_dim, depth, trees=per_device,
                    carried=depth > 0)
     once, per_seed = _LEARNER_SECONDS.get(cfg.preset, _LEARNER_SECONDS["paper"])
     return Cost(
-        shield=cfg.shield, depth=depth, leaves=env.num_actions**depth if depth else 0,
-        nodes=nodes, tree_bytes=tree_bytes(env.num_actions, env.obs_dim, depth) if depth else 0,
+        shield=cfg.shield, depth=depth, leaves=leaves, nodes=leaves, tree_nodes=nodes,
+        tree_bytes=tree_bytes(env.num_actions, env.obs_dim, depth) if depth else 0,
         seeds=int(seed_arr.size), seeds_per_device=per_device, memory_limit=memory_limit(),
         decisions=cfg.total_steps - done,
-        seconds_per_decision=once + per_device * (per_seed + nodes * _SECONDS_PER_NODE))
+        seconds_per_decision=once + per_device * (per_seed + leaves * _SECONDS_PER_NODE))
 
 
 # ------------------------------------------------------------------------ checkpoints

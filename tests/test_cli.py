@@ -91,7 +91,9 @@ def test_a_long_decision_makes_short_chunks():
     from jaxshield.results import estimate
 
     deep = estimate(js.Config(depth=25, total_steps=500), 2)
-    assert deep.nodes == 2**26 - 2 and deep.leaves == 2**25 and deep.seeds_per_device == 2
+    # A carried tree: a decision steps the new leaves, a replant the whole tree.
+    assert deep.nodes == deep.leaves == 2**25 and deep.tree_nodes == 2**26 - 2
+    assert deep.seeds_per_device == 2
     assert deep.seconds > 60  # minutes, not a surprise
     line = deep.describe()
     assert "33,554,432 paths" in line and "GiB per seed" in line and "500 decisions" in line
