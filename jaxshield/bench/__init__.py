@@ -26,6 +26,7 @@ import time
 
 import jax
 
+from jaxshield import rounding
 from jaxshield.config import Config
 from jaxshield.files import write_atomic, write_json
 from jaxshield.results import run
@@ -42,6 +43,7 @@ def machine() -> dict:
         "cpu_count": os.cpu_count(),
         "processor": platform.processor() or platform.machine(),
         "python": platform.python_version(),
+        "fused_multiply_add": rounding.contracts_multiply_add(),  # see jaxshield.rounding
     }
 
 
@@ -140,8 +142,11 @@ def main(args) -> int:
     report["wall_s"] = time.perf_counter() - start
 
     m = report["machine"]
-    md = [f"Benchmarks on {m['cpu_count']} CPUs, jax {m['jax']} ({m['device']}); ratios are "
-          "paired, measured in one process, compile excluded.", "",
+    fma = ("" if "fused_multiply_add" not in m else
+           "; multiplies and adds fused (FMA)" if m["fused_multiply_add"] else
+           "; no multiply and add fused (XLA's CPU ISA capped at AVX, jaxshield.rounding)")
+    md = [f"Benchmarks on {m['cpu_count']} CPUs, jax {m['jax']} ({m['device']}{fma}); ratios "
+          "are paired, measured in one process, compile excluded.", "",
           "Look-ahead decision (µs) against the raw cost of its 2^(n+1) − 2 model steps:", "",
           lookahead.markdown(report["lookahead"]),
           "", "The carried tree's decision (follow the action taken, grow the new deepest "
