@@ -4,6 +4,12 @@ Many tests build configs that differ only in fields the compiled program does no
 (e.g. ``shield`` for ``init``), so identical programs recur under new Python closures;
 the persistent cache compiles each distinct program once per session. It lives in a
 temporary folder removed at exit and changes no result.
+
+The backend starts here, with one CPU device, after ``jaxshield`` is imported (which
+must come first: it keeps the CPU from fusing multiplies and adds, see
+``jaxshield.rounding``). A study's command run in-process, which would otherwise split
+the CPU into one device per core, then leaves the devices as they are, so every test
+sees the same devices whatever ran before it.
 """
 
 import atexit
@@ -12,8 +18,11 @@ import tempfile
 
 import jax
 
+import jaxshield  # noqa: F401  (before the backend starts)
+
 _CACHE = tempfile.mkdtemp(prefix="jaxshield-xla-cache-")
 atexit.register(shutil.rmtree, _CACHE, ignore_errors=True)
 jax.config.update("jax_compilation_cache_dir", _CACHE)
 jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
 jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+jax.devices()

@@ -202,3 +202,84 @@ def test_pick_episode_and_events_hand_made():
     (event,) = backtrack_events(rec, 0, 0, 5, memory=8)
     assert (event["decision"], event["age"], event["back_to"], event["banned_action"]) == (
         3, 2, 1, 0)
+
+
+# ------------------------------------------------------------------- cases at once
+
+
+def test_cases_at_once_one_per_device_and_a_failure_loses_no_other(monkeypatch):
+    """With two devices two cases run at a time, each on its own device; a case that
+    fails is raised only after every other case has ended and been yielded."""
+    import threading
+    import time
+
+    from jaxshield.studies import cases
+
+    running, most, seen, lock = [0], [0], [], threading.Lock()
+
+    def fake_run(cfg, seeds, progress, label, devices):
+        with lock:
+            running[0] += 1
+            most[0] = max(most[0], running[0])
+            seen.append((label, devices))
+        time.sleep(0.05)
+        with lock:
+            running[0] -= 1
+        if label == "bad":
+            raise RuntimeError("this case failed")
+        return f"results of {label}"
+
+    monkeypatch.setattr(cases, "run", fake_run)
+    monkeypatch.setattr(cases.jax, "devices", lambda: ["dev0", "dev1"])
+    named = [(n, None) for n in ("a", "bad", "c", "d", "e")]
+    assert cases.cases_at_once(len(named)) == 2 and cases.cases_at_once(1) == 1
+    got = {}
+    with pytest.raises(RuntimeError, match="this case failed"):
+        for i, res in cases.run_each(named, [0, 1], progress=False):
+            got[i] = res
+    assert got == {0: "results of a", 2: "results of c", 3: "results of d",
+                   4: "results of e"}
+    assert most[0] == 2  # two at a time, never more
+    assert all(len(d) == 1 and d[0] in ("dev0", "dev1") for _, d in seen)
+    assert [label for label, _ in seen][:2] == ["a", "bad"]  # started in order
+
+
+_AT_ONCE = """
+import jax
+jax.config.update("jax_num_cpu_devices", 2)
+import numpy as np
+import jaxshield as js
+from jaxshield.studies.cases import cases_at_once, run_each
+named = [(f"case {i}", js.Config(preset="batched", shield=shield, depth=2, total_steps=400,
+                                 invalid_regions=1))
+         for i, shield in enumerate(("none", "backtrack", "mask"))]
+assert cases_at_once(len(named)) == 2
+together = dict(run_each(named, [0, 3], progress=False))
+assert sorted(together) == [0, 1, 2]
+for i, (_, cfg) in enumerate(named):
+    alone = js.run(cfg, [0, 3], progress=False, devices=jax.devices()[:1])
+    for field in ("episode_returns", "episode_lengths", "violations", "backtracks",
+                  "dead_ends", "interventions", "env_steps"):
+        a, b = getattr(together[i], field), getattr(alone, field)
+        assert np.array_equal(a, b, equal_nan=True), (i, field)
+print("same")
+"""
+
+
+def test_cases_run_at_once_give_the_results_of_one_case_at_a_time():
+    """Three cases on two CPU devices, two at a time, each with all its seeds, equal the
+    same cases run one at a time on one device, bit for bit (a fresh process, where
+    the CPU can still be split)."""
+    import subprocess
+    import sys
+
+    import jax
+
+    cache = jax.config.jax_compilation_cache_dir  # the session's, shared
+    env = dict(os.environ, JAX_PLATFORMS="cpu", **({
+        "JAX_COMPILATION_CACHE_DIR": cache, "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "0",
+        "JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES": "0"} if cache else {}))
+    out = subprocess.run([sys.executable, "-c", _AT_ONCE], capture_output=True, text=True,
+                         timeout=600, env=env)
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert out.stdout.strip() == "same"

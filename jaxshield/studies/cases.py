@@ -8,6 +8,13 @@ writes ``config.json``, runs every case through :func:`jaxshield.run` on the sam
 later failure loses nothing already computed. :func:`aggregate` adds up the rows of
 one case, read back from ``seeds.csv``, to the numbers its table row shows.
 
+With several devices (the study command splits the CPU into one device per core),
+:func:`run_each` runs as many cases at once as there are devices, each on one device
+with all its seeds: the program a case runs is the one it runs alone on one device, so
+its outputs are the same bit for bit, and every case is compiled once (laying one
+case's seeds over the devices instead would compile it once per device, and on a CPU
+XLA's compiler already spreads one compilation over the cores).
+
 >>> cfg = base_config(1_000, shield="backtrack", depth=2)
 >>> (cfg.invalid_regions, cfg.on_violation, label({"mode": "backtrack", "depth": 2}))
 (1, 'end_episode', 'mode=backtrack, depth=2')
@@ -18,7 +25,11 @@ from __future__ import annotations
 import dataclasses
 import math
 import os
+import queue
+from collections.abc import Iterator, Sequence
+from concurrent.futures import ThreadPoolExecutor, as_completed
 
+import jax
 import numpy as np
 
 from jaxshield.config import Config
@@ -96,28 +107,93 @@ def write_config(out: str, settings: object, cases: list[Case]) -> None:
     }, indent=2)
 
 
+def cases_at_once(num_cases: int) -> int:
+    """How many of ``num_cases`` cases :func:`run_each` runs at once: one per device."""
+    return max(1, min(num_cases, len(jax.devices())))
+
+
+def run_each(named: Sequence[tuple[str, Config]], seeds: Sequence[int],
+             progress: bool = True) -> Iterator[tuple[int, Results]]:
+    """Run every ``(name, config)`` through :func:`jaxshield.run` on ``seeds``:
+    ``-> (index, results)`` of each case as it ends.
+
+    With one device, or one case, the cases run one after the other on all the devices,
+    in order, each with its progress bar. With ``D > 1`` devices, ``D`` cases run at
+    once, each on a device of its own with every seed (module doc), started in order;
+    a line marks each start (the caller marks each end). A case that fails does not
+    stop the others: the first failure is raised once every other case has ended and
+    been yielded.
+    """
+    devices = jax.devices()
+    at_once = cases_at_once(len(named))
+    if at_once == 1:
+        for i, (name, cfg) in enumerate(named):
+            if progress:
+                print(f"[{name}] {len(seeds)} seeds × {cfg.total_steps} decisions", flush=True)
+            yield i, run(cfg, seeds, progress=progress, label=name)
+        return
+
+    free: queue.SimpleQueue = queue.SimpleQueue()
+    for device in devices[:at_once]:
+        free.put(device)
+
+    def one(name: str, cfg: Config) -> Results:
+        device = free.get()
+        try:
+            if progress:
+                print(f"[{name}] {len(seeds)} seeds × {cfg.total_steps} decisions on "
+                      f"{device}", flush=True)
+            return run(cfg, seeds, progress=False, label=name, devices=[device])
+        finally:
+            free.put(device)
+
+    pool = ThreadPoolExecutor(max_workers=at_once)
+    failure = None
+    try:
+        jobs = {pool.submit(one, name, cfg): i for i, (name, cfg) in enumerate(named)}
+        for job in as_completed(jobs):
+            try:
+                res = job.result()
+            except Exception as e:  # noqa: BLE001  (raised below, after the others)
+                failure = failure or e
+                continue
+            yield jobs[job], res
+    finally:
+        pool.shutdown(wait=True, cancel_futures=True)
+    if failure is not None:
+        raise failure
+
+
 def run_cases(out: str, settings: object, cases: list[Case], progress: bool = True,
               steps_lost: bool = True) -> list[dict]:
-    """Write ``config.json``, run every case on seeds ``0 … settings.seeds - 1`` and
-    rewrite ``seeds.csv`` and ``episodes.csv`` as each ends.
+    """Write ``config.json``, run every case on seeds ``0 … settings.seeds - 1``
+    (:func:`run_each`) and rewrite ``seeds.csv`` and ``episodes.csv`` as each ends,
+    their rows in the order of ``cases``.
 
     Returns the rows of ``seeds.csv`` read back.
     """
     write_config(out, settings, cases)
     seeds = list(range(settings.seeds))
     label_fields = tuple(cases[0][0])
-    per_seed, per_episode = [], []
-    for labels, cfg in cases:
-        name = label(labels)
+    per_seed: dict[int, list] = {}
+    per_episode: dict[int, list] = {}
+    for i, res in run_each([(label(labels), cfg) for labels, cfg in cases], seeds, progress):
+        labels = cases[i][0]
+        per_seed[i] = seed_rows(labels, res, steps_lost)
+        per_episode[i] = episode_rows(labels, res)
         if progress:
-            print(f"[{name}] {len(seeds)} seeds × {cfg.total_steps} decisions", flush=True)
-        res = run(cfg, seeds, progress=progress, label=name)
-        per_seed.extend(seed_rows(labels, res, steps_lost))
-        per_episode.extend(episode_rows(labels, res))
-        write_csv(os.path.join(out, "seeds.csv"), per_seed, label_fields + SEED_FIELDS)
-        write_csv(os.path.join(out, "episodes.csv"), per_episode,
+            print(f"[{label(labels)}] {res.wall_time:.0f} s ({res.compile_time:.0f} s "
+                  "compiling)", flush=True)
+        write_csv(os.path.join(out, "seeds.csv"), in_order(per_seed),
+                  label_fields + SEED_FIELDS)
+        write_csv(os.path.join(out, "episodes.csv"), in_order(per_episode),
                   label_fields + EPISODE_COLUMNS)
     return read_csv(os.path.join(out, "seeds.csv"))
+
+
+def in_order(rows_by_case: dict[int, list]) -> list:
+    """The rows of the cases done so far, case by case in the cases' order."""
+    return [row for i in sorted(rows_by_case) for row in rows_by_case[i]]
 
 
 def aggregate(rows: list[dict]) -> dict:

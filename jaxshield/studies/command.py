@@ -5,7 +5,9 @@
 ``--seeds N`` / ``--steps N`` replace the number of seeds and the decisions per seed of
 either. A mistake (a value that is not a positive integer, settings that no
 configuration accepts, a folder that cannot be written) ends in one line on stderr
-and exit status 2, before anything runs.
+and exit status 2, before anything runs. ``--cpu-devices N`` splits the CPU into ``N``
+devices (default: one per core, when JAX has not started yet) and the study runs ``N``
+of its cases at once, each on one device (:func:`jaxshield.studies.cases.run_each`).
 
 >>> from jaxshield.studies import STUDIES
 >>> paper = STUDIES["paper"]
@@ -19,6 +21,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import os
 import sys
 import time
 from typing import TYPE_CHECKING
@@ -41,8 +44,9 @@ def parser(study: Study, prog: str | None = None) -> Parser:
     p.add_argument("--quick", action="store_true",
                    help=f"tiny run: {q.seeds} seeds × {q.steps} decisions")
     p.add_argument("--cpu-devices", type=positive_int, metavar="N", default=None,
-                   help="split the CPU into N devices and lay the seeds over them (the "
-                        "same results, one compilation per device; default: one device)")
+                   help="split the CPU into N devices and run N cases at once, each on a "
+                        "device with all its seeds (the same results; default: one device "
+                        f"per core, {cpu_cores()} here)")
     return p
 
 
@@ -50,6 +54,28 @@ def settings(study: Study, args: argparse.Namespace) -> object:
     """The default (or quick) settings with the seeds and steps asked for."""
     s = study.quick if args.quick else study.default
     return dataclasses.replace(s, seeds=args.seeds or s.seeds, steps=args.steps or s.steps)
+
+
+def cpu_cores() -> int:
+    """The CPU cores this process may run on."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except (AttributeError, OSError):
+        return os.cpu_count() or 1
+
+
+def split_cpu(devices: int | None) -> None:
+    """Split the CPU into ``devices`` XLA devices (``None``: one per core) before JAX's
+    backend starts. Once it has started (a study run in-process) the devices are left as
+    they are, and naming a count then is a ``UsageError``."""
+    import jax
+
+    try:
+        jax.config.update("jax_num_cpu_devices", devices or cpu_cores())
+    except RuntimeError:  # the backend has started
+        if devices is not None:
+            raise UsageError("--cpu-devices must be given before JAX starts; run the "
+                             "study in a fresh process") from None
 
 
 def main(study: Study, argv: list[str] | None = None, prog: str | None = None) -> int:
@@ -66,10 +92,11 @@ def main(study: Study, argv: list[str] | None = None, prog: str | None = None) -
     except UsageError as e:  # one line, exit status 2
         sys.stderr.write(f"{e}\n")
         return 2
-    if args.cpu_devices is not None:  # before anything starts JAX's backend
-        import jax
-
-        jax.config.update("jax_num_cpu_devices", args.cpu_devices)
+    try:
+        split_cpu(args.cpu_devices)
+    except UsageError as e:
+        sys.stderr.write(f"{prog}: error: {e}\n")
+        return 2
     start = time.perf_counter()
     result = study.run(args.out, s)
     print(result["text"])

@@ -37,6 +37,7 @@ A run whose settings are not :data:`DEFAULT` never writes the committed record
 from __future__ import annotations
 
 import csv
+import json
 import math
 import os
 from collections.abc import Sequence
@@ -44,12 +45,12 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
-import jaxshield
 from jaxshield import metrics as M
 from jaxshield.config import Config
 from jaxshield.envs import EnvSpec, spec
 from jaxshield.files import csv_text, write_atomic, write_json
 from jaxshield.results import EPISODE_COLUMNS, Results, load
+from jaxshield.studies.cases import cases_at_once, in_order, run_each
 from jaxshield.studies.figures import SEED_RULE, paper_figure, shown_seed
 from jaxshield.studies.paper_claims import (
     ALPHA,
@@ -216,6 +217,24 @@ def read_timings(out: str, case_names: Sequence[str]) -> dict[str, dict]:
     return timings
 
 
+def read_cases_at_once(out: str) -> int:
+    """How many cases the run in ``out`` ran at once (``config.json``; 1 if unrecorded)."""
+    try:
+        with open(os.path.join(out, "config.json")) as f:
+            return int(json.load(f).get("cases_at_once", 1))
+    except (OSError, ValueError):
+        return 1
+
+
+def timing_note(at_once: int) -> str:
+    """What the timing columns measure, given the cases run at once."""
+    how = ("one case at a time, on one device" if at_once == 1 else
+           f"{at_once} cases at a time, each on a CPU device of its own (about a core) "
+           "with all its seeds")
+    return (f"*µs / decision* is one seed's share of a decision (the seeds run side by "
+            f"side), compile excluded; *wall time* includes compiling. The cases ran {how}.")
+
+
 # --------------------------------------------------------------------------- per case
 
 
@@ -274,6 +293,7 @@ def analyse(out: str, s: Settings, seeds: list[int], env: EnvSpec) -> tuple[str,
         f"ran. Medians, IQRs and 95 % bootstrap intervals are over the seeds that solve "
         f"(or halt).",
         summary_table(n, rows, timings),
+        timing_note(read_cases_at_once(out)),
         overlap_note(n, rows),
         "## The paper's claims, tested",
         f"Each claim's quantity per seed, its spread over the seeds that have one, where "
@@ -364,21 +384,19 @@ def run(out: str, s: Settings = DEFAULT, progress: bool = True) -> dict:
     configs, seeds = cases(s), list(range(s.seeds))
     env = spec(next(iter(configs.values())).env_id)
     write_json(os.path.join(out, "config.json"), {
-        "settings": asdict(s), "seeds": seeds,
+        "settings": asdict(s), "seeds": seeds, "cases_at_once": cases_at_once(len(configs)),
         "cases": {c: cfg.to_dict() for c, cfg in configs.items()},
     }, indent=2)
-    results, rows = {}, []
-    for case, cfg in configs.items():
-        if progress:
-            print(f"[{case}] {s.seeds} seeds × {s.steps} decisions", flush=True)
-        res = jaxshield.run(cfg, seeds, progress=progress, label=case)
+    names, done, rows = list(configs), {}, {}
+    for i, res in run_each(list(configs.items()), seeds, progress):
+        case = names[i]
         res.save(os.path.join(out, f"{file_stem(case)}.npz"))
-        results[case] = res
+        done[i], rows[i] = res, episode_rows(case, res)
         if progress:
             print(f"[{case}] {res.wall_time:.0f} s ({res.compile_time:.0f} s compiling)",
                   flush=True)
-        rows.extend(episode_rows(case, res))
-        write_episodes_csv(os.path.join(out, "episodes.csv"), rows)
+        write_episodes_csv(os.path.join(out, "episodes.csv"), in_order(rows))
+    results = {names[i]: done[i] for i in sorted(done)}
     text, claims_json = analyse(out, s, seeds, env)
     write_atomic(os.path.join(out, "summary.md"), text)
     write_json(os.path.join(out, "claims.json"), claims_json, indent=2)
