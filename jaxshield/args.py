@@ -192,3 +192,28 @@ def positive_seconds(text: str) -> float:
     if not v > 0 or v == float("inf"):
         raise argparse.ArgumentTypeError(f"expected a number of seconds > 0, got {text!r}")
     return v
+
+
+def cpu_cores() -> int:
+    """The CPU cores this process may run on."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except (AttributeError, OSError):
+        return os.cpu_count() or 1
+
+
+def split_cpu(devices: int, prog: str, required: bool = True) -> bool:
+    """Split the CPU into ``devices`` XLA devices, which only works before JAX's backend
+    starts: ``-> True`` when it was split. Once the backend has started (a command run
+    in-process) the devices stay as they are: a ``UsageError`` when ``required`` (the
+    user asked for ``--cpu-devices``), else ``False``."""
+    import jax
+
+    try:
+        jax.config.update("jax_num_cpu_devices", devices)
+    except RuntimeError:  # the backend has started
+        if required:
+            raise UsageError(f"{prog}: error: --cpu-devices must be given before JAX "
+                             "starts; run the command in a fresh process") from None
+        return False
+    return True

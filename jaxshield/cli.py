@@ -28,6 +28,7 @@ from jaxshield.args import (
     nonnegative_int,
     positive_int,
     positive_seconds,
+    split_cpu,
     str_list,
     wait_for_port,
     writable_folder,
@@ -107,11 +108,7 @@ def start_jax(args: argparse.Namespace) -> tuple[list | None, int | None]:
     import jax
 
     if args.cpu_devices is not None:
-        try:
-            jax.config.update("jax_num_cpu_devices", args.cpu_devices)
-        except RuntimeError:  # JAX already started (only when main is called in-process)
-            raise UsageError("jaxshield: error: --cpu-devices must be given before JAX "
-                             "starts; run the command in a fresh process") from None
+        split_cpu(args.cpu_devices, "jaxshield")
     process = join_processes(args)
     return (jax.devices("cpu") if args.cpu_devices is not None else None), process
 

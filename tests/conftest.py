@@ -13,10 +13,12 @@ sees the same devices whatever ran before it.
 """
 
 import atexit
+import os
 import shutil
 import tempfile
 
 import jax
+import pytest
 
 import jaxshield  # noqa: F401  (before the backend starts)
 
@@ -26,3 +28,18 @@ jax.config.update("jax_compilation_cache_dir", _CACHE)
 jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
 jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
 jax.devices()
+
+
+def _subprocess_env(**extra: str) -> dict:
+    """A subprocess's environment: CPU only, sharing this session's compilation cache,
+    plus ``extra`` variables."""
+    cache = {"JAX_COMPILATION_CACHE_DIR": _CACHE,
+             "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "0",
+             "JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES": "0"}
+    return dict(os.environ, JAX_PLATFORMS="cpu", **cache, **extra)
+
+
+@pytest.fixture
+def subprocess_env():
+    """``subprocess_env(**extra) -> dict``: the environment for a test's subprocess."""
+    return _subprocess_env

@@ -1,6 +1,5 @@
 """The jaxshield command: help for every subcommand, one-line errors with exit 2."""
 
-import os
 import subprocess
 import sys
 
@@ -72,18 +71,6 @@ def test_each_process_gets_its_own_output():
     assert _per_process("results/sweep", 1, folder=True) == "results/sweep/process1"
 
 
-def _fresh_process_env() -> dict:
-    """A subprocess's environment: CPU only, sharing the session's compilation cache."""
-    import jax
-
-    cache = {}
-    if jax.config.jax_compilation_cache_dir:
-        cache = {"JAX_COMPILATION_CACHE_DIR": jax.config.jax_compilation_cache_dir,
-                 "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "0",
-                 "JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES": "0"}
-    return dict(os.environ, JAX_PLATFORMS="cpu", **cache)
-
-
 def test_a_long_decision_makes_short_chunks():
     """The bar moves (and a checkpoint is written) every few seconds by the estimate: a
     deep tree gets chunks of a few decisions, a cheap run keeps its 10 chunks."""
@@ -111,7 +98,7 @@ def test_a_long_decision_makes_short_chunks():
     assert "no look-ahead" in estimate(js.Config(shield="none"), 1).describe()
 
 
-def test_progress_in_a_log_file_is_one_line_per_state(tmp_path):
+def test_progress_in_a_log_file_is_one_line_per_state(tmp_path, subprocess_env):
     """``2> file``: the cost, 'compiling …', and the bar with its rate and ETA, each state
     on its own line (no carriage returns), in a fresh process as a user runs it."""
     log = tmp_path / "train.log"
@@ -120,7 +107,7 @@ def test_progress_in_a_log_file_is_one_line_per_state(tmp_path):
                               "batched", "--depth", "1", "--steps", "300", "--seeds", "2",
                               "--chunk", "100", "--out", str(tmp_path / "r.npz")],
                              stdout=subprocess.PIPE, stderr=err, text=True, timeout=300,
-                             env=_fresh_process_env())
+                             env=subprocess_env())
     assert out.returncode == 0
     text = log.read_text()
     assert "\r" not in text

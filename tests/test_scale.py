@@ -79,21 +79,11 @@ SRC = textwrap.dedent("""
 """)
 
 
-def _env(**extra):
-    """The subprocess's environment: CPU only, sharing the session's compilation cache."""
-    cache = {}
-    if jax.config.jax_compilation_cache_dir:
-        cache = {"JAX_COMPILATION_CACHE_DIR": jax.config.jax_compilation_cache_dir,
-                 "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "0",
-                 "JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES": "0"}
-    return dict(os.environ, JAX_PLATFORMS="cpu", **cache, **extra)
-
-
-def test_four_devices_equal_one(tmp_path):
+def test_four_devices_equal_one(tmp_path, subprocess_env):
     out = subprocess.run(
         [sys.executable, "-c", SRC, str(tmp_path / "run.ckpt.npz")], capture_output=True,
         text=True, timeout=900,
-        env=_env(XLA_FLAGS="--xla_force_host_platform_device_count=4"),
+        env=subprocess_env(XLA_FLAGS="--xla_force_host_platform_device_count=4"),
     )
     assert out.returncode == 0, out.stderr[-2000:]
     assert "OK" in out.stdout
@@ -105,7 +95,7 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
-def test_two_processes_split_the_seeds_of_one_run(tmp_path):
+def test_two_processes_split_the_seeds_of_one_run(tmp_path, subprocess_env):
     """Two processes (2 CPU devices each) joined by jax.distributed: each writes its own
     seeds, and together they give exactly the single-process run. A ``train`` of one
     seed beside it leaves the second process only padding: it trains nothing, writes
@@ -119,8 +109,8 @@ def test_two_processes_split_the_seeds_of_one_run(tmp_path):
         join = ["--coordinator", f"localhost:{_free_port()}", "--num-processes", "2",
                 "--cpu-devices", "2"]
         procs += [subprocess.Popen([sys.executable, *argv, *join, "--process-id", str(i)],
-                                   env=_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                                   text=True) for i in range(2)]
+                                   env=subprocess_env(), stdout=subprocess.PIPE,
+                                   stderr=subprocess.PIPE, text=True) for i in range(2)]
     outs = []
     for p in procs:
         out, err = p.communicate(timeout=300)
@@ -129,8 +119,8 @@ def test_two_processes_split_the_seeds_of_one_run(tmp_path):
     assert "no seeds on this process" in outs[3]
     assert sorted(os.listdir(tmp_path / "one")) == ["run.process0.npz"]
     assert js.load(tmp_path / "one" / "run.process0.npz").seeds.tolist() == [0]
-    alone = subprocess.run([sys.executable, *args, "--out", str(tmp_path / "alone")], env=_env(),
-                           capture_output=True, text=True, timeout=300)
+    alone = subprocess.run([sys.executable, *args, "--out", str(tmp_path / "alone")],
+                           env=subprocess_env(), capture_output=True, text=True, timeout=300)
     assert alone.returncode == 0, alone.stderr[-2000:]
 
     name = "backtrack-depth2-regions1.npz"
@@ -166,11 +156,11 @@ LONG = textwrap.dedent("""
 
 
 @pytest.mark.slow
-def test_long_runs_agree_on_1_2_and_4_devices():
+def test_long_runs_agree_on_1_2_and_4_devices(subprocess_env):
     """The README's claim: 32 seeds × 20 000 decisions, every per-decision output."""
     out = subprocess.run([sys.executable, "-c", LONG], capture_output=True, text=True,
                          timeout=1800,
-                         env=_env(XLA_FLAGS="--xla_force_host_platform_device_count=4"))
+                         env=subprocess_env(XLA_FLAGS="--xla_force_host_platform_device_count=4"))
     assert out.returncode == 0, out.stderr[-2000:]
     assert "OK" in out.stdout
 
@@ -179,13 +169,13 @@ SWEEP = ["-m", "jaxshield.cli", "sweep", "--shield", "backtrack", "--depth", "2"
          "--regions", "1", "--seeds", "3", "--steps", "6000", "--chunk", "300", "--quiet"]
 
 
-def test_killed_sweep_resumes_to_the_uninterrupted_result(tmp_path):
+def test_killed_sweep_resumes_to_the_uninterrupted_result(tmp_path, subprocess_env):
     killed, clean = tmp_path / "killed", tmp_path / "clean"
     name = "backtrack-depth2-regions1"
     ckpt, final = killed / f"{name}.ckpt.npz", killed / f"{name}.npz"
     # Killed on 1 device, resumed on 2 (one padding row), compared with a run on 3:
     # checkpoints and results do not depend on the device count.
-    proc = subprocess.Popen([sys.executable, *SWEEP, "--out", str(killed)], env=_env(),
+    proc = subprocess.Popen([sys.executable, *SWEEP, "--out", str(killed)], env=subprocess_env(),
                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
     deadline = time.time() + 240
     while not ckpt.exists() and proc.poll() is None and time.time() < deadline:
@@ -199,11 +189,11 @@ def test_killed_sweep_resumes_to_the_uninterrupted_result(tmp_path):
 
     resumed = subprocess.run([sys.executable, *SWEEP, "--out", str(killed), "--resume",
                               "--cpu-devices", "2"],
-                             env=_env(), capture_output=True, text=True, timeout=300)
+                             env=subprocess_env(), capture_output=True, text=True, timeout=300)
     assert resumed.returncode == 0, resumed.stderr[-2000:]
     assert final.exists() and not ckpt.exists()
     whole = subprocess.run([sys.executable, *SWEEP, "--out", str(clean), "--cpu-devices", "3"],
-                           env=_env(), capture_output=True, text=True, timeout=300)
+                           env=subprocess_env(), capture_output=True, text=True, timeout=300)
     assert whole.returncode == 0, whole.stderr[-2000:]
 
     a, b = js.load(final), js.load(clean / f"{name}.npz")
@@ -212,7 +202,7 @@ def test_killed_sweep_resumes_to_the_uninterrupted_result(tmp_path):
         assert np.array_equal(getattr(a, f), getattr(b, f), equal_nan=True), f
 
     again = subprocess.run([sys.executable, *SWEEP, "--out", str(killed), "--resume"],
-                           env=_env(), capture_output=True, text=True, timeout=300)
+                           env=subprocess_env(), capture_output=True, text=True, timeout=300)
     assert again.returncode == 0 and "skipped" in again.stdout
     assert (killed / "sweep.csv").read_text().count("\n") == 2
 

@@ -266,20 +266,14 @@ print("same")
 """
 
 
-def test_cases_run_at_once_give_the_results_of_one_case_at_a_time():
+def test_cases_run_at_once_give_the_results_of_one_case_at_a_time(subprocess_env):
     """Three cases on two CPU devices, two at a time, each with all its seeds, equal the
     same cases run one at a time on one device, bit for bit (a fresh process, where
     the CPU can still be split)."""
     import subprocess
     import sys
 
-    import jax
-
-    cache = jax.config.jax_compilation_cache_dir  # the session's, shared
-    env = dict(os.environ, JAX_PLATFORMS="cpu", **({
-        "JAX_COMPILATION_CACHE_DIR": cache, "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "0",
-        "JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES": "0"} if cache else {}))
     out = subprocess.run([sys.executable, "-c", _AT_ONCE], capture_output=True, text=True,
-                         timeout=600, env=env)
+                         timeout=600, env=subprocess_env())
     assert out.returncode == 0, out.stderr[-2000:]
     assert out.stdout.strip() == "same"

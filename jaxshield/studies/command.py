@@ -21,12 +21,18 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import os
 import sys
 import time
 from typing import TYPE_CHECKING
 
-from jaxshield.args import Parser, UsageError, positive_int, writable_folder
+from jaxshield.args import (
+    Parser,
+    UsageError,
+    cpu_cores,
+    positive_int,
+    split_cpu,
+    writable_folder,
+)
 
 if TYPE_CHECKING:
     from jaxshield.studies import Study
@@ -56,28 +62,6 @@ def settings(study: Study, args: argparse.Namespace) -> object:
     return dataclasses.replace(s, seeds=args.seeds or s.seeds, steps=args.steps or s.steps)
 
 
-def cpu_cores() -> int:
-    """The CPU cores this process may run on."""
-    try:
-        return len(os.sched_getaffinity(0))
-    except (AttributeError, OSError):
-        return os.cpu_count() or 1
-
-
-def split_cpu(devices: int | None) -> None:
-    """Split the CPU into ``devices`` XLA devices (``None``: one per core) before JAX's
-    backend starts. Once it has started (a study run in-process) the devices are left as
-    they are, and naming a count then is a ``UsageError``."""
-    import jax
-
-    try:
-        jax.config.update("jax_num_cpu_devices", devices or cpu_cores())
-    except RuntimeError:  # the backend has started
-        if devices is not None:
-            raise UsageError("--cpu-devices must be given before JAX starts; run the "
-                             "study in a fresh process") from None
-
-
 def main(study: Study, argv: list[str] | None = None, prog: str | None = None) -> int:
     """Run ``study`` as its command line says; print its summary. Exit status 0, or 2."""
     prog = prog or study.name
@@ -88,14 +72,11 @@ def main(study: Study, argv: list[str] | None = None, prog: str | None = None) -
             study.cases(s)  # every configuration, built (and checked) before any run
         except ValueError as e:
             raise UsageError(f"{prog}: error: {e}") from None
+        # One device per core unless asked, if JAX has not started yet.
+        split_cpu(args.cpu_devices or cpu_cores(), prog, required=args.cpu_devices is not None)
         writable_folder(args.out, prog)
     except UsageError as e:  # one line, exit status 2
         sys.stderr.write(f"{e}\n")
-        return 2
-    try:
-        split_cpu(args.cpu_devices)
-    except UsageError as e:
-        sys.stderr.write(f"{prog}: error: {e}\n")
         return 2
     start = time.perf_counter()
     result = study.run(args.out, s)
