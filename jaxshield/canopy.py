@@ -116,6 +116,42 @@ def plant(env, params, state, unsafe: UnsafeSet | None, depth: int) -> Canopy:
     return canopy
 
 
+def plant_by_paths(env, params, state, unsafe: UnsafeSet | None, depth: int) -> Canopy:
+    """:func:`plant`'s canopy, each leaf stepped along its own path in one buffer.
+
+    The ``A**depth`` leaves start at the root; level ``l`` steps every leaf with every
+    action (:func:`jaxshield.envs.successors`, as :func:`grow` does) and keeps the
+    child of the leaf's own ``l``-th action, digit ``l − 1`` of its index. One level
+    body in a ``fori_loop``, so the program compiles in about the time of one level
+    whatever the depth, at ``depth · A**(depth+1)`` model steps instead of
+    ``A + … + A**depth``: for a tree built once (a run's first state), not per decision.
+    Leaf for leaf the states and flags of :func:`plant`.
+    """
+    check_depth(depth)
+    if depth == 0:
+        return seedling(state)
+    n_act = num_actions(env)
+    paths = jnp.arange(n_act**depth, dtype=jnp.uint32)
+    start = seedling(state)
+    start = jax.tree.map(lambda x: jnp.repeat(x, n_act**depth, axis=0), start)
+
+    def level(i, canopy):  # i = l - 1
+        i = jnp.asarray(i, jnp.uint32)
+        own = (paths // jnp.uint32(n_act) ** i) % jnp.uint32(n_act)  # the l-th action
+        nxt, _, term = successors(env, params, canopy.state)  # [A, L, ...]
+        bad = jax.vmap(jax.vmap(lambda s: is_unsafe(unsafe, observe(env, params, s))))(nxt)
+        pick = lambda x: jnp.take_along_axis(  # noqa: E731  child own[j] of leaf j
+            x, own.astype(jnp.int32).reshape(1, -1, *(1,) * (x.ndim - 2)), axis=0)[0]
+        bit, zero = jnp.uint32(1) << i, jnp.uint32(0)
+        return Canopy(
+            state=jax.tree.map(pick, nxt),
+            unsafe=canopy.unsafe | jnp.where(pick(bad), bit, zero),
+            ended=canopy.ended | jnp.where(pick(term), bit, zero),
+        )
+
+    return jax.lax.fori_loop(0, depth, level, start)
+
+
 def follow(canopy: Canopy, action: jax.Array, num_actions: int) -> Canopy:
     """The subtree under first action ``action``, one level shorter: ``[L] -> [L / A]``.
 
@@ -195,28 +231,20 @@ def _renewal(env, params, depth: int):
             for arg, batched in zip(args, in_batched, strict=True)
         )
         replant = how == REPLANT
-        count = jnp.sum(replant)
         followed = jax.vmap(lambda c, a: follow(c, a, n_act))(canopy, action)
         few = rows_at_once(seeds)
+        groups = -(-seeds // few)
+        # The rows to replant first, then ``seeds`` (no row) up to whole groups.
+        rows = jnp.nonzero(replant, size=groups * few, fill_value=seeds)[0]
 
-        def replant_none():
-            return followed
-
-        def replant_few():
-            rows = jnp.nonzero(replant, size=few, fill_value=seeds)[0]  # seeds: no row
-            take = lambda x: x[jnp.minimum(rows, seeds - 1)]
+        def replant_group(g, base):
+            at = jax.lax.dynamic_slice_in_dim(rows, g * few, few)
+            take = lambda x: x[jnp.minimum(at, seeds - 1)]
             fresh = jax.vmap(shorter)(jax.tree.map(take, root), jax.tree.map(take, unsafe))
-            return jax.tree.map(lambda old, new: old.at[rows].set(new, mode="drop"),
-                                followed, fresh)
+            return jax.tree.map(lambda old, new: old.at[at].set(new, mode="drop"), base, fresh)
 
-        def replant_all():
-            return rows_where(replant, jax.vmap(shorter)(root, unsafe), followed)
-
-        branches = [replant_none, replant_few, replant_all]
-        which = jnp.where(count == 0, 0, jnp.where(count <= few, 1, 2))
-        if few >= seeds:
-            branches, which = [replant_none, replant_all], jnp.minimum(which, 1)
-        base = jax.lax.switch(which, branches)
+        # As many groups of ``few`` rows as some seed needs: none on most decisions.
+        base = jax.lax.fori_loop(0, -(-jnp.sum(replant) // few), replant_group, followed)
         grown = jax.vmap(lambda c, u: grow(env, params, c, u, depth))(base, unsafe)
         out = rows_where(how == KEEP, canopy, grown)
         return out, jax.tree.map(lambda _: True, out)

@@ -138,7 +138,7 @@ def distinct_indices(key: jax.Array, n: jax.Array, k: int) -> jax.Array:
         new = jnp.where(seen, tops[i], t)
         return jnp.where(slots < at, seq, jnp.where(slots == at, new, jnp.roll(seq, 1)))
 
-    seq = jax.lax.fori_loop(0, k, insert, jnp.zeros((k,), jnp.int32), unroll=True)
+    seq = jax.lax.fori_loop(0, k, insert, jnp.zeros((k,), jnp.int32))
     return jnp.where(seq < n, seq, seq % jnp.maximum(n, 1))
 
 

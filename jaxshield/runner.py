@@ -26,7 +26,7 @@ import optax
 from flax import struct
 
 from jaxshield import ring
-from jaxshield.canopy import plant
+from jaxshield.canopy import plant_by_paths
 from jaxshield.config import Config, Hyper
 from jaxshield.dqn import QNetwork, make_optimizer
 from jaxshield.envs import make_env, observe, spec
@@ -156,7 +156,7 @@ def init_runner(loop: Loop, key: jax.Array) -> Runner:
                             next_obs=obs, done=jnp.zeros((), bool))
     zero = jnp.int32(0)
     unsafe = seed_unsafe(loop.cfg, k_regions)
-    canopy = (plant(env, env_params, env_state, unsafe, loop.cfg.depth)
+    canopy = (plant_by_paths(env, env_params, env_state, unsafe, loop.cfg.depth)
               if loop.carries_tree else None)
     return Runner(
         params=net_params, target_params=net_params, opt_state=loop.tx.init(net_params),

@@ -22,6 +22,7 @@ from jaxshield.canopy import (
     follow,
     grow,
     plant,
+    plant_by_paths,
     renew,
     rows_at_once,
 )
@@ -92,6 +93,26 @@ def test_a_planted_canopy_is_the_full_tree():
     assert 0.05 < 1 - full.mean() < 0.95  # the regions forbid some actions, not all
 
 
+@pytest.mark.parametrize("depth", [0, 1, 4, 7])
+def test_planting_by_paths_is_planting_by_levels(depth):
+    """One compiled level run ``depth`` times (every leaf along its own path) gives the
+    canopy of the level-by-level plant, states and bits, bit for bit, in one program;
+    the regions make some bits set and some not."""
+    roots, boxes = _roots_and_regions(64, seed=8)
+
+    @jax.jit
+    @jax.vmap
+    def both(s, u):
+        return plant_by_paths(ENV, PARAMS, s, u, depth), plant(ENV, PARAMS, s, u, depth)
+
+    by_paths, by_levels = both(roots, boxes)
+    assert by_paths.unsafe.shape == (64, 2**depth)
+    assert _leaves_equal(by_paths, by_levels)
+    if depth >= 4:
+        bits = np.asarray(by_levels.unsafe | by_levels.ended)
+        assert 0 < np.count_nonzero(bits) < bits.size
+
+
 @pytest.mark.parametrize("depth", [1, 3, 6])
 def test_follow_then_grow_is_the_childs_tree(depth):
     """Following action ``a`` and growing one level equals planting at the real child,
@@ -112,7 +133,8 @@ def test_follow_then_grow_is_the_childs_tree(depth):
 
 
 def test_renew_under_vmap_takes_every_branch_exactly():
-    """The batched rule (seed axis explicit): no replant, a few rows, every row; each
+    """The batched rule (seed axis explicit): no replant, one group of a few rows, two
+    groups, every row in groups; each
     seed's canopy is the old one for KEEP and otherwise the tree of its new root, as a
     batched plant computes it and as the unbatched rule does, bit for bit."""
     seeds, depth = 32, 4
