@@ -35,7 +35,14 @@ from jaxshield import ring
 from jaxshield.canopy import FOLLOW, KEEP, REPLANT, canopy_admissible, renew
 from jaxshield.config import Config
 from jaxshield.dqn import epsilon, fit_sequence, sample_batches
-from jaxshield.envs import invalid_observation, is_truncated, observe, spec, step_from
+from jaxshield.envs import (
+    invalid_observation,
+    is_truncated,
+    model_step,
+    observe,
+    spec,
+    step_from,
+)
 from jaxshield.lookahead import admissible, check_fits
 from jaxshield.memory import Transition, Visit, backtrack
 from jaxshield.runner import Loop, Runner, StepMetrics, init_runner, make_loop
@@ -94,7 +101,10 @@ def real_step(loop: Loop, runner: Runner, obs_agent: jax.Array, d: Decision,
     """Step the environment with ``d.action``: the stored reward, transition and visit."""
     cfg, h, env, env_params = loop.cfg, loop.h, loop.env, loop.env_params
     state, unsafe = runner.env_state, runner.unsafe
-    next_state, env_reward, terminated = step_from(env, env_params, state, d.action)
+    if cfg.shield == "none":  # no look-ahead to agree with: the step alone
+        next_state, env_reward, terminated = model_step(env, env_params, state, d.action)
+    else:
+        next_state, env_reward, terminated = step_from(env, env_params, state, d.action)
     truncated = is_truncated(env, env_params, next_state)
     next_obs = observe(env, env_params, next_state)
     violation = stepped & is_unsafe(unsafe, next_obs)
@@ -212,20 +222,56 @@ def learn(loop: Loop, runner: Runner, key: jax.Array) -> tuple[Any, Any, jax.Arr
                         batches)
 
 
+def _learned_where_due(loop: Loop) -> Callable:
+    """``(due, runner, key) -> (params, opt_state, loss)``: :func:`learn` where ``due``,
+    else the parameters unchanged (and loss 0), computed only when some seed is due.
+
+    A ``custom_vmap``: alone it is a ``lax.cond`` on ``due``; under ``vmap`` over seeds,
+    where a cond on a per-seed ``due`` would become a select that learns for every seed
+    on every decision, it is one ``lax.cond`` on *any* seed being due, learning for all of
+    them and keeping the result where due, exactly the select's values. Decisions on
+    which no seed learns (all halted, the replay still filling, an episode's last step
+    everywhere) skip the learning call.
+    """
+    def learned(due, runner, key):
+        new_params, opt_state, loss = learn(loop, runner, key)
+        keep = lambda new, old: jax.tree.map(lambda a, b: jnp.where(due, a, b), new, old)
+        return keep(new_params, runner.params), keep(opt_state, runner.opt_state), loss
+
+    def unchanged(runner):
+        return runner.params, runner.opt_state, jnp.zeros((), jnp.float32)
+
+    @jax.custom_batching.custom_vmap
+    def where_due(due, runner, key):
+        return jax.lax.cond(due, lambda: learned(due, runner, key), lambda: unchanged(runner))
+
+    @where_due.def_vmap
+    def _batched(seeds, in_batched, due, runner, key):
+        due, runner, key = (
+            jax.tree.map(lambda x, b: x if b else jnp.broadcast_to(x, (seeds, *jnp.shape(x))),
+                         arg, batched)
+            for arg, batched in zip((due, runner, key), in_batched, strict=True)
+        )
+        out = jax.lax.cond(jnp.any(due), lambda: jax.vmap(learned)(due, runner, key),
+                           lambda: jax.vmap(unchanged)(runner))
+        return out, jax.tree.map(lambda _: True, out)
+
+    return where_due
+
+
 def learn_when_due(loop: Loop, runner: Runner, due: jax.Array, key: jax.Array,
                    clock: jax.Array | None) -> tuple[Any, Any, jax.Array]:
     """:func:`learn` where ``due``, else the parameters unchanged (and loss 0).
 
-    With ``clock`` (the decisions made so far, one scalar shared by every seed) and
-    ``train_every > 1``, a ``lax.cond`` on the schedule skips the computation on the
-    decisions where no seed can be due, not only its result.
+    The call is computed only on decisions where some seed is due
+    (:func:`_learned_where_due`). With ``clock`` (the decisions made so far, one scalar
+    shared by every seed) and ``train_every > 1``, a ``lax.cond`` on the schedule skips
+    it on the decisions where no seed can be due without looking at the seeds.
     """
     h = loop.h
 
     def learned():
-        new_params, opt_state, loss = learn(loop, runner, key)
-        keep = lambda new, old: jax.tree.map(lambda a, b: jnp.where(due, a, b), new, old)
-        return keep(new_params, runner.params), keep(opt_state, runner.opt_state), loss
+        return _learned_where_due(loop)(due, runner, key)
 
     if clock is None or h.train_every == 1:
         return learned()

@@ -9,11 +9,12 @@ the replay). Runs of the variants alternate within each repeat, so load from oth
 processes lands on all of them alike; the shield's cost is the median over repeats of
 the paired ratio ``shielded time / unshielded time`` (target: <= 1.3x at depth 8).
 
-It also times one DQN learning call (:func:`jaxshield.train.learn`: ``ring.sample`` ->
-``td_loss`` with its gradient -> the preset's optimiser) beside the
-floor: a bare jitted ``optax.adam`` update of the same ``QNetwork`` on a fixed batch with
-fixed targets (and, between the two, ``dqn.fit_sequence`` on a fixed batch: the TD step without the
-replay sample). All run as a ``lax.scan`` of many steps so that dispatch is not timed.
+It also times one DQN learning call (:func:`jaxshield.train.learn`: the preset's ``G``
+batches drawn from the replay, then ``G`` steps of ``td_loss`` with its gradient and the
+preset's optimiser) beside the floor: ``G`` bare jitted ``optax.adam`` updates of the same
+``QNetwork`` on fixed batches with fixed targets (and, between the two,
+``dqn.fit_sequence`` on the same fixed batches: the ``G`` TD steps without the replay
+sample). All run as a ``lax.scan`` of many calls so that dispatch is not timed.
 
     python experiments/bench_train.py [--seeds 1 8 32] [--steps 1000] [--depths 4 8 10]
                                       [--presets paper tuned] [--repeats 3]
@@ -117,7 +118,8 @@ def bench_throughput(preset: str, n_seeds: int, steps: int, depths, repeats: int
 # Long because the three timed scans (the loop's learning call, the same without the
 # replay sample, a bare Adam step) must share one replay and one set of parameters.
 def bench_learn(preset: str, repeats: int) -> dict:
-    """One learning call (:func:`jaxshield.train.learn`) against a bare adam update."""
+    """One learning call (:func:`jaxshield.train.learn`, ``G = h.gradient_steps`` steps)
+    against ``G`` bare adam updates."""
     cfg = Config(preset=preset)
     loop = make_loop(cfg)
     h, net, n_act, obs_dim = loop.h, loop.net, loop.num_actions, spec(cfg.env_id).obs_dim
@@ -143,27 +145,34 @@ def bench_learn(preset: str, repeats: int) -> dict:
         p, opt_state, loss = learn(loop, r, k)
         return r.replace(params=p, opt_state=opt_state), loss
 
-    fixed = jax.tree.map(lambda x: x[: h.batch_size], data)
+    g, b = h.gradient_steps, h.batch_size
+    # The call's G batches of B, fixed: [G, B, ...].
+    fixed = jax.tree.map(lambda x: x[: g * b].reshape(g, b, *x.shape[1:]), data)
 
-    def fitted(r, _):  # the learning call without the replay sample: the TD step alone
+    def fitted(r, _):  # the learning call without the replay sample: its G TD steps alone
         target = r.target_params if loop.has_target else None
         p, opt_state, loss = fit_sequence(net.apply, h, loop.tx, r.params, r.opt_state,
-                                          target, jax.tree.map(lambda x: x[None], fixed))
+                                          target, fixed)
         return r.replace(params=p, opt_state=opt_state), loss
 
-    y = jnp.ones((h.batch_size,))
+    y = jnp.ones((b,))
     bare_tx = optax.adam(h.lr)
 
-    def bare(carry, _):  # the floor: one adam step on a fixed batch, fixed targets
-        p, opt_state = carry
+    def bare(carry, _):  # the floor: G adam steps, one per fixed batch, fixed targets
+        def one(c, batch):
+            p, opt_state = c
 
-        def loss_fn(q):
-            qa = jnp.take_along_axis(net.apply(q, fixed.obs), fixed.action[:, None], -1)[:, 0]
-            return jnp.mean(jnp.square(qa - y))
+            def loss_fn(q):
+                qa = jnp.take_along_axis(net.apply(q, batch.obs), batch.action[:, None],
+                                         -1)[:, 0]
+                return jnp.mean(jnp.square(qa - y))
 
-        loss, grads = jax.value_and_grad(loss_fn)(p)
-        updates, opt_state = bare_tx.update(grads, opt_state, p)
-        return (optax.apply_updates(p, updates), opt_state), loss
+            loss, grads = jax.value_and_grad(loss_fn)(p)
+            updates, opt_state = bare_tx.update(grads, opt_state, p)
+            return (optax.apply_updates(p, updates), opt_state), loss
+
+        carry, losses = jax.lax.scan(one, carry, fixed)
+        return carry, jnp.mean(losses)
 
     keys = jax.random.split(k_learn, LEARN_STEPS)
     learn_fn = jax.jit(lambda c: jax.lax.scan(learned, c, keys))
@@ -180,7 +189,7 @@ def bench_learn(preset: str, repeats: int) -> dict:
         t_bare.append(_timed(bare_fn, bare_in))
     us = lambda t: 1e6 * statistics.median(t) / LEARN_STEPS
     return {
-        "preset": preset, "batch_size": h.batch_size, "hidden": list(h.hidden),
+        "preset": preset, "batch_size": b, "gradient_steps": g, "hidden": list(h.hidden),
         "double": h.double, "loss": h.loss,
         "learn_us": us(t_learn), "learn_fixed_batch_us": us(t_fixed), "floor_us": us(t_bare),
         "ratio": statistics.median(a / b for a, b in zip(t_learn, t_bare, strict=True)),
@@ -198,10 +207,12 @@ def markdown(rows: list[dict], learn: list[dict], depths) -> str:
         cells += [f"{mine[d]['steps_per_second']:,.0f} ({mine[d]['ratio_vs_unshielded']:.2f}×)"
                   for d in depths]
         lines.append("| " + " | ".join(cells) + " |")
-    lines += ["", "| preset | batch | learn step (µs) | … on a fixed batch (µs) "
-              "| bare adam update (µs) | learn / bare |", "|---|---|---|---|---|---|"]
+    lines += ["", "| preset | batch | steps per call | learning call (µs) "
+              "| … on fixed batches (µs) | as many bare adam steps (µs) | call / bare |",
+              "|---|---|---|---|---|---|---|"]
     for r in learn:
-        lines.append(f"| {r['preset']} | {r['batch_size']} | {r['learn_us']:.1f} | "
+        lines.append(f"| {r['preset']} | {r['batch_size']} | {r['gradient_steps']} | "
+                     f"{r['learn_us']:.1f} | "
                      f"{r['learn_fixed_batch_us']:.1f} | {r['floor_us']:.1f} | "
                      f"{r['ratio']:.2f}× |")
     return "\n".join(lines)
