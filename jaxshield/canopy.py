@@ -189,8 +189,8 @@ def canopy_bytes(num_actions: int, obs_dim: int, depth: int) -> int:
 
 
 def rows_at_once(seeds: int) -> int:
-    """How many seeds :func:`renew` replants through its small branch: an eighth of
-    them (at least one); more than that at once replants every row."""
+    """How many seeds :func:`renew` replants at a time: an eighth of them (at least
+    one), in as many such groups as the seeds that need a new tree fill."""
     return max(1, seeds // 8)
 
 

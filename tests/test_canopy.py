@@ -187,7 +187,7 @@ def test_the_memory_check_counts_the_carried_tree():
 
 # ------------------------------------------------------------------------- training
 
-SEEDS = 16  # rows_at_once(16) = 2: the few-rows branch runs, and the all-rows one
+SEEDS = 16  # rows_at_once(16) = 2: one group of rows replanted, and several
 
 
 def _run(cfg: Config, reuse: bool):

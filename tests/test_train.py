@@ -387,8 +387,23 @@ def test_the_clock_skips_the_learning_step_and_changes_nothing():
     assert _count(with_clock.jaxpr, "cond") == _count(without.jaxpr, "cond") + 1
 
 
-def _count(jaxpr, primitive: str) -> int:
-    """How many equations of ``primitive`` a jaxpr holds, sub-jaxprs included."""
+def test_the_learning_call_is_computed_only_when_some_seed_is_due():
+    """Under ``vmap`` a per-seed ``due`` would make the learning call a select computed
+    for every seed on every decision; it sits in a ``cond`` instead (on any seed being
+    due), so outside every ``cond`` the scan computes only the action's forward pass
+    (the paper's 3 layers, no target network), and no gradient step."""
+    cfg = Config(preset="paper", shield="none", total_steps=10)
+    init, run = make_parts(cfg)
+    r0 = jax.jit(jax.vmap(init))(seed_keys([0, 1]))
+    jaxpr = jax.make_jaxpr(jax.vmap(run, in_axes=(0, None)), static_argnums=1)(r0, 10).jaxpr
+    # The learning step (one scan body): forward passes on s and s', and the gradient.
+    assert _count(jaxpr, "dot_general") >= 3 + 2 * 3 + 3
+    assert _count(jaxpr, "dot_general", into_cond=False) == 3
+
+
+def _count(jaxpr, primitive: str, into_cond: bool = True) -> int:
+    """How many equations of ``primitive`` a jaxpr holds, sub-jaxprs included (those of
+    a ``cond``'s branches only if ``into_cond``)."""
     def subs(value):
         if hasattr(value, "eqns"):
             yield value
@@ -399,7 +414,9 @@ def _count(jaxpr, primitive: str) -> int:
                 yield from subs(v)
 
     return sum((eqn.primitive.name == primitive)
-               + sum(_count(sub, primitive) for v in eqn.params.values() for sub in subs(v))
+               + (0 if eqn.primitive.name == "cond" and not into_cond else
+                  sum(_count(sub, primitive, into_cond) for v in eqn.params.values()
+                      for sub in subs(v)))
                for eqn in jaxpr.eqns)
 
 

@@ -130,7 +130,7 @@ def main(args) -> int:
     print("the loop against a plain DQN …", flush=True)
     report["plain"] = training.bench_plain(
         seeds=(1, 8) if quick else (1, 8, 32), steps=500 if quick else 2000,
-        repeats=1 if quick else 3, warm=1000 if quick else 10_000)
+        repeats=1 if quick else 5, warm=1000 if quick else 10_000)
     print("seeds per minute …", flush=True)
     sweep_steps = 500 if quick else 2_000
     report["seeds_per_minute"] = seeds_per_minute((1, 8) if quick else (1, 8, 32, 128),
@@ -157,6 +157,9 @@ def main(args) -> int:
           "tree carried from one decision to the next; in brackets the cost against the "
           "unshielded run):", "",
           training.markdown(report["training"], report["learn"], depths),
+          "", "Compiling one chunk of those training runs (seconds; the carried tree, in "
+          "brackets the whole tree grown at every decision):", "",
+          training.compile_markdown(report["training"], depths),
           "", "Inside training, the carried tree against the whole tree grown at every "
           "decision (the same runs, bit for bit), and the look-ahead's share of a carried "
           "decision (its time less the unshielded one's, all seeds) against the raw cost of "

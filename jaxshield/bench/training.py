@@ -218,6 +218,20 @@ def markdown(rows: list[dict], learn: list[dict], depths) -> str:
     return "\n".join(lines)
 
 
+def compile_markdown(rows: list[dict], depths) -> str:
+    """Seconds to compile one chunk of training, per preset, seed count and depth: the
+    carried tree (the default), the whole tree in brackets."""
+    head = ["preset", "seeds", "unshielded s"] + [f"depth {d} s (whole tree)" for d in depths]
+    lines = ["| " + " | ".join(head) + " |", "|---|---:|" + "---:|" * (len(head) - 2)]
+    for preset, n in sorted({(r["preset"], r["seeds"]) for r in rows}):
+        mine = {(r["depth"], r["reuse_tree"]): r["compile_s"] for r in rows
+                if r["preset"] == preset and r["seeds"] == n}
+        cells = [preset, str(n), f"{mine[0, True]:.1f}"]
+        cells += [f"{mine[d, True]:.1f} ({mine[d, False]:.1f})" for d in depths]
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
 def reuse_markdown(rows: list[dict], raw_steps_per_s: dict[int, float]) -> str:
     """The carried tree against the whole tree inside training, with the look-ahead's
     share of a carried decision (its time less the unshielded one's) against the raw
