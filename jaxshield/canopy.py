@@ -10,7 +10,8 @@ for level ``l``). Moving to child ``a`` (:func:`follow`) keeps the leaves under 
 shifts their bits down one level; growing (:func:`grow`) steps every leaf with every
 action and sets the new level's bit: ``A**n`` model steps per decision instead of
 ``A + … + A**n``. :func:`plant` builds a canopy from a root, level by level, with the
-same :func:`grow`.
+same :func:`grow`; :func:`plant_by_paths` builds the same canopy with one compiled level
+(a run's first tree).
 
 The leaves are laid out as in :mod:`jaxshield.lookahead` (path ``i`` has first action
 ``i % A``), so the leaves under ``a`` are every ``A``-th one from ``a`` and a grown
@@ -126,6 +127,14 @@ def plant_by_paths(env, params, state, unsafe: UnsafeSet | None, depth: int) -> 
     whatever the depth, at ``depth · A**(depth+1)`` model steps instead of
     ``A + … + A**depth``: for a tree built once (a run's first state), not per decision.
     Leaf for leaf the states and flags of :func:`plant`.
+
+    >>> import jax
+    >>> from jaxshield import make_env
+    >>> env, params = make_env("CartPole-v1")
+    >>> _, state = env.reset_env(jax.random.key(0), params)
+    >>> by_paths, by_levels = (f(env, params, state, None, 3) for f in (plant_by_paths, plant))
+    >>> by_paths.unsafe.shape, bool((by_paths.state.theta == by_levels.state.theta).all())
+    ((8,), True)
     """
     check_depth(depth)
     if depth == 0:
