@@ -203,6 +203,17 @@ def rows_at_once(seeds: int) -> int:
     return max(1, seeds // 8)
 
 
+def with_rows(seeds: int, args: Any, in_batched: Any) -> Any:
+    """``args`` (a tuple of pytrees) with every leaf that ``in_batched`` marks unbatched
+    broadcast to a leading axis of ``seeds``: the arguments of a ``custom_vmap`` rule,
+    all with the seed axis."""
+    return tuple(
+        jax.tree.map(lambda x, b: x if b else jnp.broadcast_to(x, (seeds, *jnp.shape(x))),
+                     arg, batched)
+        for arg, batched in zip(args, in_batched, strict=True)
+    )
+
+
 def rows_where(cond: jax.Array, a: Any, b: Any) -> Any:
     """Row ``s`` of ``a`` where ``cond[s]``, else of ``b`` (pytrees, leading axis ``[S]``)."""
     return jax.tree.map(lambda x, y: jnp.where(cond.reshape(-1, *(1,) * (x.ndim - 1)), x, y),
@@ -233,12 +244,8 @@ def _renewal(env, params, depth: int):
 
     @renewal.def_vmap
     def _batched(seeds, in_batched, unsafe, canopy, root, action, how):
-        args = [unsafe, canopy, root, action, how]
-        unsafe, canopy, root, action, how = (
-            jax.tree.map(lambda x, b: x if b else jnp.broadcast_to(x, (seeds, *jnp.shape(x))),
-                         arg, batched)
-            for arg, batched in zip(args, in_batched, strict=True)
-        )
+        unsafe, canopy, root, action, how = with_rows(
+            seeds, (unsafe, canopy, root, action, how), in_batched)
         replant = how == REPLANT
         followed = jax.vmap(lambda c, a: follow(c, a, n_act))(canopy, action)
         few = rows_at_once(seeds)

@@ -103,7 +103,8 @@ def successors(env, params, states):
     F], terminated [A, F])``, child ``a`` of state ``i`` at ``[a, i]``.
 
     The one way this package steps a state, for the look-ahead's levels and the real
-    environment alike: a ``lax.map`` over the actions of one vectorised
+    environment of a shielded run alike (with no look-ahead, ``shield="none"`` steps
+    with :func:`model_step` alone): a ``lax.map`` over the actions of one vectorised
     :func:`model_step` of all the states. Two layouts of the same step can round
     differently (XLA rewrites and fuses by layout; with multiply-adds fused, a plain
     ``vmap`` of the step and this loop differed in about one state in five). Stepping

@@ -32,7 +32,7 @@ import jax
 import jax.numpy as jnp
 
 from jaxshield import ring
-from jaxshield.canopy import FOLLOW, KEEP, REPLANT, canopy_admissible, renew
+from jaxshield.canopy import FOLLOW, KEEP, REPLANT, canopy_admissible, renew, with_rows
 from jaxshield.config import Config
 from jaxshield.dqn import epsilon, fit_sequence, sample_batches
 from jaxshield.envs import (
@@ -222,6 +222,11 @@ def learn(loop: Loop, runner: Runner, key: jax.Array) -> tuple[Any, Any, jax.Arr
                         batches)
 
 
+def _unchanged(runner: Runner) -> tuple[Any, Any, jax.Array]:
+    """A decision without learning: the parameters and optimiser state as they are, loss 0."""
+    return runner.params, runner.opt_state, jnp.zeros((), jnp.float32)
+
+
 def _learned_where_due(loop: Loop) -> Callable:
     """``(due, runner, key) -> (params, opt_state, loss)``: :func:`learn` where ``due``,
     else the parameters unchanged (and loss 0), computed only when some seed is due.
@@ -238,22 +243,15 @@ def _learned_where_due(loop: Loop) -> Callable:
         keep = lambda new, old: jax.tree.map(lambda a, b: jnp.where(due, a, b), new, old)
         return keep(new_params, runner.params), keep(opt_state, runner.opt_state), loss
 
-    def unchanged(runner):
-        return runner.params, runner.opt_state, jnp.zeros((), jnp.float32)
-
     @jax.custom_batching.custom_vmap
     def where_due(due, runner, key):
-        return jax.lax.cond(due, lambda: learned(due, runner, key), lambda: unchanged(runner))
+        return jax.lax.cond(due, lambda: learned(due, runner, key), lambda: _unchanged(runner))
 
     @where_due.def_vmap
     def _batched(seeds, in_batched, due, runner, key):
-        due, runner, key = (
-            jax.tree.map(lambda x, b: x if b else jnp.broadcast_to(x, (seeds, *jnp.shape(x))),
-                         arg, batched)
-            for arg, batched in zip((due, runner, key), in_batched, strict=True)
-        )
+        due, runner, key = with_rows(seeds, (due, runner, key), in_batched)
         out = jax.lax.cond(jnp.any(due), lambda: jax.vmap(learned)(due, runner, key),
-                           lambda: jax.vmap(unchanged)(runner))
+                           lambda: jax.vmap(_unchanged)(runner))
         return out, jax.tree.map(lambda _: True, out)
 
     return where_due
@@ -275,10 +273,7 @@ def learn_when_due(loop: Loop, runner: Runner, due: jax.Array, key: jax.Array,
 
     if clock is None or h.train_every == 1:
         return learned()
-    return jax.lax.cond(
-        clock % h.train_every == 0, learned,
-        lambda: (runner.params, runner.opt_state, jnp.zeros((), jnp.float32)),
-    )
+    return jax.lax.cond(clock % h.train_every == 0, learned, lambda: _unchanged(runner))
 
 
 def copy_target(loop: Loop, runner: Runner, params: Any, active: jax.Array) -> Any:
