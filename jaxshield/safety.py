@@ -16,6 +16,7 @@ user's ``jnp`` function, and :func:`union` combines any of them.
 from __future__ import annotations
 
 import functools
+import operator
 from collections.abc import Callable
 
 import jax
@@ -48,6 +49,21 @@ def _number_array(value, name: str, where: str = "Boxes") -> np.ndarray:
 def _short(value, limit: int = 60) -> str:
     text = repr(value)
     return text if len(text) <= limit else text[: limit - 3] + "..."
+
+
+# Box sets with at most this many bounds (boxes times observation elements) are tested
+# element by element (Boxes.contains); larger ones by a reduction, to bound the program.
+UNROLLED_BOUNDS = 256
+
+
+def _all(terms: list[jax.Array], shape: tuple[int, ...]) -> jax.Array:
+    """The AND of boolean ``terms`` (true for none), as a chain of ``&``."""
+    return functools.reduce(operator.and_, terms) if terms else jnp.ones(shape, bool)
+
+
+def _any(terms: list[jax.Array], shape: tuple[int, ...]) -> jax.Array:
+    """The OR of boolean ``terms`` (false for none), as a chain of ``|``."""
+    return functools.reduce(operator.or_, terms) if terms else jnp.zeros(shape, bool)
 
 
 @struct.dataclass
@@ -114,9 +130,25 @@ class Boxes:
         return self.low.shape[-1]
 
     def contains(self, obs: jax.Array) -> jax.Array:
-        """``obs [obs_dim] -> bool []``: inside at least one box (closed intervals)."""
-        inside = (obs >= self.low) & (obs <= self.high)  # [K, obs_dim]
-        return jnp.any(jnp.all(inside, axis=-1))
+        """``obs [obs_dim] -> bool []``: inside at least one box (closed intervals).
+
+        Up to :data:`UNROLLED_BOUNDS` bounds (``K · obs_dim``) the test is written out
+        one element and one bound at a time, ``(o_0 >= l_00) & (o_0 <= h_00) & …``,
+        every box OR-ed in turn: one elementwise kernel over a batch of observations.
+        The same test as a ``[K, obs_dim]`` comparison reduced by ``all`` and ``any``
+        makes XLA's CPU backend materialise and reduce that block per observation,
+        which costs more than the model step it checks (the look-ahead's leaves, the
+        replay's observations). Either way the answer is the same boolean.
+        """
+        if self.num_boxes * self.obs_dim > UNROLLED_BOUNDS:
+            inside = (obs >= self.low) & (obs <= self.high)  # [K, obs_dim]
+            return jnp.any(jnp.all(inside, axis=-1))
+        elements = [obs[..., j] for j in range(self.obs_dim)]
+        return _any([
+            _all([(o >= self.low[..., k, j]) & (o <= self.high[..., k, j])
+                  for j, o in enumerate(elements)], obs.shape[:-1])
+            for k in range(self.num_boxes)
+        ], obs.shape[:-1])
 
     @classmethod
     def empty(cls, obs_dim: int) -> Boxes:
@@ -129,7 +161,8 @@ class NonFinite:
     """Unsafe where any observation element is NaN or infinite."""
 
     def contains(self, obs: jax.Array) -> jax.Array:
-        return ~jnp.all(jnp.isfinite(obs))
+        return _any([~jnp.isfinite(obs[..., j]) for j in range(obs.shape[-1])],
+                    obs.shape[:-1])
 
 
 @struct.dataclass
@@ -149,9 +182,7 @@ class Union:
     sets: tuple
 
     def contains(self, obs: jax.Array) -> jax.Array:
-        if not self.sets:
-            return jnp.zeros((), bool)
-        return jnp.any(jnp.stack([s.contains(obs) for s in self.sets]))
+        return _any([s.contains(obs) for s in self.sets], obs.shape[:-1])
 
 
 UnsafeSet = Boxes | NonFinite | Predicate | Union

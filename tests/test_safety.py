@@ -83,6 +83,35 @@ def test_several_boxes_any_of_them():
     assert not bool(is_unsafe(None, jnp.array([0.5, 0.5])))
 
 
+@pytest.mark.parametrize("num_boxes", [1, 4, 64, 65])  # 64 x 4 bounds: the last written out
+def test_boxes_written_out_and_reduced_agree_with_numpy(num_boxes, monkeypatch):
+    # Boxes of 4-element observations, some unbounded sides; observations on faces,
+    # inside, outside, NaN and infinite, batched by vmap as in the look-ahead.
+    import jaxshield.safety as safety
+
+    rng = np.random.default_rng(num_boxes)
+    low = rng.uniform(-1.0, 0.5, (num_boxes, 4)).astype(np.float32)
+    high = (low + rng.uniform(0.0, 1.0, (num_boxes, 4))).astype(np.float32)
+    low[rng.random(low.shape) < 0.2], high[rng.random(high.shape) < 0.2] = -INF, INF
+    obs = rng.uniform(-1.5, 1.5, (400, 4)).astype(np.float32)
+    obs[:40] = low[rng.integers(0, num_boxes, 40)]  # on a lower corner
+    obs[40:80] = high[rng.integers(0, num_boxes, 40)]
+    obs[80:90, 1], obs[90:100, 2], obs[100:110, 3] = np.nan, INF, -INF
+    want = np.any(np.all((obs[:, None] >= low) & (obs[:, None] <= high), -1), -1)
+    assert 0 < want.sum() < len(obs)
+    boxes = _boxes(low, high)
+    written_out = num_boxes * 4 <= safety.UNROLLED_BOUNDS
+    assert written_out == (num_boxes <= 64)
+    got = jax.jit(jax.vmap(boxes.contains))(jnp.asarray(obs))
+    assert got.tolist() == want.tolist()
+    # The other form of the same test gives the same answers.
+    monkeypatch.setattr(safety, "UNROLLED_BOUNDS", 10**6 if not written_out else -1)
+    other = jax.jit(jax.vmap(lambda o: boxes.contains(o)))(jnp.asarray(obs))
+    assert other.tolist() == want.tolist()
+    hlo = jax.jit(lambda o: boxes.contains(o)).lower(jnp.zeros(4)).as_text()
+    assert ("reduce" in hlo) == written_out  # the patched form is the other one
+
+
 # --------------------------------------------------------------------------------------
 # Validation.
 
@@ -127,6 +156,8 @@ def test_nonfinite():
     assert _contains(nf, [0.0, np.nan])
     assert _contains(nf, [np.inf, 0.0])
     assert _contains(nf, [0.0, -np.inf])
+    rows = jnp.array([[0.0, 1.0, 2.0], [np.nan, 0.0, 0.0], [0.0, 0.0, np.inf], [3.0, 1e38, -2.0]])
+    assert jax.vmap(nf.contains)(rows).tolist() == [False, True, True, False]
 
 
 def test_predicate():
