@@ -89,8 +89,8 @@ def grow(env, params, canopy: Canopy, unsafe: UnsafeSet | None, level: int) -> C
     :func:`jaxshield.lookahead.expand` (whose module doc says why it is a loop).
     """
     bit, zero = jnp.uint32(1 << (level - 1)), jnp.uint32(0)
-    nxt, _, term = successors(env, params, canopy.state)  # [A, L, ...]
-    bad = jax.vmap(jax.vmap(lambda s: is_unsafe(unsafe, observe(env, params, s))))(nxt)
+    nxt, _, term, bad = successors(env, params, canopy.state,  # [A, L, ...]
+                                   judge=lambda s: is_unsafe(unsafe, observe(env, params, s)))
     return Canopy(
         state=jax.tree.map(flatten_actions, nxt),
         unsafe=flatten_actions(canopy.unsafe | jnp.where(bad, bit, zero)),
@@ -147,8 +147,8 @@ def plant_by_paths(env, params, state, unsafe: UnsafeSet | None, depth: int) -> 
     def level(i, canopy):  # i = l - 1
         i = jnp.asarray(i, jnp.uint32)
         own = (paths // jnp.uint32(n_act) ** i) % jnp.uint32(n_act)  # the l-th action
-        nxt, _, term = successors(env, params, canopy.state)  # [A, L, ...]
-        bad = jax.vmap(jax.vmap(lambda s: is_unsafe(unsafe, observe(env, params, s))))(nxt)
+        nxt, _, term, bad = successors(  # [A, L, ...]
+            env, params, canopy.state, judge=lambda s: is_unsafe(unsafe, observe(env, params, s)))
         pick = lambda x: jnp.take_along_axis(  # noqa: E731  child own[j] of leaf j
             x, own.astype(jnp.int32).reshape(1, -1, *(1,) * (x.ndim - 2)), axis=0)[0]
         bit, zero = jnp.uint32(1) << i, jnp.uint32(0)

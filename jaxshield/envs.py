@@ -98,9 +98,15 @@ def model_step(env, params, state, action: jax.Array):
     return next_state, jnp.asarray(reward, jnp.float32), env.is_terminated(next_state, params)
 
 
-def successors(env, params, states):
+def successors(env, params, states, judge=None):
     """Every action from every state: ``states [F, ...] -> (next [A, F, ...], reward [A,
     F], terminated [A, F])``, child ``a`` of state ``i`` at ``[a, i]``.
+
+    ``judge`` (optional): a function of one child state (e.g. its unsafe test), computed
+    in the same loop iteration as the step and returned as a fourth output ``[A, F,
+    ...]``. The look-ahead tests every node this way: computed after the loop, XLA's CPU
+    fusion would merge the tests of all levels into one kernel over the leaves, which
+    tests every leaf's whole ancestry again (a leaf at depth 14 its 14 ancestors).
 
     The one way this package steps a state, for the look-ahead's levels and the real
     environment of a shielded run alike (with no look-ahead, ``shield="none"`` steps
@@ -115,7 +121,10 @@ def successors(env, params, states):
     number of seeds beside it; beyond that XLA promises nothing across programs.
     """
     def under(action):
-        return jax.vmap(lambda s: model_step(env, params, s, action))(states)
+        nxt, reward, term = jax.vmap(lambda s: model_step(env, params, s, action))(states)
+        if judge is None:
+            return nxt, reward, term
+        return nxt, reward, term, jax.vmap(judge)(nxt)
 
     return jax.lax.map(under, jnp.arange(num_actions(env)))
 

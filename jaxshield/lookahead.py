@@ -128,9 +128,10 @@ def _expand(env, params, state, unsafe: UnsafeSet | None, depth: int) -> Tree:
     levels_obs, levels_unsafe, levels_term, levels_alive = [], [], [], []
     for _ in range(depth):
         # One loop iteration per action (successors; see the module doc): [A, F, ...].
-        nxt, _, term = successors(env, params, frontier)
+        nxt, _, term, bad = successors(
+            env, params, frontier, judge=lambda s: is_unsafe(unsafe, observe(env, params, s)))
         obs = over_level(lambda s: observe(env, params, s))(nxt)
-        entered = alive & over_level(lambda o: is_unsafe(unsafe, o))(obs)
+        entered = alive & bad
         level = (nxt, obs, term, entered, failed | entered, alive & ~entered & ~term)
         frontier, obs, term, entered, failed, alive = jax.tree.map(flatten_actions, level)
         levels_obs.append(obs)
