@@ -15,7 +15,10 @@ loop makes XLA store every level before the next one reads it. With a ``vmap``, 
 CPU fusion inlines the cheap part of each step (``x + τ·ẋ``) into the next level's
 kernels, so every leaf recomputes its ancestry, once per unsafe-set comparison: 5–20×
 the raw cost of the steps at depth 10–14. (``lax.optimization_barrier`` does not help:
-the CPU pipeline drops it before fusion.)
+the CPU pipeline drops it before fusion.) For the same reason each node's unsafe test
+runs inside its level's loop (``successors``' ``judge``): tested after the loops, the
+tests of every level were fused into one kernel over the leaves that tested each
+leaf's whole ancestry again, more than half the decision's time at depth 14.
 
 A path is *safe* when none of its states ``s_1 … s_depth`` is unsafe; a path that ends
 naturally (gymnax ``is_terminated``) before ``depth`` is safe from there on, and a state
