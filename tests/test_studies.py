@@ -12,7 +12,7 @@ import os
 import numpy as np
 import pytest
 
-from jaxshield import run
+from jaxshield import Config, run
 from jaxshield.studies import STUDIES, main
 from jaxshield.studies.backtrack_timeline import backtrack_events, pick_episode, timeline_case
 from jaxshield.studies.tables import column, read_csv, select
@@ -231,6 +231,10 @@ def test_cases_at_once_one_per_device_and_a_failure_loses_no_other(monkeypatch):
 
     monkeypatch.setattr(cases, "run", fake_run)
     monkeypatch.setattr(cases.jax, "devices", lambda: ["dev0", "dev1"])
+    # Costs by name, so that the start order (longest first) differs from the given one.
+    cost = {"a": 3.0, "bad": 5.0, "c": 1.0, "d": 3.0, "e": 4.0}
+    monkeypatch.setattr(cases, "longest_first", lambda named, seeds: sorted(
+        range(len(named)), key=lambda i: -cost[named[i][0]]))
     named = [(n, None) for n in ("a", "bad", "c", "d", "e")]
     assert cases.cases_at_once(len(named)) == 2 and cases.cases_at_once(1) == 1
     got = {}
@@ -241,7 +245,20 @@ def test_cases_at_once_one_per_device_and_a_failure_loses_no_other(monkeypatch):
                    4: "results of e"}
     assert most[0] == 2  # two at a time, never more
     assert all(len(d) == 1 and d[0] in ("dev0", "dev1") for _, d in seen)
-    assert [label for label, _ in seen][:2] == ["a", "bad"]  # started in order
+    assert [label for label, _ in seen][:2] == ["bad", "e"]  # the longest first
+
+
+def test_cases_start_longest_first_by_the_estimate():
+    # The reproduction's kinds of case: the deep look-ahead costs the most per decision,
+    # then the shallow one, then none (ties keep their order); more decisions cost more.
+    from jaxshield.studies.cases import longest_first
+
+    base = Config(preset="paper", shield="none", total_steps=1000, invalid_regions=1)
+    named = [("none", base), ("shallow", base.replace(shield="backtrack", depth=2)),
+             ("none again", base), ("deep", base.replace(shield="backtrack", depth=10)),
+             ("none, longer", base.replace(total_steps=3000))]
+    order = [named[i][0] for i in longest_first(named, list(range(32)))]
+    assert order == ["none, longer", "deep", "shallow", "none", "none again"]
 
 
 _AT_ONCE = """

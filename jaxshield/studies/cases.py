@@ -34,7 +34,7 @@ import numpy as np
 
 from jaxshield.config import Config
 from jaxshield.files import write_json
-from jaxshield.results import EPISODE_COLUMNS, Results, run
+from jaxshield.results import EPISODE_COLUMNS, Results, estimate, run
 from jaxshield.studies.tables import column, fmt, median, median_iqr, read_csv, write_csv
 
 Case = tuple[dict, Config]
@@ -112,6 +112,18 @@ def cases_at_once(num_cases: int) -> int:
     return max(1, min(num_cases, len(jax.devices())))
 
 
+def longest_first(named: Sequence[tuple[str, Config]], seeds: Sequence[int]) -> list[int]:
+    """The indices of ``named`` by the time :func:`jaxshield.results.estimate` gives each
+    case with all of ``seeds``, longest first (ties in their given order).
+
+    Started in this order, the cases that run at once end close together: a long case
+    started last would run alone at the end while the other devices idle.
+    """
+    cost = [estimate(cfg, seeds, devices=jax.devices()[:1]).seconds_per_decision
+            * cfg.total_steps for _, cfg in named]
+    return sorted(range(len(named)), key=lambda i: -cost[i])
+
+
 def run_each(named: Sequence[tuple[str, Config]], seeds: Sequence[int],
              progress: bool = True) -> Iterator[tuple[int, Results]]:
     """Run every ``(name, config)`` through :func:`jaxshield.run` on ``seeds``:
@@ -119,10 +131,10 @@ def run_each(named: Sequence[tuple[str, Config]], seeds: Sequence[int],
 
     With one device, or one case, the cases run one after the other on all the devices,
     in order, each with its progress bar. With ``D > 1`` devices, ``D`` cases run at
-    once, each on a device of its own with every seed (module doc), started in order;
-    a line marks each start (the caller marks each end). A case that fails does not
-    stop the others: the first failure is raised once every other case has ended and
-    been yielded.
+    once, each on a device of its own with every seed (module doc), the longest first
+    (:func:`longest_first`); a line marks each start (the caller marks each end). A
+    case that fails does not stop the others: the first failure is raised once every
+    other case has ended and been yielded.
     """
     devices = jax.devices()
     at_once = cases_at_once(len(named))
@@ -150,7 +162,7 @@ def run_each(named: Sequence[tuple[str, Config]], seeds: Sequence[int],
     pool = ThreadPoolExecutor(max_workers=at_once)
     failure = None
     try:
-        jobs = {pool.submit(one, name, cfg): i for i, (name, cfg) in enumerate(named)}
+        jobs = {pool.submit(one, *named[i]): i for i in longest_first(named, seeds)}
         for job in as_completed(jobs):
             try:
                 res = job.result()
