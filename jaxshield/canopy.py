@@ -49,14 +49,15 @@ Array(True, dtype=bool)
 
 from __future__ import annotations
 
+import functools
 from typing import Any
 
 import jax
 import jax.numpy as jnp
 from flax import struct
 
-from jaxshield.envs import flatten_actions, num_actions, observe, successors
-from jaxshield.safety import UnsafeSet, is_unsafe
+from jaxshield.envs import flatten_actions, is_unsafe_state, num_actions, successors
+from jaxshield.safety import UnsafeSet
 
 # Bits per path: the deepest look-ahead a canopy can carry.
 MAX_DEPTH = 32
@@ -90,7 +91,7 @@ def grow(env, params, canopy: Canopy, unsafe: UnsafeSet | None, level: int) -> C
     """
     bit, zero = jnp.uint32(1 << (level - 1)), jnp.uint32(0)
     nxt, _, term, bad = successors(env, params, canopy.state,  # [A, L, ...]
-                                   judge=lambda s: is_unsafe(unsafe, observe(env, params, s)))
+                                   judge=functools.partial(is_unsafe_state, env, params, unsafe))
     return Canopy(
         state=jax.tree.map(flatten_actions, nxt),
         unsafe=flatten_actions(canopy.unsafe | jnp.where(bad, bit, zero)),
@@ -144,11 +145,12 @@ def plant_by_paths(env, params, state, unsafe: UnsafeSet | None, depth: int) -> 
     start = seedling(state)
     start = jax.tree.map(lambda x: jnp.repeat(x, n_act**depth, axis=0), start)
 
+    judge = functools.partial(is_unsafe_state, env, params, unsafe)
+
     def level(i, canopy):  # i = l - 1
         i = jnp.asarray(i, jnp.uint32)
         own = (paths // jnp.uint32(n_act) ** i) % jnp.uint32(n_act)  # the l-th action
-        nxt, _, term, bad = successors(  # [A, L, ...]
-            env, params, canopy.state, judge=lambda s: is_unsafe(unsafe, observe(env, params, s)))
+        nxt, _, term, bad = successors(env, params, canopy.state, judge=judge)  # [A, L, ...]
         pick = lambda x: jnp.take_along_axis(  # noqa: E731  child own[j] of leaf j
             x, own.astype(jnp.int32).reshape(1, -1, *(1,) * (x.ndim - 2)), axis=0)[0]
         bit, zero = jnp.uint32(1) << i, jnp.uint32(0)

@@ -129,6 +129,12 @@ def successors(env, params, states, judge=None):
     return jax.lax.map(under, jnp.arange(num_actions(env)))
 
 
+def is_unsafe_state(env, params, unsafe: UnsafeSet | None, state) -> jax.Array:
+    """``bool []``: ``state``'s observation lies in ``unsafe`` (the look-ahead's test of a
+    node, a :func:`successors` ``judge`` once ``env``, ``params`` and ``unsafe`` are bound)."""
+    return is_unsafe(unsafe, observe(env, params, state))
+
+
 def flatten_actions(x: jax.Array) -> jax.Array:
     """``[A, F, ...] -> [A·F, ...]`` (a :func:`successors` output): child ``a`` of state
     ``i`` lands at ``a·F + i``."""

@@ -45,8 +45,8 @@ import jax.numpy as jnp
 from flax import struct
 
 from jaxshield.canopy import canopy_bytes
-from jaxshield.envs import flatten_actions, num_actions, observe, successors
-from jaxshield.safety import Boxes, NonFinite, Predicate, Union, UnsafeSet, is_unsafe
+from jaxshield.envs import flatten_actions, is_unsafe_state, num_actions, observe, successors
+from jaxshield.safety import Boxes, NonFinite, Predicate, Union, UnsafeSet
 
 
 @struct.dataclass
@@ -132,7 +132,7 @@ def _expand(env, params, state, unsafe: UnsafeSet | None, depth: int) -> Tree:
     for _ in range(depth):
         # One loop iteration per action (successors; see the module doc): [A, F, ...].
         nxt, _, term, bad = successors(
-            env, params, frontier, judge=lambda s: is_unsafe(unsafe, observe(env, params, s)))
+            env, params, frontier, judge=functools.partial(is_unsafe_state, env, params, unsafe))
         obs = over_level(lambda s: observe(env, params, s))(nxt)
         entered = alive & bad
         level = (nxt, obs, term, entered, failed | entered, alive & ~entered & ~term)
