@@ -23,7 +23,13 @@ leaf's whole ancestry again, more than half the decision's time at depth 14.
 A path is *safe* when none of its states ``s_1 … s_depth`` is unsafe; a path that ends
 naturally (gymnax ``is_terminated``) before ``depth`` is safe from there on, and a state
 is tested for unsafety before its termination. ``admissible[a]`` is true iff some safe
-path starts with ``a``.
+path starts with ``a``. It is reduced from the leaves up (:func:`reduce_safe`): a node
+*has a safe continuation* when it is not unsafe and it ended, is a leaf, or has a child
+that does; ``admissible`` is that flag at level 1. Each node is read once, ``2·A**depth``
+operations in all. (Carrying each path's verdict down to its leaf instead, as
+:class:`Tree`'s per-leaf ``safe`` does, makes XLA fuse every level's flags into one kernel
+over the leaves that re-derives each leaf's ancestry: a fifth of the decision at depths
+10–14.)
 
 >>> import jax, jax.numpy as jnp
 >>> from jaxshield import make_env, Boxes
@@ -128,7 +134,7 @@ def _expand(env, params, state, unsafe: UnsafeSet | None, depth: int) -> Tree:
     frontier = jax.tree.map(lambda x: jnp.asarray(x)[None], state)  # [1, ...]
     alive = jnp.ones((1,), bool)
     failed = jnp.zeros((1,), bool)
-    levels_obs, levels_unsafe, levels_term, levels_alive = [], [], [], []
+    levels_obs, levels_unsafe, levels_term, levels_alive, levels_bad = [], [], [], [], []
     for _ in range(depth):
         # One loop iteration per action (successors; see the module doc): [A, F, ...].
         nxt, _, term, bad = successors(
@@ -137,24 +143,43 @@ def _expand(env, params, state, unsafe: UnsafeSet | None, depth: int) -> Tree:
         entered = alive & bad
         level = (nxt, obs, term, entered, failed | entered, alive & ~entered & ~term)
         frontier, obs, term, entered, failed, alive = jax.tree.map(flatten_actions, level)
+        levels_bad.append(flatten_actions(bad))
         levels_obs.append(obs)
         levels_unsafe.append(entered)
         levels_term.append(term)
         levels_alive.append(alive)
 
-    safe = ~failed
-    if depth == 0:
-        mask = jnp.ones((n_act,), bool)
-    else:
-        mask = jnp.any(safe.reshape(-1, n_act), axis=0)
     return Tree(
         obs=tuple(levels_obs),
         unsafe=tuple(levels_unsafe),
         terminated=tuple(levels_term),
         alive=tuple(levels_alive),
-        safe=safe,
-        admissible=mask,
+        safe=~failed,
+        admissible=reduce_safe(n_act, levels_bad, levels_term),
     )
+
+
+def reduce_safe(num_actions: int, unsafe: list, ended: list) -> jax.Array:
+    """``bool [A]``: which level-1 nodes have a safe continuation, from the leaves up.
+
+    ``unsafe[l-1]`` and ``ended[l-1]`` (``bool [A**l]``, in the tree's layout) say which
+    nodes of level ``l`` are unsafe and which end the episode, whatever came before
+    them. A node has a safe continuation when it is not unsafe and it ended, is a leaf
+    or has a child that has one; its children are ``b·A**l + i`` (``b`` the action), so
+    level ``l + 1`` viewed as ``[A, A**l]`` holds them in its columns. With no levels,
+    every action is admissible.
+
+    >>> unsafe = [jnp.array([False, False]), jnp.array([True, False, True, True])]
+    >>> ended = [jnp.array([False, True]), jnp.array([False, False, False, False])]
+    >>> reduce_safe(2, unsafe, ended).tolist()  # node 0: both children unsafe; 1 ended
+    [False, True]
+    """
+    if not unsafe:
+        return jnp.ones((num_actions,), bool)
+    ok = ~unsafe[-1]
+    for bad, end in zip(reversed(unsafe[:-1]), reversed(ended[:-1]), strict=True):
+        ok = ~bad & (end | jnp.any(ok.reshape(num_actions, -1), axis=0))
+    return ok
 
 
 def admissible(env, params, state, unsafe: UnsafeSet | None, depth: int) -> jax.Array:

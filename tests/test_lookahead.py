@@ -555,3 +555,44 @@ def test_bad_arguments_are_refused_before_tracing(fn, change, error, message):
     args = {"state": state, "unsafe": None, "depth": 3, **change}
     with pytest.raises(error, match=re.escape(message)):
         fn(ENV, PARAMS, args["state"], args["unsafe"], args["depth"])
+
+
+def _safe_continuation_by_paths(num_actions, unsafe, ended):
+    """Reference for ``reduce_safe``: enumerate every leaf path and test it forwards."""
+    depth = len(unsafe)
+    out = [False] * num_actions
+    for leaf in range(num_actions**depth):
+        ok = True
+        for level in range(1, depth + 1):
+            node = leaf % num_actions**level  # the ancestor at this level
+            if unsafe[level - 1][node]:
+                ok = False
+                break
+            if ended[level - 1][node]:
+                break
+        out[leaf % num_actions] |= ok
+    return out
+
+
+@pytest.mark.parametrize(("num_actions", "depth"), [(2, 1), (2, 4), (3, 3)])
+def test_reduce_safe_matches_every_path_tested_forwards(num_actions, depth):
+    rng = np.random.default_rng(depth)
+    for _ in range(40):
+        unsafe = [rng.random(num_actions**lv) < 0.35 for lv in range(1, depth + 1)]
+        ended = [rng.random(num_actions**lv) < 0.25 for lv in range(1, depth + 1)]
+        got = jaxshield.lookahead.reduce_safe(num_actions, [jnp.asarray(u) for u in unsafe],
+                                              [jnp.asarray(e) for e in ended])
+        assert got.tolist() == _safe_continuation_by_paths(num_actions, unsafe, ended)
+    assert jaxshield.lookahead.reduce_safe(3, [], []).tolist() == [True, True, True]
+
+
+def test_bench_targets_name_the_worst_depth():
+    from jaxshield.bench.lookahead import _targets
+
+    rows = [{"depth": 4, "ratio": 1.1, "batch_ratio": 1.4, "us_per_decision": 9.0},
+            {"depth": 14, "ratio": 1.25, "batch_ratio": 1.2, "us_per_decision": 340.0}]
+    got = _targets(rows)
+    assert got["worst_ratio"] == {"max": 1.2, "got": 1.25, "met": False}
+    assert got["worst_batch_ratio"] == {"max": 1.3, "got": 1.4, "met": False}
+    assert got["depth14_us"] == {"max": 350.0, "got": 340.0, "met": True}
+    assert "depth14_us" not in _targets(rows[:1])

@@ -161,15 +161,18 @@ def _compile_seconds(fn, *args) -> float:
 
 
 def _targets(rows) -> dict:
-    """The performance targets: depth 10 within 1.2x of its raw cost, depth 14 under 1 ms."""
-    by_depth = {r["depth"]: r for r in rows}
+    """The look-ahead's targets: within 1.2x of its raw cost unbatched and 1.3x for the
+    batch of roots at every depth measured, and depth 14 under 0.35 ms unbatched."""
     out = {}
-    if 10 in by_depth:
-        out["depth10_ratio"] = {"max": 1.2, "got": by_depth[10]["ratio"],
-                                "met": by_depth[10]["ratio"] <= 1.2}
+    if rows:
+        worst = max(r["ratio"] for r in rows)
+        out["worst_ratio"] = {"max": 1.2, "got": worst, "met": worst <= 1.2}
+        worst_batch = max(r["batch_ratio"] for r in rows)
+        out["worst_batch_ratio"] = {"max": 1.3, "got": worst_batch, "met": worst_batch <= 1.3}
+    by_depth = {r["depth"]: r for r in rows}
     if 14 in by_depth:
-        out["depth14_us"] = {"max": 1000.0, "got": by_depth[14]["us_per_decision"],
-                             "met": by_depth[14]["us_per_decision"] < 1000.0}
+        got = by_depth[14]["us_per_decision"]
+        out["depth14_us"] = {"max": 350.0, "got": got, "met": got < 350.0}
     return out
 
 
