@@ -135,15 +135,15 @@ def _expand(env, params, state, unsafe: UnsafeSet | None, depth: int) -> Tree:
     alive = jnp.ones((1,), bool)
     failed = jnp.zeros((1,), bool)
     levels_obs, levels_unsafe, levels_term, levels_alive, levels_bad = [], [], [], [], []
+    judge = functools.partial(is_unsafe_state, env, params, unsafe)
     for _ in range(depth):
         # One loop iteration per action (successors; see the module doc): [A, F, ...].
-        nxt, _, term, bad = successors(
-            env, params, frontier, judge=functools.partial(is_unsafe_state, env, params, unsafe))
+        nxt, _, term, bad = successors(env, params, frontier, judge=judge)
         obs = over_level(lambda s: observe(env, params, s))(nxt)
         entered = alive & bad
-        level = (nxt, obs, term, entered, failed | entered, alive & ~entered & ~term)
-        frontier, obs, term, entered, failed, alive = jax.tree.map(flatten_actions, level)
-        levels_bad.append(flatten_actions(bad))
+        level = (nxt, obs, term, bad, entered, failed | entered, alive & ~entered & ~term)
+        frontier, obs, term, bad, entered, failed, alive = jax.tree.map(flatten_actions, level)
+        levels_bad.append(bad)
         levels_obs.append(obs)
         levels_unsafe.append(entered)
         levels_term.append(term)
