@@ -27,10 +27,10 @@ SRC = textwrap.dedent("""
     assert lay.local_seeds.tolist() == [7, 1, 4, 9, 2]
     # Learning from the first decisions on: the per-decision TD loss exposes any
     # last-bit difference in the parameters at once, long before an action flips.
-    # Chunks of 200 divide the 600 decisions: one chunk program per device, not two.
     cfg = js.Config(preset="batched", shield="backtrack", depth=2, invalid_regions=1,
                     total_steps=600,
                     learning_starts=20)
+    chunk = 200  # divides the 600 decisions: one chunk program per device, not two
     seeds = [0, 3, 5]  # not a multiple of the device count
     # Record where the blocks of every call ran: one block per device.
     call, ran_on = placement.BlockPool.call, []
@@ -43,7 +43,7 @@ SRC = textwrap.dedent("""
     # memory, so by default one device builds them all).
     on_host = placement.BlockPool.on_host
     placement.BlockPool.on_host = property(lambda self: False)
-    _, four = js.run(cfg, seeds, progress=False, chunk_steps=200, keep_steps=True)
+    _, four = js.run(cfg, seeds, progress=False, chunk_steps=chunk, keep_steps=True)
     placement.BlockPool.call, placement.BlockPool.on_host = call, on_host
     assert ran_on and all(r == [{d} for d in jax.devices()] for r in ran_on), ran_on
     _, single = js.run(cfg, seeds, progress=False, devices=one, keep_steps=True)
@@ -54,7 +54,7 @@ SRC = textwrap.dedent("""
         assert four[k].shape == single[k].shape == (3, 600), (k, four[k].shape)
         assert np.array_equal(four[k], single[k]), k
 
-    # Killed after its first checkpoint (200 decisions) on 1 device, resumed on 4 (one
+    # Killed after its first checkpoint (one chunk) on 1 device, resumed on 4 (one
     # padding row, which restarts afresh): the same result.
     path = sys.argv[1]
     save = ckpt.save
@@ -63,11 +63,11 @@ SRC = textwrap.dedent("""
         raise KeyboardInterrupt
     ckpt.save = save_then_die
     try:
-        js.run(cfg, seeds, progress=False, chunk_steps=200, checkpoint=path, devices=one)
+        js.run(cfg, seeds, progress=False, chunk_steps=chunk, checkpoint=path, devices=one)
     except KeyboardInterrupt:
         pass
     ckpt.save = save
-    _, resumed = js.run(cfg, seeds, progress=False, chunk_steps=200, checkpoint=path,
+    _, resumed = js.run(cfg, seeds, progress=False, chunk_steps=chunk, checkpoint=path,
                         resume=True, keep_steps=True)
     for k in single:
         assert np.array_equal(resumed[k], single[k]), k
