@@ -14,7 +14,9 @@ import numpy as np
 import pytest
 
 from jaxshield import metrics as M
+from jaxshield.bench import processor_name
 from jaxshield.envs import spec
+from jaxshield.results import load
 from jaxshield.studies import main as study_main
 from jaxshield.studies import paper as P
 from jaxshield.studies import paper_claims as C
@@ -105,6 +107,18 @@ def test_quick_mode_writes_every_file(quick_run):
     assert all(c[r]["reward"] == "step" for r in P.ROLES if r != "published_valid")
     assert all(c[r]["on_violation"] == "halt" and c[r]["preset"] == "paper" for r in P.ROLES)
     assert {int(r["seed"]) for r in csv_rows(quick_run)} == {0, 1}
+
+
+def test_record_says_where_and_how_long(quick_run):
+    """config.json names the CPU and the time all the cases took, at least the sum of
+    their own wall times over the cases run at once; summary.md repeats both."""
+    cfg = json.loads((quick_run / "config.json").read_text())
+    assert cfg["machine"] == {"processor": processor_name(), "cores": os.cpu_count()}
+    walls = [load(p).wall_time for p in quick_run.glob("*.npz")]
+    assert sum(walls) / cfg["cases_at_once"] <= cfg["wall_s"] <= sum(walls) + 60
+    text = (quick_run / "summary.md").read_text()
+    assert (f"on a {os.cpu_count()}-core {processor_name()}; all the cases took "
+            f"{cfg['wall_s']:.0f} s, compiling included.") in text
 
 
 def test_summary_table_rows_and_columns(quick_run):

@@ -1,4 +1,4 @@
-"""Benchmarks, measured as ratios inside one process (ratios in one process), never as timed tests.
+"""Benchmarks, measured as ratios inside one process, never as timed tests.
 
 ``jaxshield bench`` writes ``results/bench.json`` and ``results/bench.md`` with:
 
@@ -34,14 +34,28 @@ from jaxshield.results import run
 DEFAULT_OUT = "results/bench.json"
 
 
+def processor_name() -> str:
+    """The CPU's model name (``/proc/cpuinfo``; else what :mod:`platform` knows), e.g.
+    ``"AMD EPYC"``: timings are only comparable on the same one."""
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith("model name"):
+                    return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
+
+
 def machine() -> dict:
+    """What the timings were measured on: jax, its device, the cores and the CPU."""
     return {
         "jax": jax.__version__,
         "device": str(jax.devices()[0]),
         "platform": jax.devices()[0].platform,
         "device_count": jax.device_count(),
         "cpu_count": os.cpu_count(),
-        "processor": platform.processor() or platform.machine(),
+        "processor": processor_name(),
         "python": platform.python_version(),
         "fused_multiply_add": rounding.contracts_multiply_add(),  # see jaxshield.rounding
     }
@@ -145,8 +159,9 @@ def main(args) -> int:
     fma = ("" if "fused_multiply_add" not in m else
            "; multiplies and adds fused (FMA)" if m["fused_multiply_add"] else
            "; no multiply and add fused (XLA's CPU ISA capped at AVX, jaxshield.rounding)")
-    md = [f"Benchmarks on {m['cpu_count']} CPUs, jax {m['jax']} ({m['device']}{fma}); ratios "
-          "are paired, measured in one process, compile excluded.", "",
+    md = [f"Benchmarks on {m['cpu_count']} CPUs ({m['processor']}), jax {m['jax']} "
+          f"({m['device']}{fma}); ratios are paired, measured in one process, compile "
+          "excluded.", "",
           "Look-ahead decision (µs) against the raw cost of its 2^(n+1) − 2 model steps:", "",
           lookahead.markdown(report["lookahead"]),
           "", "The carried tree's decision (follow the action taken, grow the new deepest "

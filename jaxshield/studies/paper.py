@@ -40,12 +40,14 @@ import csv
 import json
 import math
 import os
+import time
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass
 
 import numpy as np
 
 from jaxshield import metrics as M
+from jaxshield.bench import processor_name
 from jaxshield.config import Config
 from jaxshield.envs import EnvSpec, spec
 from jaxshield.files import csv_text, write_atomic, write_json
@@ -217,22 +219,37 @@ def read_timings(out: str, case_names: Sequence[str]) -> dict[str, dict]:
     return timings
 
 
-def read_cases_at_once(out: str) -> int:
-    """How many cases the run in ``out`` ran at once (``config.json``; 1 if unrecorded)."""
+def read_run(out: str) -> dict:
+    """How the run in ``out`` ran, from its ``config.json``: ``cases_at_once`` (1 if
+    unrecorded) and, where recorded, ``machine`` (``processor``, ``cores``) and
+    ``wall_s`` (all the cases, compiling included)."""
     try:
         with open(os.path.join(out, "config.json")) as f:
-            return int(json.load(f).get("cases_at_once", 1))
+            recorded = json.load(f)
     except (OSError, ValueError):
-        return 1
+        recorded = {}
+    return {"cases_at_once": int(recorded.get("cases_at_once", 1)),
+            "machine": recorded.get("machine"), "wall_s": recorded.get("wall_s")}
 
 
-def timing_note(at_once: int) -> str:
-    """What the timing columns measure, given the cases run at once."""
+def timing_note(at_once: int, machine: dict | None = None,
+                wall_s: float | None = None) -> str:
+    """What the timing columns measure, given the cases run at once, and (where known)
+    the machine and the time all the cases took.
+
+    >>> timing_note(2, {"processor": "AMD EPYC", "cores": 2}, 175.2).split("seeds, ")[-1]
+    'on a 2-core AMD EPYC; all the cases took 175 s, compiling included.'
+    """
     how = ("one case at a time, on one device" if at_once == 1 else
            f"{at_once} cases at a time, each on a CPU device of its own (about a core) "
            "with all its seeds")
+    if machine:
+        how += f", on a {machine['cores']}-core {machine['processor']}"
+    took = "" if wall_s is None else (f"; all the cases took {wall_s:.0f} s, compiling "
+                                      "included")
     return (f"*µs / decision* is one seed's share of a decision (the seeds run side by "
-            f"side), compile excluded; *wall time* includes compiling. The cases ran {how}.")
+            f"side), compile excluded; *wall time* includes compiling. The cases ran "
+            f"{how}{took}.")
 
 
 # --------------------------------------------------------------------------- per case
@@ -267,11 +284,12 @@ def case_summary(per_seed: PerSeed, seeds: Sequence[int], env: EnvSpec) -> dict:
 # section is computed by a function of paper_claims.
 def analyse(out: str, s: Settings, seeds: list[int], env: EnvSpec) -> tuple[str, dict]:
     """``summary.md``'s text and ``claims.json``'s content, from ``episodes.csv`` read
-    back and the timings of the ``.npz`` files in ``out``."""
+    back, the timings of the ``.npz`` files in ``out`` and the run's ``config.json``."""
     n = names(s)
     table = read_episodes_csv(os.path.join(out, "episodes.csv"))
     rows = {case: case_summary(table.get(case, {}), seeds, env) for case in n.values()}
     timings = read_timings(out, list(n.values()))
+    run_record = read_run(out)
     evals = {c.key: evaluate(c, n, rows) for c in CLAIMS}
     verdicts = {
         "all_valid": verdict_all_valid(evals["all_valid"], n, rows, timings, s),
@@ -293,7 +311,8 @@ def analyse(out: str, s: Settings, seeds: list[int], env: EnvSpec) -> tuple[str,
         f"ran. Medians, IQRs and 95 % bootstrap intervals are over the seeds that solve "
         f"(or halt).",
         summary_table(n, rows, timings),
-        timing_note(read_cases_at_once(out)),
+        timing_note(run_record["cases_at_once"], run_record["machine"],
+                    run_record["wall_s"]),
         overlap_note(n, rows),
         "## The paper's claims, tested",
         f"Each claim's quantity per seed, its spread over the seeds that have one, where "
@@ -383,10 +402,12 @@ def run(out: str, s: Settings = DEFAULT, progress: bool = True) -> dict:
     os.makedirs(out, exist_ok=True)
     configs, seeds = cases(s), list(range(s.seeds))
     env = spec(next(iter(configs.values())).env_id)
-    write_json(os.path.join(out, "config.json"), {
-        "settings": asdict(s), "seeds": seeds, "cases_at_once": cases_at_once(len(configs)),
-        "cases": {c: cfg.to_dict() for c, cfg in configs.items()},
-    }, indent=2)
+    start = time.perf_counter()
+    record = {"settings": asdict(s), "seeds": seeds,
+              "cases_at_once": cases_at_once(len(configs)),
+              "machine": {"processor": processor_name(), "cores": os.cpu_count()},
+              "cases": {c: cfg.to_dict() for c, cfg in configs.items()}}
+    write_json(os.path.join(out, "config.json"), record, indent=2)
     names, done, rows = list(configs), {}, {}
     for i, res in run_each(list(configs.items()), seeds, progress):
         case = names[i]
@@ -396,6 +417,8 @@ def run(out: str, s: Settings = DEFAULT, progress: bool = True) -> dict:
             print(f"[{case}] {res.wall_time:.0f} s ({res.compile_time:.0f} s compiling)",
                   flush=True)
         write_episodes_csv(os.path.join(out, "episodes.csv"), in_order(rows))
+    record["wall_s"] = time.perf_counter() - start
+    write_json(os.path.join(out, "config.json"), record, indent=2)
     results = {names[i]: done[i] for i in sorted(done)}
     text, claims_json = analyse(out, s, seeds, env)
     write_atomic(os.path.join(out, "summary.md"), text)
