@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 
 from jaxshield import Config, run
+from jaxshield.bench import processor_name
 from jaxshield.studies import STUDIES, main
 from jaxshield.studies.backtrack_timeline import backtrack_events, pick_episode, timeline_case
 from jaxshield.studies.tables import column, read_csv, select
@@ -48,6 +49,11 @@ def quick(name: str, tmp_path_factory) -> tuple[str, str]:
         return out, f.read()
 
 
+def names_machine(md: str) -> bool:
+    """The summary says which CPU its µs / decision were measured on."""
+    return f"on a {os.cpu_count()}-core {processor_name()}" in md
+
+
 def has(out: str, *names: str) -> None:
     for n in names:
         path = os.path.join(out, n)
@@ -62,6 +68,7 @@ def modes(tmp_path_factory):
 def test_compare_modes(modes):
     out, md = modes
     has(out, "compare_modes.png", "summary.md", "seeds.csv", "episodes.csv", "config.json")
+    assert names_machine(md)
     (table,) = tables(md)
     q = STUDIES["compare_modes"].quick
     assert [r["shield"] for r in table] == list(q.modes)
@@ -98,6 +105,7 @@ def test_bad_arguments_exit_2(capsys, tmp_path):
 def test_sweep_depth(tmp_path_factory):
     out, md = quick("sweep_depth", tmp_path_factory)
     has(out, "sweep_depth.png", "sweep_memory.png", "summary.md", "seeds.csv", "episodes.csv")
+    assert names_machine(md)
     depth, grid = tables(md)
     q = STUDIES["sweep_depth"].quick
     assert [int(r["depth n"]) for r in depth] == list(q.depths)
@@ -136,6 +144,7 @@ def test_many_regions(tmp_path_factory):
 def test_other_envs(tmp_path_factory):
     out, md = quick("other_envs", tmp_path_factory)
     has(out, "other_envs.png", "summary.md", "seeds.csv", "episodes.csv")
+    assert names_machine(md)
     (table,) = tables(md)
     q = STUDIES["other_envs"].quick
     assert [(r["environment"], r["shield"]) for r in table] == [

@@ -47,6 +47,11 @@ def processor_name() -> str:
     return platform.processor() or platform.machine()
 
 
+def machine_words() -> str:
+    """This machine in words, for a record's text, e.g. ``"a 2-core AMD EPYC"``."""
+    return f"a {os.cpu_count()}-core {processor_name()}"
+
+
 def machine() -> dict:
     """What the timings were measured on: jax, its device, the cores and the CPU."""
     return {

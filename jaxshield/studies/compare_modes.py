@@ -19,6 +19,7 @@ import numpy as np
 from matplotlib.ticker import PercentFormatter
 
 from jaxshield import metrics as M
+from jaxshield.bench import machine_words
 from jaxshield.envs import EnvSpec, spec
 from jaxshield.files import write_atomic
 from jaxshield.lookahead import tree_steps
@@ -146,7 +147,7 @@ def summary(agg: dict[str, dict], s: Settings, env: EnvSpec) -> str:
         f"(a violation ends its episode only). Solved = the paper's rule (a score ≥ "
         f"{rule.score:g} {times_word(rule.times)}), episode number over the seeds that "
         f"solve. µs / decision = 1 / `Results.steps_per_second`, all seeds vmapped, compile "
-        f"excluded, on this machine.\n\n"
+        f"excluded, on {machine_words()}.\n\n"
         f"Steps lost. *Undone by backtracks*: Σ over finished episodes of `length − score`, "
         f"the real steps taken that are not part of the surviving trajectory. *Lost to "
         f"resets*: Σ of the score (the surviving trajectory) of the episodes that a dead-end "

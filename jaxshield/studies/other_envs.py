@@ -16,6 +16,7 @@ import math
 import os
 from dataclasses import dataclass
 
+from jaxshield.bench import machine_words
 from jaxshield.files import write_atomic
 from jaxshield.studies import figures
 from jaxshield.studies.cases import (
@@ -115,8 +116,8 @@ def summary(rows: list[dict], agg: dict[tuple[str, str], dict], s: Settings) -> 
         f"look-ahead depth {s.depth}, `on_violation=\"end_episode\"`. Learning need not "
         f"succeed here: the point is the guarantee (no violation with `reset`/`backtrack`, "
         f"since the model is exact) and its cost. µs / decision = 1 / "
-        f"`Results.steps_per_second` (all seeds vmapped, compile excluded, on this "
-        f"machine). {EVENTS_NOTE}\n\n"
+        f"`Results.steps_per_second` (all seeds vmapped, compile excluded, on "
+        f"{machine_words()}). {EVENTS_NOTE}\n\n"
         + table(rows, agg) + "\n\n" + "\n".join(findings(agg, s))
         + "\n\n![envs](other_envs.png)\n"
     )

@@ -18,6 +18,7 @@ from dataclasses import dataclass
 import numpy as np
 from matplotlib.ticker import PercentFormatter
 
+from jaxshield.bench import machine_words
 from jaxshield.envs import EnvSpec, spec
 from jaxshield.files import write_atomic
 from jaxshield.lookahead import tree_steps
@@ -137,8 +138,8 @@ def summary(by_depth: dict[int, dict], by_cell: dict[tuple[int, int], dict], s: 
         f"seed, `on_violation=\"end_episode\"`. Depth 0 means the shield is on but looks "
         f"nowhere: every action is admissible, so it never meets a dead end. µs / decision "
         f"= 1 / `Results.steps_per_second` (one whole training decision, DQN step included, "
-        f"all seeds vmapped, compile excluded, on this machine); a look-ahead of depth n "
-        f"costs 2^(n+1) − 2 model steps. {EVENTS_NOTE}\n\n"
+        f"all seeds vmapped, compile excluded, on {machine_words()}); a look-ahead of "
+        f"depth n costs 2^(n+1) − 2 model steps. {EVENTS_NOTE}\n\n"
         f"## Depth (memory 32, thresh 2)\n\n{depth_table(by_depth, env)}\n\n"
         f"From n = {n0:.0f} to n = {n1:.0f} the cost grows ×{ratio:.1f} "
         f"(the tree alone: ×{tree:.0f}); at small n the DQN's own work dominates. "
