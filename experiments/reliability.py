@@ -32,6 +32,7 @@ import numpy as np
 import jaxshield as js
 from jaxshield import checkpoint as ckpt
 from jaxshield.args import Parser, positive_int
+from jaxshield.bench import processor_name
 from jaxshield.checkpoint import read_saved
 from jaxshield.files import read_npz, write_atomic, write_json
 from jaxshield.results import seed_keys
@@ -329,7 +330,7 @@ def main(argv: list[str] | None = None) -> int:
             print(f"{check}: {report[f'{check}_seconds']:.0f} s", flush=True)
     finally:
         shutil.rmtree(cache, ignore_errors=True)
-    report["machine"] = f"{os.cpu_count()} CPUs, jax {jax.__version__}"
+    report["machine"] = f"{os.cpu_count()} CPUs ({processor_name()}), jax {jax.__version__}"
     os.makedirs(args.out, exist_ok=True)
     write_json(saved, report, indent=1)
     write_atomic(os.path.join(args.out, "summary.md"), _markdown(report))
