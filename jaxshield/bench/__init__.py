@@ -47,9 +47,15 @@ def processor_name() -> str:
     return platform.processor() or platform.machine()
 
 
-def machine_words() -> str:
-    """This machine in words, for a record's text, e.g. ``"a 2-core AMD EPYC"``."""
-    return f"a {os.cpu_count()}-core {processor_name()}"
+def machine_words(cores: int | None = None, processor: str | None = None) -> str:
+    """A machine in words, for a record's text, e.g. ``"a 2-core AMD EPYC"``; this one
+    (:func:`processor_name`, ``os.cpu_count()``) for what is not given.
+
+    >>> machine_words(2, "AMD EPYC")
+    'a 2-core AMD EPYC'
+    """
+    cores = os.cpu_count() if cores is None else cores
+    return f"a {cores}-core {processor_name() if processor is None else processor}"
 
 
 def machine() -> dict:

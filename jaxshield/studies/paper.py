@@ -47,7 +47,7 @@ from dataclasses import asdict, dataclass
 import numpy as np
 
 from jaxshield import metrics as M
-from jaxshield.bench import processor_name
+from jaxshield.bench import machine_words, processor_name
 from jaxshield.config import Config
 from jaxshield.envs import EnvSpec, spec
 from jaxshield.files import csv_text, write_atomic, write_json
@@ -244,7 +244,7 @@ def timing_note(at_once: int, machine: dict | None = None,
            f"{at_once} cases at a time, each on a CPU device of its own (about a core) "
            "with all its seeds")
     if machine:
-        how += f", on a {machine['cores']}-core {machine['processor']}"
+        how += f", on {machine_words(machine['cores'], machine['processor'])}"
     took = "" if wall_s is None else (f"; all the cases took {wall_s:.0f} s, compiling "
                                       "included")
     return (f"*µs / decision* is one seed's share of a decision (the seeds run side by "
