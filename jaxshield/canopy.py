@@ -49,18 +49,22 @@ Array(True, dtype=bool)
 
 from __future__ import annotations
 
-import functools
 from typing import Any
 
 import jax
 import jax.numpy as jnp
 from flax import struct
 
-from jaxshield.envs import flatten_actions, is_unsafe_state, num_actions, successors
+from jaxshield.envs import flatten_actions, num_actions, successors, unsafe_judge
 from jaxshield.safety import UnsafeSet
 
 # Bits per path: the deepest look-ahead a canopy can carry.
 MAX_DEPTH = 32
+
+# A level of at most this many new states is stepped with its actions written out
+# (:func:`jaxshield.envs.successors`' ``inline``): for small levels the loop over the
+# actions costs more than the steps, and a few recomputed ancestors cost little.
+INLINE_STATES = 1024
 
 # ``renew``'s ways forward for one seed.
 KEEP, FOLLOW, REPLANT = 0, 1, 2
@@ -82,16 +86,28 @@ def seedling(state) -> Canopy:
                   ended=zero)
 
 
-def grow(env, params, canopy: Canopy, unsafe: UnsafeSet | None, level: int) -> Canopy:
+def inline_level(states: int) -> bool:
+    """Whether a level of ``states`` new states steps its actions written out
+    (:data:`INLINE_STATES`)."""
+    return states <= INLINE_STATES
+
+
+def grow(env, params, canopy: Canopy, unsafe: UnsafeSet | None, level: int,
+         inline: bool | None = None) -> Canopy:
     """Step every leaf with every action: the canopy one level deeper (``level``, static).
 
     ``[L] -> [A·L]`` leaves; bit ``level − 1`` marks the new states that are unsafe or
     end the episode. The children come from :func:`jaxshield.envs.successors`, as in
-    :func:`jaxshield.lookahead.expand` (whose module doc says why it is a loop).
+    :func:`jaxshield.lookahead.expand` (whose module doc says why it is a loop);
+    ``inline`` (static) writes its actions out, by default for a small level
+    (:func:`inline_level`). The carried tree's one new level is always written out:
+    nothing in its program steps it again.
     """
     bit, zero = jnp.uint32(1 << (level - 1)), jnp.uint32(0)
+    if inline is None:
+        inline = inline_level(num_actions(env) * canopy.unsafe.shape[0])
     nxt, _, term, bad = successors(env, params, canopy.state,  # [A, L, ...]
-                                   judge=functools.partial(is_unsafe_state, env, params, unsafe))
+                                   judge=unsafe_judge(env, params, unsafe), inline=inline)
     return Canopy(
         state=jax.tree.map(flatten_actions, nxt),
         unsafe=flatten_actions(canopy.unsafe | jnp.where(bad, bit, zero)),
@@ -145,7 +161,7 @@ def plant_by_paths(env, params, state, unsafe: UnsafeSet | None, depth: int) -> 
     start = seedling(state)
     start = jax.tree.map(lambda x: jnp.repeat(x, n_act**depth, axis=0), start)
 
-    judge = functools.partial(is_unsafe_state, env, params, unsafe)
+    judge = unsafe_judge(env, params, unsafe)
 
     def level(i, canopy):  # i = l - 1
         i = jnp.asarray(i, jnp.uint32)
@@ -241,7 +257,7 @@ def _renewal(env, params, depth: int):
     def renewal(unsafe, canopy, root, action, how):
         base = jax.lax.cond(how == REPLANT, lambda: shorter(root, unsafe),
                             lambda: follow(canopy, action, n_act))
-        grown = grow(env, params, base, unsafe, depth)
+        grown = grow(env, params, base, unsafe, depth, inline=True)
         return jax.tree.map(lambda old, new: jnp.where(how == KEEP, old, new), canopy, grown)
 
     @renewal.def_vmap
@@ -263,7 +279,7 @@ def _renewal(env, params, depth: int):
 
         # As many groups of ``few`` rows as some seed needs: none on most decisions.
         base = jax.lax.fori_loop(0, -(-jnp.sum(replant) // few), replant_group, followed)
-        grown = jax.vmap(lambda c, u: grow(env, params, c, u, depth))(base, unsafe)
+        grown = jax.vmap(lambda c, u: grow(env, params, c, u, depth, inline=True))(base, unsafe)
         out = rows_where(how == KEEP, canopy, grown)
         return out, jax.tree.map(lambda _: True, out)
 

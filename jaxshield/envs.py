@@ -98,41 +98,58 @@ def model_step(env, params, state, action: jax.Array):
     return next_state, jnp.asarray(reward, jnp.float32), env.is_terminated(next_state, params)
 
 
-def successors(env, params, states, judge=None):
+def successors(env, params, states, judge=None, inline: bool = False):
     """Every action from every state: ``states [F, ...] -> (next [A, F, ...], reward [A,
     F], terminated [A, F])``, child ``a`` of state ``i`` at ``[a, i]``.
 
-    ``judge`` (optional): a function of one child state (e.g. its unsafe test), computed
-    in the same loop iteration as the step and returned as a fourth output ``[A, F,
-    ...]``. The look-ahead tests every node this way: computed after the loop, XLA's CPU
-    fusion would merge the tests of all levels into one kernel over the leaves, which
-    tests every leaf's whole ancestry again (a leaf at depth 14 its 14 ancestors).
+    ``judge`` (optional): a function of the children of one action (``[F, ...] -> [F,
+    ...]``, e.g. their unsafe tests), computed in the same loop iteration as the step
+    and returned as a fourth output ``[A, F, ...]``. The look-ahead tests every node
+    this way: computed after the loop, XLA's CPU fusion would merge the tests of all
+    levels into one kernel over the leaves, which tests every leaf's whole ancestry
+    again (a leaf at depth 14 its 14 ancestors).
 
     The one way this package steps a state, for the look-ahead's levels and the real
     environment of a shielded run alike (with no look-ahead, ``shield="none"`` steps
-    with :func:`model_step` alone): a ``lax.map`` over the actions of one vectorised
-    :func:`model_step` of all the states. Two layouts of the same step can round
-    differently (XLA rewrites and fuses by layout; with multiply-adds fused, a plain
-    ``vmap`` of the step and this loop differed in about one state in five). Stepping
-    every state the same way makes, within one compiled program, the state the real
-    environment reaches the state the shield checked, and a tree grown from a child the
-    same as its parent's subtree, bit for bit. :mod:`jaxshield.rounding` keeps the CPU
-    from fusing multiplies and adds, so a seed's row rounds the same whatever the
-    number of seeds beside it; beyond that XLA promises nothing across programs.
+    with :func:`model_step` alone): one vectorised :func:`model_step` of all the states
+    per action, in a ``lax.map`` over the actions, or with ``inline`` (static) written
+    out, one step per action, stacked. Written out, the steps share what does not depend
+    on the action (CartPole's ``cos θ`` and ``sin θ``, computed once per state) and
+    cost no loop, but XLA may fuse them into what reads them: for a small frontier, or
+    for a level nothing in the same program steps again. The loop makes XLA store the
+    level before anything reads it (see :mod:`jaxshield.lookahead`).
+
+    Both forms compute each child with the same operations, and with multiplies and adds
+    never fused (:mod:`jaxshield.rounding`) they round alike, bit for bit. That is what
+    the package relies on: within one compiled program the state the real environment
+    reaches is the state the shield checked, and a tree grown from a child is its
+    parent's subtree. (With multiply-adds fused, two layouts of the same step rounded
+    differently in about one state in five: XLA fuses by layout. Beyond that XLA
+    promises nothing across programs.)
     """
     def under(action):
         nxt, reward, term = jax.vmap(lambda s: model_step(env, params, s, action))(states)
         if judge is None:
             return nxt, reward, term
-        return nxt, reward, term, jax.vmap(judge)(nxt)
+        return nxt, reward, term, judge(nxt)
 
-    return jax.lax.map(under, jnp.arange(num_actions(env)))
+    if inline:
+        children = [under(jnp.int32(a)) for a in range(num_actions(env))]
+        return jax.tree.map(lambda *xs: jnp.stack(xs), *children)
+    return jax.lax.map(under, jnp.arange(num_actions(env), dtype=jnp.int32))
 
 
 def is_unsafe_state(env, params, unsafe: UnsafeSet | None, state) -> jax.Array:
     """``bool []``: ``state``'s observation lies in ``unsafe`` (the look-ahead's test of a
-    node, a :func:`successors` ``judge`` once ``env``, ``params`` and ``unsafe`` are bound)."""
+    node; vmapped over states, a :func:`successors` ``judge`` once ``env``, ``params`` and
+    ``unsafe`` are bound: :func:`unsafe_judge`)."""
     return is_unsafe(unsafe, observe(env, params, state))
+
+
+def unsafe_judge(env, params, unsafe: UnsafeSet | None):
+    """The :func:`successors` ``judge`` that tests states ``[F, ...] -> bool [F]`` for
+    ``unsafe``."""
+    return jax.vmap(functools.partial(is_unsafe_state, env, params, unsafe))
 
 
 def flatten_actions(x: jax.Array) -> jax.Array:

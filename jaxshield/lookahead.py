@@ -8,7 +8,7 @@ first action is ``i % A`` and its ancestor at level ``j`` is ``i % A**j``: movin
 between levels needs a broadcast, never a gather. The whole tree costs
 ``A + A² + … + A**depth`` model steps (``2**(depth+1) - 2`` for CartPole).
 
-The ``A`` children of a level come from a ``lax.map`` over the actions (each one
+The ``A`` children of a large level come from a ``lax.map`` over the actions (each one
 vectorised step of the whole frontier; :func:`jaxshield.envs.successors`, the one way
 the package steps a state, the real environment included), not from a ``vmap``: the
 loop makes XLA store every level before the next one reads it. With a ``vmap``, XLA's
@@ -18,7 +18,15 @@ the raw cost of the steps at depth 10–14. (``lax.optimization_barrier`` does n
 the CPU pipeline drops it before fusion.) For the same reason each node's unsafe test
 runs inside its level's loop (``successors``' ``judge``): tested after the loops, the
 tests of every level were fused into one kernel over the leaves that tested each
-leaf's whole ancestry again, more than half the decision's time at depth 14.
+leaf's whole ancestry again, more than half the decision's time at depth 14. A small
+level (at most :data:`jaxshield.canopy.INLINE_STATES` new states) costs less than its
+loop, so its actions are written out (``successors``' ``inline``; the same bits): the
+few ancestors recomputed there cost little.
+
+Under ``vmap`` over roots, :func:`admissible` grows the roots' trees as one tree
+(:func:`admissible_of_roots`, its batching rule): level ``l`` holds the ``R·A**l``
+nodes of all the roots, so each level is one step of the whole batch, instead of a loop
+per root whose output XLA then transposes to the roots' rows.
 
 A path is *safe* when none of its states ``s_1 … s_depth`` is unsafe; a path that ends
 naturally (gymnax ``is_terminated``) before ``depth`` is safe from there on, and a state
@@ -50,8 +58,15 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
-from jaxshield.canopy import canopy_bytes
-from jaxshield.envs import flatten_actions, is_unsafe_state, num_actions, observe, successors
+from jaxshield.canopy import canopy_bytes, inline_level, with_rows
+from jaxshield.envs import (
+    flatten_actions,
+    is_unsafe_state,
+    num_actions,
+    observe,
+    successors,
+    unsafe_judge,
+)
 from jaxshield.safety import Boxes, NonFinite, Predicate, Union, UnsafeSet
 
 
@@ -135,10 +150,11 @@ def _expand(env, params, state, unsafe: UnsafeSet | None, depth: int) -> Tree:
     alive = jnp.ones((1,), bool)
     failed = jnp.zeros((1,), bool)
     levels_obs, levels_unsafe, levels_term, levels_alive, levels_bad = [], [], [], [], []
-    judge = functools.partial(is_unsafe_state, env, params, unsafe)
-    for _ in range(depth):
+    judge = unsafe_judge(env, params, unsafe)
+    for level in range(1, depth + 1):
         # One loop iteration per action (successors; see the module doc): [A, F, ...].
-        nxt, _, term, bad = successors(env, params, frontier, judge=judge)
+        nxt, _, term, bad = successors(env, params, frontier, judge=judge,
+                                       inline=inline_level(n_act**level))
         obs = over_level(lambda s: observe(env, params, s))(nxt)
         entered = alive & bad
         level = (nxt, obs, term, bad, entered, failed | entered, alive & ~entered & ~term)
@@ -198,7 +214,78 @@ def admissible(env, params, state, unsafe: UnsafeSet | None, depth: int) -> jax.
 
 @functools.partial(jax.jit, static_argnums=(0, 4))
 def _admissible(env, params, state, unsafe: UnsafeSet | None, depth: int) -> jax.Array:
-    return _expand(env, params, state, unsafe, depth).admissible
+    return _admissible_over_roots(env, depth)(params, state, unsafe)
+
+
+@functools.cache
+def _admissible_over_roots(env, depth: int):
+    """:func:`admissible` as a ``custom_vmap``: over a batch of roots, their trees share
+    every level (:func:`admissible_of_roots`) instead of each level's loop running per
+    root with its output transposed to the root's rows."""
+
+    @jax.custom_batching.custom_vmap
+    def one_root(params, state, unsafe):
+        return _expand(env, params, state, unsafe, depth).admissible
+
+    @one_root.def_vmap
+    def _batched(roots, in_batched, params, state, unsafe):
+        params_batched, _, unsafe_batched = in_batched
+        if any(jax.tree.leaves(params_batched)):
+            out = jax.vmap(lambda p, s, u: _expand(env, p, s, u, depth).admissible,
+                           in_axes=tuple(_axes(b) for b in in_batched))(params, state, unsafe)
+            return out, True
+        per_root = any(jax.tree.leaves(unsafe_batched))
+        (state,) = with_rows(roots, (state,), in_batched[1:2])
+        if per_root:
+            (unsafe,) = with_rows(roots, (unsafe,), (unsafe_batched,))
+        return admissible_of_roots(env, params, state, unsafe, depth, per_root), True
+
+    return one_root
+
+
+def _axes(batched):
+    return jax.tree.map(lambda b: 0 if b else None, batched)
+
+
+def admissible_of_roots(env, params, roots, unsafe: UnsafeSet | None, depth: int,
+                        per_root: bool = False) -> jax.Array:
+    """``bool [R, A]``: :func:`admissible` of ``R`` roots (``[R, ...]``) at once.
+
+    The roots' trees are grown as one: level ``l`` holds the ``R·A**l`` nodes of all the
+    roots, node ``i`` of root ``r`` at ``i·R + r``, and each level is one
+    :func:`jaxshield.envs.successors` of the whole frontier. ``unsafe`` is shared, or
+    with ``per_root`` one set per root (leaves ``[R, ...]``). Bit for bit the masks of
+    ``vmap(admissible)``; the batching rule of :func:`admissible` calls this.
+
+    >>> import jax
+    >>> from jaxshield import make_env
+    >>> env, params = make_env("CartPole-v1")
+    >>> keys = jax.random.split(jax.random.key(0), 3)
+    >>> roots = jax.vmap(lambda k: env.reset_env(k, params)[1])(keys)
+    >>> admissible_of_roots(env, params, roots, None, depth=4).shape
+    (3, 2)
+    """
+    n_act = num_actions(env)
+    n_roots = jax.tree.leaves(roots)[0].shape[0]
+    if per_root:
+        test = jax.vmap(jax.vmap(functools.partial(is_unsafe_state, env, params),
+                                 in_axes=(None, 0)), in_axes=(0, 1), out_axes=1)
+
+        def judge(states):  # [A**l·R, ...]: root r's nodes at r, R + r, …
+            rows = jax.tree.map(lambda x: x.reshape(-1, n_roots, *x.shape[1:]), states)
+            return test(unsafe, rows).reshape(-1)
+    else:
+        judge = unsafe_judge(env, params, unsafe)
+    frontier, bads, ends = roots, [], []
+    for level in range(1, depth + 1):
+        nxt, _, end, bad = successors(env, params, frontier, judge=judge,
+                                      inline=inline_level(n_roots * n_act**level))
+        frontier = jax.tree.map(flatten_actions, nxt)
+        bads.append(flatten_actions(bad))
+        ends.append(flatten_actions(end))
+    if not bads:
+        return jnp.ones((n_roots, n_act), bool)
+    return reduce_safe(n_act, bads, ends).reshape(n_act, n_roots).T
 
 
 def leaf_actions(num_actions: int, depth: int) -> jax.Array:

@@ -169,3 +169,40 @@ def test_invalid_observation_with_nonfinite_set():
     obs = jnp.array([0.1, -0.2, jnp.inf, 0.4])
     seen = invalid_observation(obs, NonFinite(), 0)
     assert np.isnan(seen[0]) and np.isinf(seen[2]) and seen[1] == obs[1]
+
+
+@pytest.mark.parametrize("env_id", sorted(SPECS))
+@pytest.mark.parametrize("n", [1, 9, 3000])
+def test_successors_written_out_or_looped_are_the_same_steps(env_id, n):
+    """Both forms of ``successors`` give, bit for bit, the same children, rewards, ends
+    and unsafe tests, and those are each state's own gymnax step (checked one state and
+    action at a time, to float rounding: that is another program)."""
+    from jaxshield.envs import successors, unsafe_judge
+
+    env, params = make_env(env_id)
+    key_states, key_boxes = jax.random.split(jax.random.key(n))
+    states = spec(env_id).sample_states(env, params, key_states, n)
+    boxes = jaxshield.random_boxes(key_boxes, 3, *spec(env_id).regions.arrays())
+    judge = unsafe_judge(env, params, boxes)
+    both = jax.jit(lambda s: (successors(env, params, s, judge=judge),
+                              successors(env, params, s, judge=judge, inline=True)))
+    looped, written = both(states)
+    for a, b in zip(jax.tree.leaves(looped), jax.tree.leaves(written), strict=True):
+        assert a.shape[:2] == (num_actions(env), n)
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+    one = jax.jit(lambda s, a: model_step(env, params, s, a))
+    nxt, reward, term, bad = looped
+    at = lambda tree, *index: jax.tree.map(lambda x: x[index], tree)  # noqa: E731
+    for i in np.random.default_rng(n).choice(n, size=min(n, 5), replace=False):
+        for a in range(num_actions(env)):
+            want_state, want_reward, want_term = one(at(states, i), jnp.int32(a))
+            child = at(nxt, a, i)
+            for got, want in zip(jax.tree.leaves(child), jax.tree.leaves(want_state),
+                                 strict=True):
+                np.testing.assert_allclose(np.asarray(got), np.asarray(want), rtol=1e-6,
+                                           atol=1e-6)
+            assert float(reward[a, i]) == pytest.approx(float(want_reward))
+            assert bool(term[a, i]) == bool(want_term)
+            # The unsafe test of that very child.
+            assert bool(bad[a, i]) == bool(jaxshield.is_unsafe(boxes, observe(env, params, child)))

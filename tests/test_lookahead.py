@@ -210,6 +210,11 @@ def test_admissible_matches_brute_force(depth, n_roots):
         ]
     )
     assert got.shape == (n_roots, 2)
+    # The roots at once (the batching rule: one tree for all the roots, its small levels
+    # written out and its large ones looped) give the same masks.
+    at_once = jax.jit(jax.vmap(
+        lambda s, lo, hi: admissible(ENV, PARAMS, s, Boxes(low=lo, high=hi), depth)))
+    np.testing.assert_array_equal(np.asarray(at_once(states, low, high)), got)
 
     bf = BruteForce()
     compared, skipped, ended_early_roots, end_decides = [], 0, 0, 0
@@ -388,9 +393,9 @@ def test_jit_and_no_jit_agree():
         assert eager.tolist() == _single(ENV, PARAMS, s, u, depth).tolist()
 
 
-def test_vmap_over_roots_and_boxes_equals_a_loop():
+@pytest.mark.parametrize("depth", [3, 7])
+def test_vmap_over_roots_and_boxes_equals_a_loop(depth):
     rng = np.random.default_rng(4)
-    depth = 3
     roots, low, high = _random_cases(rng, 32, depth)
     states = _states(roots)
     boxes = Boxes(low=jnp.asarray(low), high=jnp.asarray(high))  # [32, K, 4]
