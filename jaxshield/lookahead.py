@@ -219,21 +219,22 @@ def _admissible(env, params, state, unsafe: UnsafeSet | None, depth: int) -> jax
 
 @functools.cache
 def _admissible_over_roots(env, depth: int):
-    """:func:`admissible` as a ``custom_vmap``: over a batch of roots, their trees share
-    every level (:func:`admissible_of_roots`) instead of each level's loop running per
+    """:func:`admissible` as a ``custom_vmap``: over a batch of roots, their trees are
+    grown as one (:func:`admissible_of_roots`) instead of each level's loop running per
     root with its output transposed to the root's rows."""
 
-    @jax.custom_batching.custom_vmap
-    def one_root(params, state, unsafe):
-        return _expand(env, params, state, unsafe, depth).admissible
+    def of_one(params, state, unsafe):
+        root = jax.tree.map(lambda x: jnp.asarray(x)[None], state)
+        return admissible_of_roots(env, params, root, unsafe, depth)[0]
+
+    one_root = jax.custom_batching.custom_vmap(of_one)
 
     @one_root.def_vmap
     def _batched(roots, in_batched, params, state, unsafe):
         params_batched, _, unsafe_batched = in_batched
-        if any(jax.tree.leaves(params_batched)):
-            out = jax.vmap(lambda p, s, u: _expand(env, p, s, u, depth).admissible,
-                           in_axes=tuple(_axes(b) for b in in_batched))(params, state, unsafe)
-            return out, True
+        if any(jax.tree.leaves(params_batched)):  # one tree per root, as vmap makes it
+            axes = tuple(jax.tree.map(lambda b: 0 if b else None, b) for b in in_batched)
+            return jax.vmap(of_one, in_axes=axes)(params, state, unsafe), True
         per_root = any(jax.tree.leaves(unsafe_batched))
         (state,) = with_rows(roots, (state,), in_batched[1:2])
         if per_root:
@@ -241,10 +242,6 @@ def _admissible_over_roots(env, depth: int):
         return admissible_of_roots(env, params, state, unsafe, depth, per_root), True
 
     return one_root
-
-
-def _axes(batched):
-    return jax.tree.map(lambda b: 0 if b else None, batched)
 
 
 def admissible_of_roots(env, params, roots, unsafe: UnsafeSet | None, depth: int,
