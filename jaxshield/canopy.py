@@ -61,11 +61,6 @@ from jaxshield.safety import UnsafeSet
 # Bits per path: the deepest look-ahead a canopy can carry.
 MAX_DEPTH = 32
 
-# A level of at most this many new states is stepped with its actions written out
-# (:func:`jaxshield.envs.successors`' ``inline``): for small levels the loop over the
-# actions costs more than the steps, and a few recomputed ancestors cost little.
-INLINE_STATES = 1024
-
 # ``renew``'s ways forward for one seed.
 KEEP, FOLLOW, REPLANT = 0, 1, 2
 
@@ -86,26 +81,19 @@ def seedling(state) -> Canopy:
                   ended=zero)
 
 
-def inline_level(states: int) -> bool:
-    """Whether a level of ``states`` new states steps its actions written out
-    (:data:`INLINE_STATES`)."""
-    return states <= INLINE_STATES
-
-
 def grow(env, params, canopy: Canopy, unsafe: UnsafeSet | None, level: int,
-         inline: bool | None = None) -> Canopy:
+         inline: bool = False) -> Canopy:
     """Step every leaf with every action: the canopy one level deeper (``level``, static).
 
     ``[L] -> [A·L]`` leaves; bit ``level − 1`` marks the new states that are unsafe or
     end the episode. The children come from :func:`jaxshield.envs.successors`, as in
     :func:`jaxshield.lookahead.expand` (whose module doc says why it is a loop);
-    ``inline`` (static) writes its actions out, by default for a small level
-    (:func:`inline_level`). The carried tree's one new level is always written out:
-    nothing in its program steps it again.
+    ``inline`` (static) writes its actions out. The carried tree's one new level is
+    written out (:func:`renew`): nothing in its program steps it again. A planted
+    canopy's levels are not, even small ones: each level's bits are OR-ed into the
+    last, and written out XLA would fuse that chain, recomputing every ancestor.
     """
     bit, zero = jnp.uint32(1 << (level - 1)), jnp.uint32(0)
-    if inline is None:
-        inline = inline_level(num_actions(env) * canopy.unsafe.shape[0])
     nxt, _, term, bad = successors(env, params, canopy.state,  # [A, L, ...]
                                    judge=unsafe_judge(env, params, unsafe), inline=inline)
     return Canopy(

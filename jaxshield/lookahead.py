@@ -19,7 +19,7 @@ the CPU pipeline drops it before fusion.) For the same reason each node's unsafe
 runs inside its level's loop (``successors``' ``judge``): tested after the loops, the
 tests of every level were fused into one kernel over the leaves that tested each
 leaf's whole ancestry again, more than half the decision's time at depth 14. A small
-level (at most :data:`jaxshield.canopy.INLINE_STATES` new states) costs less than its
+level (at most :data:`INLINE_STATES` new states) costs less than its
 loop, so its actions are written out (``successors``' ``inline``; the same bits): the
 few ancestors recomputed there cost little.
 
@@ -58,7 +58,7 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
-from jaxshield.canopy import canopy_bytes, inline_level, with_rows
+from jaxshield.canopy import canopy_bytes, with_rows
 from jaxshield.envs import (
     flatten_actions,
     is_unsafe_state,
@@ -68,6 +68,15 @@ from jaxshield.envs import (
     unsafe_judge,
 )
 from jaxshield.safety import Boxes, NonFinite, Predicate, Union, UnsafeSet
+
+# A level of at most this many new states steps its actions written out
+# (:func:`jaxshield.envs.successors`' ``inline``; module doc).
+INLINE_STATES = 1024
+
+
+def inline_level(states: int) -> bool:
+    """Whether a level of ``states`` new states steps its actions written out."""
+    return states <= INLINE_STATES
 
 
 @struct.dataclass
@@ -152,7 +161,7 @@ def _expand(env, params, state, unsafe: UnsafeSet | None, depth: int) -> Tree:
     levels_obs, levels_unsafe, levels_term, levels_alive, levels_bad = [], [], [], [], []
     judge = unsafe_judge(env, params, unsafe)
     for level in range(1, depth + 1):
-        # One loop iteration per action (successors; see the module doc): [A, F, ...].
+        # One step per action, looped or (a small level) written out: [A, F, ...].
         nxt, _, term, bad = successors(env, params, frontier, judge=judge,
                                        inline=inline_level(n_act**level))
         obs = over_level(lambda s: observe(env, params, s))(nxt)
@@ -203,10 +212,10 @@ def admissible(env, params, state, unsafe: UnsafeSet | None, depth: int) -> jax.
 
     A pure function of traced ``state``/``unsafe`` with static ``env``/``depth``, jitted
     inside: an eager call compiles once per depth (fast from the second call on), and
-    under ``jax.jit`` or ``jax.vmap`` over states (and unsafe sets) it is inlined. The
-    tree's unused outputs (observations, per-node flags) are dropped by XLA: each level
-    stores only its states and two masks. Its arguments are checked first
-    (:func:`check_arguments`).
+    under ``jax.jit`` or ``jax.vmap`` over states (and unsafe sets) it is inlined;
+    under ``vmap`` the roots' trees are grown as one (:func:`admissible_of_roots`). It
+    computes the mask alone: each level stores only its states and two flags. Its
+    arguments are checked first (:func:`check_arguments`).
     """
     check_arguments(env, params, state, unsafe, depth)
     return _admissible(env, params, state, unsafe, depth)
@@ -251,8 +260,9 @@ def admissible_of_roots(env, params, roots, unsafe: UnsafeSet | None, depth: int
     The roots' trees are grown as one: level ``l`` holds the ``R·A**l`` nodes of all the
     roots, node ``i`` of root ``r`` at ``i·R + r``, and each level is one
     :func:`jaxshield.envs.successors` of the whole frontier. ``unsafe`` is shared, or
-    with ``per_root`` one set per root (leaves ``[R, ...]``). Bit for bit the masks of
-    ``vmap(admissible)``; the batching rule of :func:`admissible` calls this.
+    with ``per_root`` one set per root (leaves ``[R, ...]``). Each root's mask is the
+    one its own tree gives; :func:`admissible` calls this, for one root and, as its
+    batching rule, for a ``vmap`` over roots.
 
     >>> import jax
     >>> from jaxshield import make_env
