@@ -19,9 +19,9 @@ the CPU pipeline drops it before fusion.) For the same reason each node's unsafe
 runs inside its level's loop (``successors``' ``judge``): tested after the loops, the
 tests of every level were fused into one kernel over the leaves that tested each
 leaf's whole ancestry again, more than half the decision's time at depth 14. A small
-level (at most :data:`INLINE_STATES` new states) costs less than its
-loop, so its actions are written out (``successors``' ``inline``; the same bits): the
-few ancestors recomputed there cost little.
+level (at most :data:`INLINE_STATES` new states) costs less than its loop, so its
+actions are written out (``successors``' ``inline``; the same bits): the few ancestors
+recomputed there cost little.
 
 Under ``vmap`` over roots, :func:`admissible` grows the roots' trees as one tree
 (:func:`admissible_of_roots`, its batching rule): level ``l`` holds the ``R·A**l``
@@ -61,7 +61,6 @@ from flax import struct
 from jaxshield.canopy import canopy_bytes, with_rows
 from jaxshield.envs import (
     flatten_actions,
-    is_unsafe_state,
     num_actions,
     observe,
     successors,
@@ -275,8 +274,8 @@ def admissible_of_roots(env, params, roots, unsafe: UnsafeSet | None, depth: int
     n_act = num_actions(env)
     n_roots = jax.tree.leaves(roots)[0].shape[0]
     if per_root:
-        test = jax.vmap(jax.vmap(functools.partial(is_unsafe_state, env, params),
-                                 in_axes=(None, 0)), in_axes=(0, 1), out_axes=1)
+        test = jax.vmap(lambda u, rows: unsafe_judge(env, params, u)(rows),
+                        in_axes=(0, 1), out_axes=1)
 
         def judge(states):  # [A**l·R, ...]: root r's nodes at r, R + r, …
             rows = jax.tree.map(lambda x: x.reshape(-1, n_roots, *x.shape[1:]), states)
