@@ -190,7 +190,10 @@ def reduce_safe(num_actions: int, unsafe: list, ended: list) -> jax.Array:
     nodes of level ``l`` are unsafe and which end the episode, whatever came before
     them. A node has a safe continuation when it is not unsafe and it ended, is a leaf
     or has a child that has one; its children are ``b·A**l + i`` (``b`` the action), so
-    level ``l + 1`` viewed as ``[A, A**l]`` holds them in its columns. With no levels,
+    they sit at ``i`` in the ``A`` contiguous blocks of level ``l + 1``. The blocks are
+    OR-ed as static slices: an elementwise chain that XLA fuses into vectorised
+    kernels, where a reduction over a reshaped axis compiles to a scalar loop per node
+    (on one core, a tenth to a fifth of the decision at most depths). With no levels,
     every action is admissible.
 
     >>> unsafe = [jnp.array([False, False]), jnp.array([True, False, True, True])]
@@ -202,7 +205,10 @@ def reduce_safe(num_actions: int, unsafe: list, ended: list) -> jax.Array:
         return jnp.ones((num_actions,), bool)
     ok = ~unsafe[-1]
     for bad, end in zip(reversed(unsafe[:-1]), reversed(ended[:-1]), strict=True):
-        ok = ~bad & (end | jnp.any(ok.reshape(num_actions, -1), axis=0))
+        n = bad.shape[0]
+        children = functools.reduce(jnp.logical_or, [ok[b * n:(b + 1) * n]
+                                                     for b in range(num_actions)])
+        ok = ~bad & (end | children)
     return ok
 
 
