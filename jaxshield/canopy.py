@@ -55,7 +55,13 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
-from jaxshield.envs import flatten_actions, num_actions, successors, unsafe_judge
+from jaxshield.envs import (
+    flatten_actions,
+    inline_level,
+    num_actions,
+    successors,
+    unsafe_judge,
+)
 from jaxshield.safety import UnsafeSet
 
 # Bits per path: the deepest look-ahead a canopy can carry.
@@ -89,9 +95,11 @@ def grow(env, params, canopy: Canopy, unsafe: UnsafeSet | None, level: int,
     end the episode. The children come from :func:`jaxshield.envs.successors`, as in
     :func:`jaxshield.lookahead.expand` (whose module doc says why it is a loop);
     ``inline`` (static) writes its actions out. The carried tree's one new level is
-    written out (:func:`renew`): nothing in its program steps it again. A planted
-    canopy's levels are not, even small ones: each level's bits are OR-ed into the
-    last, and written out XLA would fuse that chain, recomputing every ancestor.
+    written out when it is small, by the whole tree's rule
+    (:func:`jaxshield.envs.inline_level`, over all the seeds' new states;
+    :func:`renew`). A planted canopy's levels are not, even small ones: each level's
+    bits are OR-ed into the last, and written out XLA would fuse that chain,
+    recomputing every ancestor.
     """
     bit, zero = jnp.uint32(1 << (level - 1)), jnp.uint32(0)
     nxt, _, term, bad = successors(env, params, canopy.state,  # [A, L, ...]
@@ -245,7 +253,7 @@ def _renewal(env, params, depth: int):
     def renewal(unsafe, canopy, root, action, how):
         base = jax.lax.cond(how == REPLANT, lambda: shorter(root, unsafe),
                             lambda: follow(canopy, action, n_act))
-        grown = grow(env, params, base, unsafe, depth, inline=True)
+        grown = grow(env, params, base, unsafe, depth, inline=inline_level(n_act**depth))
         return jax.tree.map(lambda old, new: jnp.where(how == KEEP, old, new), canopy, grown)
 
     @renewal.def_vmap
@@ -267,7 +275,10 @@ def _renewal(env, params, depth: int):
 
         # As many groups of ``few`` rows as some seed needs: none on most decisions.
         base = jax.lax.fori_loop(0, -(-jnp.sum(replant) // few), replant_group, followed)
-        grown = jax.vmap(lambda c, u: grow(env, params, c, u, depth, inline=True))(base, unsafe)
+        # Written out only when small: a large level written out is fused into what
+        # reads it (the KEEP select, the masks), each kernel stepping the leaves again.
+        inline = inline_level(seeds * n_act**depth)
+        grown = jax.vmap(lambda c, u: grow(env, params, c, u, depth, inline))(base, unsafe)
         out = rows_where(how == KEEP, canopy, grown)
         return out, jax.tree.map(lambda _: True, out)
 

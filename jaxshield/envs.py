@@ -98,6 +98,17 @@ def model_step(env, params, state, action: jax.Array):
     return next_state, jnp.asarray(reward, jnp.float32), env.is_terminated(next_state, params)
 
 
+# A level of at most this many new states steps its actions written out
+# (:func:`successors`' ``inline``): for it the loop costs more than its steps.
+INLINE_STATES = 1024
+
+
+def inline_level(states: int) -> bool:
+    """Whether a level of ``states`` new states (all roots or seeds together) steps its
+    actions written out (:func:`successors`' ``inline``)."""
+    return states <= INLINE_STATES
+
+
 def successors(env, params, states, judge=None, inline: bool = False):
     """Every action from every state: ``states [F, ...] -> (next [A, F, ...], reward [A,
     F], terminated [A, F])``, child ``a`` of state ``i`` at ``[a, i]``.
@@ -115,9 +126,10 @@ def successors(env, params, states, judge=None, inline: bool = False):
     per action, in a ``lax.map`` over the actions, or with ``inline`` (static) written
     out, one step per action, stacked. Written out, the steps share what does not depend
     on the action (CartPole's ``cos θ`` and ``sin θ``, computed once per state) and
-    cost no loop, but XLA may fuse them into what reads them: for a small frontier, or
-    for a level nothing in the same program steps again. The loop makes XLA store the
-    level before anything reads it (see :mod:`jaxshield.lookahead`).
+    cost no loop, but XLA may fuse them into what reads them, each reading kernel
+    stepping the states again: worth it for a small frontier (:func:`inline_level`).
+    The loop makes XLA store the level before anything reads it (see
+    :mod:`jaxshield.lookahead`).
 
     Both forms compute each child with the same operations, and with multiplies and adds
     never fused (:mod:`jaxshield.rounding`) they round alike, bit for bit. That is what

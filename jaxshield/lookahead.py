@@ -19,9 +19,9 @@ the CPU pipeline drops it before fusion.) For the same reason each node's unsafe
 runs inside its level's loop (``successors``' ``judge``): tested after the loops, the
 tests of every level were fused into one kernel over the leaves that tested each
 leaf's whole ancestry again, more than half the decision's time at depth 14. A small
-level (at most :data:`INLINE_STATES` new states) costs less than its loop, so its
-actions are written out (``successors``' ``inline``; the same bits): the few ancestors
-recomputed there cost little.
+level (at most :data:`jaxshield.envs.INLINE_STATES` new states, all roots together)
+costs less than its loop, so its actions are written out (``successors``' ``inline``;
+the same bits): the few ancestors recomputed there cost little.
 
 Under ``vmap`` over roots, :func:`admissible` grows the roots' trees as one tree
 (:func:`admissible_of_roots`, its batching rule): level ``l`` holds the ``R·A**l``
@@ -61,21 +61,13 @@ from flax import struct
 from jaxshield.canopy import canopy_bytes, with_rows
 from jaxshield.envs import (
     flatten_actions,
+    inline_level,
     num_actions,
     observe,
     successors,
     unsafe_judge,
 )
 from jaxshield.safety import Boxes, NonFinite, Predicate, Union, UnsafeSet
-
-# A level of at most this many new states steps its actions written out
-# (:func:`jaxshield.envs.successors`' ``inline``; module doc).
-INLINE_STATES = 1024
-
-
-def inline_level(states: int) -> bool:
-    """Whether a level of ``states`` new states steps its actions written out."""
-    return states <= INLINE_STATES
 
 
 @struct.dataclass

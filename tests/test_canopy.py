@@ -26,7 +26,7 @@ from jaxshield.canopy import (
     renew,
     rows_at_once,
 )
-from jaxshield.envs import observe, spec, step_from
+from jaxshield.envs import inline_level, observe, spec, step_from
 from jaxshield.lookahead import check_fits, memory_limit, tree_bytes
 from jaxshield.results import seed_keys
 from jaxshield.runner import make_loop
@@ -132,13 +132,16 @@ def test_follow_then_grow_is_the_childs_tree(depth):
     assert _leaves_equal(grown, fresh)
 
 
-def test_renew_under_vmap_takes_every_branch_exactly():
+@pytest.mark.parametrize("depth", [4, 6])
+def test_renew_under_vmap_takes_every_branch_exactly(depth):
     """The batched rule (seed axis explicit): no replant, one group of a few rows, two
     groups, every row in groups; each
     seed's canopy is the old one for KEEP and otherwise the tree of its new root, as a
-    batched plant computes it and as the unbatched rule does, bit for bit."""
-    seeds, depth = 32, 4
+    batched plant computes it and as the unbatched rule does, bit for bit. At depth 4
+    the seeds' new level is written out, at depth 6 it is looped."""
+    seeds = 32
     assert rows_at_once(seeds) == 4
+    assert inline_level(seeds * 2**depth) == (depth == 4)
     roots, boxes = _roots_and_regions(seeds, seed=5)
     actions = jax.random.bernoulli(jax.random.key(6), 0.5, (seeds,)).astype(jnp.int32)
     planted = jax.jit(jax.vmap(lambda s, u: plant(ENV, PARAMS, s, u, depth)))
@@ -200,6 +203,8 @@ def _run(cfg: Config, reuse: bool):
 BASE = Config(preset="batched", invalid_regions=2, total_steps=1000, memory=8)
 CASES = {
     "backtrack": BASE.replace(shield="backtrack", depth=1),
+    # 16 seeds' new level of 128 states each, looped (not written out); episode ends.
+    "backtrack-deep": BASE.replace(shield="backtrack", depth=7),
     "reset": BASE.replace(shield="reset", depth=2),
     "mask": BASE.replace(shield="mask", depth=2),
     "halt": BASE.replace(shield="mask", depth=1, on_violation="halt", invalid_regions=4,
@@ -224,6 +229,8 @@ def test_training_with_a_carried_tree_equals_the_full_tree(case):
     assert done > SEEDS * (2 if case == "halt" else 5)  # many episode ends, each a replant
     if case == "halt":
         assert np.asarray(w_steps.halted[:, -1]).sum() > 0  # halted seeds keep their tree
+    elif case == "backtrack-deep":  # seven steps ahead it meets no dead end
+        assert not inline_level(SEEDS * 2**cfg.depth)
     else:
         assert np.asarray(w_steps.dead_end).sum() > 0
     if case == "backtrack":
