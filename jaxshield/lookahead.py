@@ -185,8 +185,8 @@ def reduce_safe(num_actions: int, unsafe: list, ended: list) -> jax.Array:
     they sit at ``i`` in the ``A`` contiguous blocks of level ``l + 1``. The blocks are
     OR-ed as static slices: an elementwise chain that XLA fuses into vectorised
     kernels, where a reduction over a reshaped axis compiles to a scalar loop per node
-    (on one core, a tenth to a fifth of the decision at most depths). With no levels,
-    every action is admissible.
+    (on one core, a tenth to a fifth of the decision at about half the depths and batch
+    sizes measured, nothing at the others). With no levels, every action is admissible.
 
     >>> unsafe = [jnp.array([False, False]), jnp.array([True, False, True, True])]
     >>> ended = [jnp.array([False, True]), jnp.array([False, False, False, False])]
