@@ -11,7 +11,9 @@ agent decision is:
    choice anyway; ``"none"`` never looks ahead, so never meets a dead end.
 
 The random numbers drawn do not depend on the mode, so with nothing unsafe every mode
-takes exactly the actions of ``"none"``.
+takes exactly the actions of ``"none"``. They are drawn once per decision
+(:func:`exploration`) and serve both the shielded choice and the unshielded one that
+tells whether the shield intervened.
 
 >>> import jax, jax.numpy as jnp
 >>> d = decide("backtrack", jax.random.key(0), jnp.array([1.0, 2.0]),
@@ -45,22 +47,52 @@ class Decision:
     intervention: jax.Array  # bool, the shield changed the agent's choice
 
 
+@struct.dataclass
+class Exploration:
+    """The random numbers of one ε-greedy choice, drawn once per decision."""
+
+    explore: jax.Array  # bool []: take the uniform choice instead of the greedy one
+    noise: jax.Array  # float32 [A]: Gumbel noise, whose argmax is a uniform action
+
+
+def exploration(key: jax.Array, num_actions: int, epsilon) -> Exploration:
+    """Draw one decision's :class:`Exploration` from ``key`` (split into explore, pick).
+
+    The uniform choice among the allowed actions is the Gumbel-max sample of
+    ``jax.random.categorical`` with logits ``0`` on them and ``-inf`` elsewhere, so its
+    noise does not depend on which actions are allowed: one draw serves the shielded
+    choice and the unshielded one.
+    """
+    k_explore, k_pick = jax.random.split(key)
+    return Exploration(explore=jax.random.uniform(k_explore) < epsilon,
+                       noise=jax.random.gumbel(k_pick, (num_actions,)))
+
+
+def choose(draw: Exploration, q: jax.Array, allowed: jax.Array) -> jax.Array:
+    """ε-greedy over the ``allowed`` actions with the random numbers ``draw``:
+    ``q [A], allowed bool [A] -> int32 []`` (a uniform allowed action when
+    ``draw.explore``, else the allowed argmax of ``q``)."""
+    greedy = jnp.argmax(jnp.where(allowed, q, -jnp.inf))
+    uniform = jnp.argmax(draw.noise + jnp.where(allowed, 0.0, -jnp.inf))
+    return jnp.where(draw.explore, uniform, greedy).astype(jnp.int32)
+
+
 @jax.jit
 def epsilon_greedy(key: jax.Array, q: jax.Array, allowed: jax.Array, epsilon) -> jax.Array:
     """ε-greedy over the ``allowed`` actions: ``q [A], allowed bool [A] -> int32 []``.
 
-    With probability ε a uniform allowed action, else the allowed argmax of ``q``. With
-    every action allowed it is the plain ε-greedy choice, for the same key.
+    With probability ε a uniform allowed action (``jax.random.categorical``'s sample),
+    else the allowed argmax of ``q``. With every action allowed it is the plain
+    ε-greedy choice, for the same key.
+
+    >>> q = jnp.array([1.0, 2.0, 0.0])
+    >>> int(epsilon_greedy(jax.random.key(0), q, jnp.array([True, False, True]), 0.0))
+    0
     """
     chex.assert_rank([q, allowed], 1)
     chex.assert_equal_shape([q, allowed])
     chex.assert_type(allowed, bool)
-    k_explore, k_pick = jax.random.split(key)
-    greedy = jnp.argmax(jnp.where(allowed, q, -jnp.inf))
-    logits = jnp.where(allowed, 0.0, -jnp.inf)
-    uniform = jax.random.categorical(k_pick, logits)
-    explore = jax.random.uniform(k_explore) < epsilon
-    return jnp.where(explore, uniform, greedy).astype(jnp.int32)
+    return choose(exploration(key, q.shape[0], epsilon), q, allowed)
 
 
 @functools.partial(jax.jit, static_argnames="mode")
@@ -90,15 +122,15 @@ def decide(
     chex.assert_rank([q, admissible, banned], 1)
     chex.assert_equal_shape([q, admissible, banned])
     chex.assert_type([admissible, banned], bool)
-    everything = jnp.ones_like(admissible, bool)
-    free = epsilon_greedy(key, q, everything, epsilon)
+    draw = exploration(key, q.shape[0], epsilon)  # one draw for both choices
+    free = choose(draw, q, jnp.ones_like(admissible, bool))
     no = jnp.zeros((), bool)
     if mode == "none":
         return Decision(free, jnp.ones((), bool), no, no, no, no)
 
     allowed = admissible & ~banned
     dead_end = ~jnp.any(allowed)
-    shielded = epsilon_greedy(key, q, allowed, epsilon)
+    shielded = choose(draw, q, allowed)
     if mode == "mask":
         action = jnp.where(dead_end, free, shielded)
         return Decision(action, jnp.ones((), bool), no, no, dead_end, action != free)

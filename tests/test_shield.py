@@ -90,6 +90,40 @@ def test_all_allowed_equals_the_unmasked_choice_for_the_same_key(eps):
     np.testing.assert_array_equal(masked, plain)
 
 
+def _textbook_masked(key, q, allowed, epsilon):
+    """ε-greedy over ``allowed`` written with ``jax.random.categorical`` on masked logits."""
+    k_explore, k_pick = jax.random.split(key)
+    explore = jax.random.uniform(k_explore) < epsilon
+    pick = jax.random.categorical(k_pick, jnp.where(allowed, 0.0, -jnp.inf))
+    return jnp.where(explore, pick, jnp.argmax(jnp.where(allowed, q, -jnp.inf)))
+
+
+_textbook_batch = jax.jit(jax.vmap(_textbook_masked, in_axes=(0, None, None, None)))
+
+
+@pytest.mark.parametrize("eps", [0.25, 1.0])
+def test_masked_choice_equals_categorical_on_masked_logits(eps):
+    rng = np.random.default_rng(1)
+    for _ in range(6):
+        q = jnp.asarray(rng.normal(size=4), jnp.float32)
+        allowed = rng.random(4) < 0.5
+        allowed[rng.integers(4)] = True
+        got = _eps_greedy_many(q, jnp.asarray(allowed), eps)
+        want = np.asarray(_textbook_batch(KEYS, q, jnp.asarray(allowed), jnp.float32(eps)))
+        np.testing.assert_array_equal(got, want)
+
+
+def test_decide_shares_one_draw_between_the_shielded_and_the_free_choice():
+    # The free choice is "none"'s, the shielded one the masked ε-greedy of the same key.
+    admissible = jnp.array([True, False, True, True])
+    q = jnp.array([0.0, 3.0, 1.0, 2.0])
+    d = _decide_many("backtrack", q, admissible, jnp.zeros(4, bool), 0.5)
+    free = _decide_many("none", q, admissible, jnp.zeros(4, bool), 0.5).action
+    np.testing.assert_array_equal(d.action, _eps_greedy_many(q, admissible, 0.5))
+    np.testing.assert_array_equal(d.intervention, d.action != free)
+    assert d.intervention.any() and not d.intervention.all()
+
+
 # --------------------------------------------------------------------------------------
 # decide, mode by mode, on hand-made inputs.
 
