@@ -97,9 +97,12 @@ def grow(env, params, canopy: Canopy, unsafe: UnsafeSet | None, level: int,
     ``inline`` (static) writes its actions out. The carried tree's one new level is
     written out when it is small, by the whole tree's rule
     (:func:`jaxshield.envs.inline_level`, over all the seeds' new states;
-    :func:`renew`). A planted canopy's levels are not, even small ones: each level's
-    bits are OR-ed into the last, and written out XLA would fuse that chain,
-    recomputing every ancestor.
+    :func:`renew`), and so are the small levels of the few rows :func:`renew`
+    replants at once. :func:`plant` loops every level, even small ones: each level's
+    bits are OR-ed into the last, and written out XLA fuses that chain into the
+    leaves' kernels, which step some ancestors again. For a few rows that costs less
+    than a loop per level (at depth 8, about 60 kernels per replanted group of rows
+    instead of about 220); for a large tree it does not.
     """
     bit, zero = jnp.uint32(1 << (level - 1)), jnp.uint32(0)
     nxt, _, term, bad = successors(env, params, canopy.state,  # [A, L, ...]
@@ -243,10 +246,14 @@ def _renewal(env, params, depth: int):
     """
     n_act = num_actions(env)
 
-    def shorter(state, unsafe):  # the tree's levels 1 … depth-1 from a root
+    def shorter(state, unsafe, rows=1):
+        """The tree's levels ``1 … depth-1`` from a root, of ``rows`` roots grown at
+        once under ``vmap``: small levels written out, by the whole tree's rule over
+        all the rows' new states."""
         canopy = seedling(state)
         for level in range(1, depth):
-            canopy = grow(env, params, canopy, unsafe, level)
+            canopy = grow(env, params, canopy, unsafe, level,
+                          inline=inline_level(rows * n_act**level))
         return canopy
 
     @jax.custom_batching.custom_vmap
@@ -270,7 +277,8 @@ def _renewal(env, params, depth: int):
         def replant_group(g, base):
             at = jax.lax.dynamic_slice_in_dim(rows, g * few, few)
             take = lambda x: x[jnp.minimum(at, seeds - 1)]
-            fresh = jax.vmap(shorter)(jax.tree.map(take, root), jax.tree.map(take, unsafe))
+            fresh = jax.vmap(lambda s, u: shorter(s, u, few))(jax.tree.map(take, root),
+                                                              jax.tree.map(take, unsafe))
             return jax.tree.map(lambda old, new: old.at[at].set(new, mode="drop"), base, fresh)
 
         # As many groups of ``few`` rows as some seed needs: none on most decisions.
