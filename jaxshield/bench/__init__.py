@@ -147,7 +147,7 @@ def main(args) -> int:
     report["training"], report["learn"] = training.training_report(
         presets=("paper",) if quick else ("paper", "tuned"),
         seeds=(1, 8) if quick else (1, 8, 32), steps=300 if quick else 1000,
-        depths=depths, repeats=1 if quick else 3)
+        depths=depths, repeats=1 if quick else 5)
     print("learners …", flush=True)
     report["learners"] = training.bench_learners(
         seeds=(1, 8) if quick else (1, 8, 32), steps=200 if quick else 1000,
