@@ -281,8 +281,14 @@ def _renewal(env, params, depth: int):
                                                               jax.tree.map(take, unsafe))
             return jax.tree.map(lambda old, new: old.at[at].set(new, mode="drop"), base, fresh)
 
-        # As many groups of ``few`` rows as some seed needs: none on most decisions.
-        base = jax.lax.fori_loop(0, -(-jnp.sum(replant) // few), replant_group, followed)
+        # As many groups of ``few`` rows as some seed needs, behind a conditional: with
+        # one seed the loop's row is a constant, and XLA moved its whole body (a tree)
+        # out of the loop, to run at every decision (tuned, depth 12: 3x the time).
+        base = jax.lax.cond(
+            jnp.any(replant),
+            lambda: jax.lax.fori_loop(0, -(-jnp.sum(replant) // few), replant_group,
+                                      followed),
+            lambda: followed)
         # Written out only when small: a large level written out is fused into what
         # reads it (the KEEP select, the masks), each kernel stepping the leaves again.
         inline = inline_level(seeds * n_act**depth)

@@ -193,9 +193,9 @@ def test_the_memory_check_counts_the_carried_tree():
 SEEDS = 16  # rows_at_once(16) = 2: one group of rows replanted, and several
 
 
-def _run(cfg: Config, reuse: bool):
+def _run(cfg: Config, reuse: bool, seeds: int = SEEDS):
     init, advance = make_parts(cfg, reuse_tree=reuse)
-    runners = jax.jit(jax.vmap(init))(seed_keys(np.arange(SEEDS)))
+    runners = jax.jit(jax.vmap(init))(seed_keys(np.arange(seeds)))
     return jax.jit(jax.vmap(advance, in_axes=(0, None, None)), static_argnums=1)(
         runners, cfg.total_steps, 0)
 
@@ -237,11 +237,25 @@ def test_training_with_a_carried_tree_equals_the_full_tree(case):
         assert np.asarray(w_steps.backtrack).sum() > 0 and np.asarray(w_steps.reset).sum() > 0
 
 
+def test_training_one_seed_with_a_carried_tree_equals_the_full_tree():
+    """One seed (its replant behind a conditional, not a loop over a constant row):
+    the same outputs and runner as the whole tree, with episode ends and dead ends."""
+    cfg = CASES["backtrack"].replace(depth=2, invalid_regions=6)
+    carried, c_steps = _run(cfg, True, seeds=1)
+    whole, w_steps = _run(cfg, False, seeds=1)
+    for name in vars(w_steps):
+        np.testing.assert_array_equal(getattr(c_steps, name), getattr(w_steps, name),
+                                      err_msg=name)
+    assert _leaves_equal(carried.replace(canopy=None, key=None),
+                         whole.replace(canopy=None, key=None))
+    assert np.asarray(w_steps.done).sum() > 5 and np.asarray(w_steps.dead_end).sum() > 0
+
+
 def test_the_carried_mask_is_the_full_trees_at_every_decision():
     """Decision by decision (16 seeds, batched), the mask the run reads from its canopy
     equals ``admissible`` at its state, and the canopy equals a fresh plant there, bit
     for bit (both computed in the program that made the decision)."""
-    cfg = CASES["backtrack"].replace(depth=2)
+    cfg = CASES["backtrack"].replace(depth=2, invalid_regions=6)
     loop = make_loop(cfg)
     init, _ = make_parts(cfg)
     runner = jax.jit(jax.vmap(init))(seed_keys(np.arange(SEEDS)))
