@@ -97,12 +97,13 @@ def grow(env, params, canopy: Canopy, unsafe: UnsafeSet | None, level: int,
     ``inline`` (static) writes its actions out. The carried tree's one new level is
     written out when it is small, by the whole tree's rule
     (:func:`jaxshield.envs.inline_level`, over all the seeds' new states;
-    :func:`renew`), and so are the small levels of the few rows :func:`renew`
-    replants at once. :func:`plant` loops every level, even small ones: each level's
-    bits are OR-ed into the last, and written out XLA fuses that chain into the
-    leaves' kernels, which step some ancestors again. For a few rows that costs less
-    than a loop per level (at depth 8, about 60 kernels per replanted group of rows
-    instead of about 220); for a large tree it does not.
+    :func:`renew`), and so is the tree of the few rows :func:`renew` replants at once
+    when its deepest level is small. :func:`plant` loops every level, even small ones:
+    each level's bits are OR-ed into the last, and written out XLA fuses that chain
+    into the leaves' kernels, which step the ancestors again. For a small tree that
+    costs less than a loop per level (at depth 8, about 60 kernels per replanted group
+    of rows instead of about 220); at depth 12 it cost more (``tuned``, 32 seeds:
+    4.15× the unshielded run against 3.7× looped).
     """
     bit, zero = jnp.uint32(1 << (level - 1)), jnp.uint32(0)
     nxt, _, term, bad = successors(env, params, canopy.state,  # [A, L, ...]
@@ -248,12 +249,13 @@ def _renewal(env, params, depth: int):
 
     def shorter(state, unsafe, rows=1):
         """The tree's levels ``1 … depth-1`` from a root, of ``rows`` roots grown at
-        once under ``vmap``: small levels written out, by the whole tree's rule over
-        all the rows' new states."""
+        once under ``vmap``: written out when its deepest level is small (the whole
+        tree's rule, over all the rows' leaves), else every level looped (see
+        :func:`grow`)."""
+        inline = inline_level(rows * n_act**(depth - 1))
         canopy = seedling(state)
         for level in range(1, depth):
-            canopy = grow(env, params, canopy, unsafe, level,
-                          inline=inline_level(rows * n_act**level))
+            canopy = grow(env, params, canopy, unsafe, level, inline=inline)
         return canopy
 
     @jax.custom_batching.custom_vmap

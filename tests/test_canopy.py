@@ -11,7 +11,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxshield import Config, admissible, expand, make_env, random_boxes
+from jaxshield import Config, admissible, envs, expand, make_env, random_boxes
 from jaxshield.canopy import (
     FOLLOW,
     KEEP,
@@ -132,16 +132,19 @@ def test_follow_then_grow_is_the_childs_tree(depth):
     assert _leaves_equal(grown, fresh)
 
 
-@pytest.mark.parametrize("depth", [4, 6])
-def test_renew_under_vmap_takes_every_branch_exactly(depth):
+@pytest.mark.parametrize("depth,small", [(4, 1024), (6, 1024), (6, 64)])
+def test_renew_under_vmap_takes_every_branch_exactly(depth, small, monkeypatch):
     """The batched rule (seed axis explicit): no replant, one group of a few rows, two
     groups, every row in groups; each
     seed's canopy is the old one for KEEP and otherwise the tree of its new root, as a
     batched plant computes it and as the unbatched rule does, bit for bit. At depth 4
-    the seeds' new level is written out, at depth 6 it is looped."""
+    the seeds' new level is written out, at depth 6 it is looped; the replanted rows'
+    tree is written out unless the written-out size is lowered to ``small = 64``."""
+    monkeypatch.setattr(envs, "INLINE_STATES", small)
     seeds = 32
     assert rows_at_once(seeds) == 4
     assert inline_level(seeds * 2**depth) == (depth == 4)
+    assert inline_level(rows_at_once(seeds) * 2 ** (depth - 1)) == (small == 1024)
     roots, boxes = _roots_and_regions(seeds, seed=5)
     actions = jax.random.bernoulli(jax.random.key(6), 0.5, (seeds,)).astype(jnp.int32)
     planted = jax.jit(jax.vmap(lambda s, u: plant(ENV, PARAMS, s, u, depth)))
