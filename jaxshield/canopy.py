@@ -56,7 +56,6 @@ import jax.numpy as jnp
 from flax import struct
 
 from jaxshield.envs import (
-    flatten_actions,
     inline_level,
     num_actions,
     successors,
@@ -106,12 +105,14 @@ def grow(env, params, canopy: Canopy, unsafe: UnsafeSet | None, level: int,
     4.15× the unshielded run against 3.7× looped).
     """
     bit, zero = jnp.uint32(1 << (level - 1)), jnp.uint32(0)
-    nxt, _, term, bad = successors(env, params, canopy.state,  # [A, L, ...]
-                                   judge=unsafe_judge(env, params, unsafe), inline=inline)
+    nxt, _, term, bad = successors(env, params, canopy.state,  # [A·L, ...]
+                                   judge=unsafe_judge(env, params, unsafe), inline=inline,
+                                   flat=True)
+    n_act = term.shape[0] // canopy.unsafe.shape[0]
     return Canopy(
-        state=jax.tree.map(flatten_actions, nxt),
-        unsafe=flatten_actions(canopy.unsafe | jnp.where(bad, bit, zero)),
-        ended=flatten_actions(canopy.ended | jnp.where(term, bit, zero)),
+        state=nxt,
+        unsafe=jnp.tile(canopy.unsafe, n_act) | jnp.where(bad, bit, zero),
+        ended=jnp.tile(canopy.ended, n_act) | jnp.where(term, bit, zero),
     )
 
 
@@ -184,10 +185,15 @@ def follow(canopy: Canopy, action: jax.Array, num_actions: int) -> Canopy:
 
     Its leaves are the old ones whose path starts with ``action``, in their order, and
     their bits move down one level (the old level 1 is the new root, never tested).
+    ``action`` is one of ``0 … A−1``. The leaves are picked by a select over the ``A``
+    strided slices, an elementwise kernel, not a gather by a per-seed index.
     """
     def under(x):
         rows = x.reshape(x.shape[0] // num_actions, num_actions, *x.shape[1:])
-        return jax.lax.dynamic_index_in_dim(rows, action, axis=1, keepdims=False)
+        picked = rows[:, 0]
+        for a in range(1, num_actions):
+            picked = jnp.where(action == a, rows[:, a], picked)
+        return picked
 
     return Canopy(state=jax.tree.map(under, canopy.state), unsafe=under(canopy.unsafe) >> 1,
                   ended=under(canopy.ended) >> 1)
@@ -238,8 +244,10 @@ def rows_where(cond: jax.Array, a: Any, b: Any) -> Any:
                         a, b)
 
 
-def _renewal(env, params, depth: int):
+def _renewal(env, params, depth: int, keeps: bool):
     """:func:`renew` for one environment and depth: a ``custom_vmap`` (module doc).
+    ``keeps`` (static): some seed may :data:`KEEP` its canopy; without it no row is
+    selected between the old canopy and the new.
 
     ``params`` stay constants of the computation, as in :func:`plant` and the real
     step: a batched copy would compile to other roundings (XLA rewrites a division by a
@@ -263,6 +271,8 @@ def _renewal(env, params, depth: int):
         base = jax.lax.cond(how == REPLANT, lambda: shorter(root, unsafe),
                             lambda: follow(canopy, action, n_act))
         grown = grow(env, params, base, unsafe, depth, inline=inline_level(n_act**depth))
+        if not keeps:
+            return grown
         return jax.tree.map(lambda old, new: jnp.where(how == KEEP, old, new), canopy, grown)
 
     @renewal.def_vmap
@@ -295,14 +305,14 @@ def _renewal(env, params, depth: int):
         # reads it (the KEEP select, the masks), each kernel stepping the leaves again.
         inline = inline_level(seeds * n_act**depth)
         grown = jax.vmap(lambda c, u: grow(env, params, c, u, depth, inline))(base, unsafe)
-        out = rows_where(how == KEEP, canopy, grown)
+        out = rows_where(how == KEEP, canopy, grown) if keeps else grown
         return out, jax.tree.map(lambda _: True, out)
 
     return renewal
 
 
 def renew(env, params, canopy: Canopy, unsafe: UnsafeSet | None, root, action: jax.Array,
-          how: jax.Array, depth: int) -> Canopy:
+          how: jax.Array, depth: int, keeps: bool = True) -> Canopy:
     """The canopy of the next decision's root (``depth >= 1``, static).
 
     ``how`` (int32): :data:`KEEP` the root did not move (the canopy is returned as it
@@ -312,6 +322,9 @@ def renew(env, params, canopy: Canopy, unsafe: UnsafeSet | None, root, action: j
     the grown level and only the rows that need it are replanted (module doc). Unless
     ``how`` is ``KEEP``, the result is ``plant(env, params, root, unsafe, depth)``
     (bit for bit within one program) when ``root`` is the old root's child ``action``.
+    ``keeps`` (static): ``False`` promises that ``how`` is never ``KEEP`` (a run that
+    cannot halt), and no seed's canopy is selected between old and new.
     """
-    return _renewal(env, params, depth)(unsafe, canopy, root, jnp.asarray(action, jnp.int32),
-                                        jnp.asarray(how, jnp.int32))
+    renewal = _renewal(env, params, depth, keeps)
+    return renewal(unsafe, canopy, root, jnp.asarray(action, jnp.int32),
+                   jnp.asarray(how, jnp.int32))

@@ -109,9 +109,12 @@ def inline_level(states: int) -> bool:
     return states <= INLINE_STATES
 
 
-def successors(env, params, states, judge=None, inline: bool = False):
+def successors(env, params, states, judge=None, inline: bool = False, flat: bool = False):
     """Every action from every state: ``states [F, ...] -> (next [A, F, ...], reward [A,
-    F], terminated [A, F])``, child ``a`` of state ``i`` at ``[a, i]``.
+    F], terminated [A, F])``, child ``a`` of state ``i`` at ``[a, i]``; with ``flat``
+    (static) ``[A·F, ...]``, child ``a`` of state ``i`` at ``a·F + i``, each action's
+    children written in place (under ``vmap`` a stacked ``[A, F]`` would be transposed to
+    put the batch axis first, a copy of the whole level).
 
     ``judge`` (optional): a function of the children of one action (``[F, ...] -> [F,
     ...]``, e.g. their unsafe tests), computed in the same loop iteration as the step
@@ -145,10 +148,23 @@ def successors(env, params, states, judge=None, inline: bool = False):
             return nxt, reward, term
         return nxt, reward, term, judge(nxt)
 
+    n_act = num_actions(env)
     if inline:
-        children = [under(jnp.int32(a)) for a in range(num_actions(env))]
-        return jax.tree.map(lambda *xs: jnp.stack(xs), *children)
-    return jax.lax.map(under, jnp.arange(num_actions(env), dtype=jnp.int32))
+        children = [under(jnp.int32(a)) for a in range(n_act)]
+        return jax.tree.map(lambda *xs: (jnp.concatenate if flat else jnp.stack)(xs),
+                            *children)
+    if not flat:
+        return jax.lax.map(under, jnp.arange(n_act, dtype=jnp.int32))
+    width = jax.tree.leaves(states)[0].shape[0]
+
+    def write(a, level):
+        return jax.tree.map(
+            lambda buf, kids: jax.lax.dynamic_update_slice_in_dim(buf, kids, a * width, 0),
+            level, under(a))
+
+    shapes = jax.eval_shape(under, jnp.int32(0))
+    empty = jax.tree.map(lambda x: jnp.zeros((n_act * width, *x.shape[1:]), x.dtype), shapes)
+    return jax.lax.fori_loop(0, n_act, write, empty)
 
 
 def is_unsafe_state(env, params, unsafe: UnsafeSet | None, state) -> jax.Array:

@@ -288,6 +288,11 @@ def copy_target(loop: Loop, runner: Runner, params: Any, active: jax.Array) -> A
 # ------------------------------------------------------------------------ look ahead
 
 
+def can_halt(cfg: Config) -> bool:
+    """Whether a run of ``cfg`` can halt: a violation stops it (``on_violation="halt"``)."""
+    return cfg.on_violation == "halt"
+
+
 def look_ahead(loop: Loop, runner: Runner, moved: Runner, d: Decision, followed: jax.Array,
                active: jax.Array) -> Any:
     """The carried look-ahead of the next decision's state (``moved.env_state``).
@@ -299,9 +304,11 @@ def look_ahead(loop: Loop, runner: Runner, moved: Runner, d: Decision, followed:
     """
     if not loop.carries_tree:
         return runner.canopy
-    how = jnp.where(~active, KEEP, jnp.where(followed, FOLLOW, REPLANT))
+    how = jnp.where(followed, FOLLOW, REPLANT)
+    if can_halt(loop.cfg):
+        how = jnp.where(active, how, KEEP)
     return renew(loop.env, loop.env_params, runner.canopy, runner.unsafe, moved.env_state,
-                 d.action, how, loop.cfg.depth)
+                 d.action, how, loop.cfg.depth, keeps=can_halt(loop.cfg))
 
 
 # -------------------------------------------------------------------------- decision
@@ -313,11 +320,13 @@ def decision(loop: Loop, runner: Runner, clock: jax.Array | None,
     cfg, h = loop.cfg, loop.h
     key = jax.random.fold_in(runner.key, runner.t)
     k_act, k_back, k_reset, k_learn = jax.random.split(key, 4)
-    active = ~runner.halted  # a halted run stands still: nothing changes but the clock
+    # A halted run stands still: nothing changes but the clock. Only a run that can
+    # halt tests it (the others never select between a moved and a still runner).
+    active = ~runner.halted if can_halt(cfg) else jnp.ones((), bool)
     d, obs_agent, eps = act(loop, runner, k_act)
     stepped, backed, reset = d.step & active, d.backtrack & active, d.reset & active
     step = real_step(loop, runner, obs_agent, d, stepped)
-    halt = step.violation & (cfg.on_violation == "halt")
+    halt = step.violation & can_halt(cfg)
     ends = (stepped & (step.terminated | step.truncated | step.violation)) | reset
     moved, (episode_return, episode_length) = remember(
         loop, runner, step, stepped, backed, ends, (k_back, k_reset))

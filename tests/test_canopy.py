@@ -132,6 +132,22 @@ def test_follow_then_grow_is_the_childs_tree(depth):
     assert _leaves_equal(grown, fresh)
 
 
+def test_follow_keeps_the_leaves_under_its_action_on_hand_made_leaves():
+    """Three actions, depth 2: leaf ``i`` has first action ``i % 3``; the subtree under
+    ``a`` is leaves ``a, a + 3, a + 6`` with their bits one level down, also under
+    ``vmap`` with a different action per row."""
+    canopy = Canopy(state=jnp.arange(9.0), unsafe=jnp.arange(9, dtype=jnp.uint32) * 2,
+                    ended=jnp.full((9,), 3, jnp.uint32))
+    for a in range(3):
+        sub = follow(canopy, jnp.int32(a), 3)
+        assert sub.state.tolist() == [a, a + 3, a + 6]
+        assert sub.unsafe.tolist() == [a, a + 3, a + 6]  # 2i >> 1
+        assert sub.ended.tolist() == [1, 1, 1]
+    rows = jax.tree.map(lambda x: jnp.stack([x, x + 10]), canopy)
+    subs = jax.vmap(lambda c, a: follow(c, a, 3))(rows, jnp.array([2, 0], jnp.int32))
+    assert subs.state.tolist() == [[2, 5, 8], [10, 13, 16]]
+
+
 @pytest.mark.parametrize("depth,small", [(4, 1024), (6, 1024), (6, 64)])
 def test_renew_under_vmap_takes_every_branch_exactly(depth, small, monkeypatch):
     """The batched rule (seed axis explicit): no replant, one group of a few rows, two
@@ -152,6 +168,8 @@ def test_renew_under_vmap_takes_every_branch_exactly(depth, small, monkeypatch):
     children = jax.vmap(lambda s, a: step_from(ENV, PARAMS, s, a)[0])(roots, actions)
     anywhere, _ = _roots_and_regions(seeds, seed=7)
     batched = jax.jit(jax.vmap(lambda c, u, r, a, h: renew(ENV, PARAMS, c, u, r, a, h, depth)))
+    never_keeps = jax.jit(jax.vmap(lambda c, u, r, a, h: renew(ENV, PARAMS, c, u, r, a, h,
+                                                               depth, keeps=False)))
     one = jax.jit(lambda c, u, r, a, h: renew(ENV, PARAMS, c, u, r, a, h, depth))
     rng = np.random.default_rng(0)
     for replants in (0, 3, 4, 5, 32):
@@ -163,6 +181,9 @@ def test_renew_under_vmap_takes_every_branch_exactly(depth, small, monkeypatch):
                                  anywhere, children)
         got = batched(canopy, boxes, new_roots, actions, jnp.asarray(how))
         want = planted(new_roots, boxes)
+        moved = never_keeps(canopy, boxes, new_roots, actions,  # KEEP rows follow instead
+                            jnp.asarray(np.where(how == KEEP, FOLLOW, how)))
+        assert _leaves_equal(moved, want), replants
         for s in range(seeds):
             mine = jax.tree.map(lambda x, i=s: x[i], got)
             ref = jax.tree.map(lambda x, i=s: x[i], canopy if how[s] == KEEP else want)

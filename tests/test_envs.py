@@ -190,6 +190,16 @@ def test_successors_written_out_or_looped_are_the_same_steps(env_id, n):
     for a, b in zip(jax.tree.leaves(looped), jax.tree.leaves(written), strict=True):
         assert a.shape[:2] == (num_actions(env), n)
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    # Flat, child a of state i at a·n + i: in one program, and over a batch of rows
+    # (under vmap, where the looped form writes each action's children in place).
+    flat = jax.jit(lambda s: [successors(env, params, s, judge=judge, flat=True, inline=w)
+                              for w in (False, True)])
+    rows = jax.tree.map(lambda x: x.reshape(n, 1, *x.shape[1:]), states)  # n rows of 1
+    by_rows = jax.jit(jax.vmap(lambda s: successors(env, params, s, judge=judge, flat=True)))
+    for got in (*flat(states), jax.tree.map(lambda x: x.swapaxes(0, 1).reshape(
+            -1, *x.shape[2:]), by_rows(rows))):
+        for a, b in zip(jax.tree.leaves(got), jax.tree.leaves(looped), strict=True):
+            np.testing.assert_array_equal(np.asarray(a), np.asarray(b).reshape(a.shape))
 
     one = jax.jit(lambda s, a: model_step(env, params, s, a))
     nxt, reward, term, bad = looped
