@@ -56,6 +56,7 @@ import jax.numpy as jnp
 from flax import struct
 
 from jaxshield.envs import (
+    action_free,
     inline_level,
     num_actions,
     successors,
@@ -87,7 +88,7 @@ def seedling(state) -> Canopy:
 
 
 def grow(env, params, canopy: Canopy, unsafe: UnsafeSet | None, level: int,
-         inline: bool = False) -> Canopy:
+         inline: bool = False, ahead: list | None = None) -> Canopy:
     """Step every leaf with every action: the canopy one level deeper (``level``, static).
 
     ``[L] -> [A·L]`` leaves; bit ``level − 1`` marks the new states that are unsafe or
@@ -102,12 +103,13 @@ def grow(env, params, canopy: Canopy, unsafe: UnsafeSet | None, level: int,
     into the leaves' kernels, which step the ancestors again. For a small tree that
     costs less than a loop per level (at depth 8, about 60 kernels per replanted group
     of rows instead of about 220); at depth 12 it cost more (``tuned``, 32 seeds:
-    4.15× the unshielded run against 3.7× looped).
+    4.15× the unshielded run against 3.7× looped). ``ahead``: the leaves'
+    :func:`jaxshield.envs.action_free` values, if computed already.
     """
     bit, zero = jnp.uint32(1 << (level - 1)), jnp.uint32(0)
     nxt, _, term, bad = successors(env, params, canopy.state,  # [A·L, ...]
                                    judge=unsafe_judge(env, params, unsafe), inline=inline,
-                                   flat=True)
+                                   flat=True, ahead=ahead)
     n_act = term.shape[0] // canopy.unsafe.shape[0]
     return Canopy(
         state=nxt,
@@ -266,11 +268,18 @@ def _renewal(env, params, depth: int, keeps: bool):
             canopy = grow(env, params, canopy, unsafe, level, inline=inline)
         return canopy
 
+    def with_ahead(base):
+        """The base and its leaves' action-free values, computed where the base is
+        stored (a conditional's output): computed after it, XLA put them into every
+        kernel of the grown level that reads them, so each was computed twice."""
+        return base, action_free(env, params, base.state)
+
     @jax.custom_batching.custom_vmap
     def renewal(unsafe, canopy, root, action, how):
-        base = jax.lax.cond(how == REPLANT, lambda: shorter(root, unsafe),
-                            lambda: follow(canopy, action, n_act))
-        grown = grow(env, params, base, unsafe, depth, inline=inline_level(n_act**depth))
+        base, ahead = jax.lax.cond(how == REPLANT, lambda: with_ahead(shorter(root, unsafe)),
+                                   lambda: with_ahead(follow(canopy, action, n_act)))
+        grown = grow(env, params, base, unsafe, depth, inline=inline_level(n_act**depth),
+                     ahead=ahead)
         if not keeps:
             return grown
         return jax.tree.map(lambda old, new: jnp.where(how == KEEP, old, new), canopy, grown)
@@ -296,15 +305,16 @@ def _renewal(env, params, depth: int, keeps: bool):
         # As many groups of ``few`` rows as some seed needs, behind a conditional: with
         # one seed the loop's row is a constant, and XLA moved its whole body (a tree)
         # out of the loop, to run at every decision (tuned, depth 12: 3x the time).
-        base = jax.lax.cond(
+        base, ahead = jax.lax.cond(
             jnp.any(replant),
-            lambda: jax.lax.fori_loop(0, -(-jnp.sum(replant) // few), replant_group,
-                                      followed),
-            lambda: followed)
+            lambda: jax.vmap(with_ahead)(jax.lax.fori_loop(
+                0, -(-jnp.sum(replant) // few), replant_group, followed)),
+            lambda: jax.vmap(with_ahead)(followed))
         # Written out only when small: a large level written out is fused into what
         # reads it (the KEEP select, the masks), each kernel stepping the leaves again.
         inline = inline_level(seeds * n_act**depth)
-        grown = jax.vmap(lambda c, u: grow(env, params, c, u, depth, inline))(base, unsafe)
+        grown = jax.vmap(lambda c, u, r: grow(env, params, c, u, depth, inline, r))(
+            base, unsafe, ahead)
         out = rows_where(how == KEEP, canopy, grown) if keeps else grown
         return out, jax.tree.map(lambda _: True, out)
 

@@ -109,12 +109,93 @@ def inline_level(states: int) -> bool:
     return states <= INLINE_STATES
 
 
-def successors(env, params, states, judge=None, inline: bool = False, flat: bool = False):
+# Elementwise functions worth computing once per state when their argument does not
+# depend on the action (:func:`shared_and_per_action`).
+_TRANSCENDENTAL = frozenset({
+    "sin", "cos", "tan", "asin", "acos", "atan", "atan2", "sinh", "cosh", "tanh",
+    "asinh", "acosh", "atanh", "exp", "exp2", "expm1", "log", "log1p", "logistic", "pow",
+    "sqrt", "rsqrt", "cbrt", "erf", "erfc", "erf_inv", "lgamma", "digamma",
+})
+
+
+def shared_and_per_action(env, params, state):
+    """:func:`model_step` cut in two: ``(shared(state) -> residuals, per_action(residuals,
+    state, action) -> (state', reward, terminated))``, for one unbatched ``state``.
+
+    ``shared`` computes the step's transcendental functions whose argument does not
+    depend on the action (CartPole's ``cos θ`` and ``sin θ``); ``per_action`` is the
+    rest of the step's own jaxpr, unchanged, reading those values instead of computing
+    them. Every other operation stays where it was, so XLA simplifies the arithmetic as
+    it does in :func:`model_step` and the children have its bits. (Cut wider, with the
+    action-free products computed once too, XLA rewrote the rest differently, and some
+    velocities moved by an ulp.) :func:`successors` computes the shared part once per
+    state, outside its loop over the actions: inside the loop XLA hoists it, but into
+    every kernel that reads it, so each state's ``cos θ`` and ``sin θ`` were computed
+    twice.
+    """
+    from jax.extend.core import ClosedJaxpr, Jaxpr, Literal, jaxpr_as_fun
+
+    leaves, tree = jax.tree.flatten(state)
+    closed = jax.make_jaxpr(lambda xs, a: model_step(env, params, tree.unflatten(xs), a))(
+        leaves, jnp.int32(0))
+    out_tree = jax.tree.structure(jax.eval_shape(
+        lambda xs: model_step(env, params, tree.unflatten(xs), jnp.int32(0)), leaves))
+    jaxpr = closed.jaxpr
+    *state_vars, action_var = jaxpr.invars
+    is_var = lambda v: not isinstance(v, Literal)  # noqa: E731
+    varying = {action_var}
+    for eqn in jaxpr.eqns:
+        if any(is_var(v) and v in varying for v in eqn.invars):
+            varying.update(eqn.outvars)
+    shared_eqns = [eqn for eqn in jaxpr.eqns if eqn.primitive.name in _TRANSCENDENTAL
+                   and not any(v in varying for v in eqn.outvars)]
+    # What the shared functions read, back to the state: computed in both parts.
+    producer = {v: eqn for eqn in jaxpr.eqns for v in eqn.outvars}
+    wanted, todo = set(), [v for eqn in shared_eqns for v in eqn.invars if is_var(v)]
+    while todo:
+        v = todo.pop()
+        if v in producer and producer[v] not in wanted:
+            wanted.add(producer[v])
+            todo.extend(u for u in producer[v].invars if is_var(u))
+    wanted.update(shared_eqns)
+    residuals = [v for eqn in shared_eqns for v in eqn.outvars]
+    shared_fn = jaxpr_as_fun(ClosedJaxpr(
+        Jaxpr(jaxpr.constvars, state_vars, residuals,
+              [eqn for eqn in jaxpr.eqns if eqn in wanted]), closed.consts))
+    own_fn = jaxpr_as_fun(ClosedJaxpr(
+        Jaxpr(jaxpr.constvars, [*residuals, *state_vars, action_var], jaxpr.outvars,
+              [eqn for eqn in jaxpr.eqns if eqn not in shared_eqns]), closed.consts))
+
+    def shared(st):
+        return shared_fn(*jax.tree.leaves(st))
+
+    def per_action(values, st, action):
+        outs = own_fn(*values, *jax.tree.leaves(st), jnp.asarray(action, jnp.int32))
+        return out_tree.unflatten(outs)
+
+    return shared, per_action
+
+
+def action_free(env, params, states) -> list:
+    """``states [F, ...] ->`` the action-free values of their next step (``[F]`` arrays,
+    :func:`shared_and_per_action`): what :func:`successors` needs of each state besides
+    the state itself. A level that will be stepped again can compute them for its
+    children inside its own loop (a ``judge``), where they are stored once."""
+    shared, _ = shared_and_per_action(env, params, jax.tree.map(lambda x: x[0], states))
+    return jax.vmap(shared)(states)
+
+
+def successors(env, params, states, judge=None, inline: bool = False, flat: bool = False,
+               ahead: list | None = None):
     """Every action from every state: ``states [F, ...] -> (next [A, F, ...], reward [A,
     F], terminated [A, F])``, child ``a`` of state ``i`` at ``[a, i]``; with ``flat``
     (static) ``[A·F, ...]``, child ``a`` of state ``i`` at ``a·F + i``, each action's
     children written in place (under ``vmap`` a stacked ``[A, F]`` would be transposed to
     put the batch axis first, a copy of the whole level).
+
+    ``ahead`` (optional): the states' :func:`action_free` values, if they were computed
+    already (by the level that made these states); else they are computed here, once
+    per state.
 
     ``judge`` (optional): a function of the children of one action (``[F, ...] -> [F,
     ...]``, e.g. their unsafe tests), computed in the same loop iteration as the step
@@ -127,10 +208,11 @@ def successors(env, params, states, judge=None, inline: bool = False, flat: bool
     environment of a shielded run alike (with no look-ahead, ``shield="none"`` steps
     with :func:`model_step` alone): one vectorised :func:`model_step` of all the states
     per action, in a ``lax.map`` over the actions, or with ``inline`` (static) written
-    out, one step per action, stacked. Written out, the steps share what does not depend
-    on the action (CartPole's ``cos θ`` and ``sin θ``, computed once per state) and
-    cost no loop, but XLA may fuse them into what reads them, each reading kernel
-    stepping the states again: worth it for a small frontier (:func:`inline_level`).
+    out, one step per action, stacked. Either way what does not depend on the action
+    (CartPole's ``cos θ`` and ``sin θ``, :func:`shared_and_per_action`) is computed once
+    per state, or read from ``ahead``. Written out, the steps cost no loop, but XLA may
+    fuse them into what reads them, each reading kernel stepping the states again:
+    worth it for a small frontier (:func:`inline_level`).
     The loop makes XLA store the level before anything reads it (see
     :mod:`jaxshield.lookahead`).
 
@@ -142,8 +224,12 @@ def successors(env, params, states, judge=None, inline: bool = False, flat: bool
     differently in about one state in five: XLA fuses by layout. Beyond that XLA
     promises nothing across programs.)
     """
+    _, per_action = shared_and_per_action(env, params, jax.tree.map(lambda x: x[0], states))
+    if ahead is None:  # once per state, before the actions' loop
+        ahead = action_free(env, params, states)
+
     def under(action):
-        nxt, reward, term = jax.vmap(lambda s: model_step(env, params, s, action))(states)
+        nxt, reward, term = jax.vmap(lambda r, s: per_action(r, s, action))(ahead, states)
         if judge is None:
             return nxt, reward, term
         return nxt, reward, term, judge(nxt)

@@ -23,6 +23,15 @@ level (at most :data:`jaxshield.envs.INLINE_STATES` new states, all roots togeth
 costs less than its loop, so its actions are written out (``successors``' ``inline``;
 the same bits): the few ancestors recomputed there cost little.
 
+What a step computes that does not depend on the action (CartPole's ``cos θ`` and
+``sin θ``; :func:`jaxshield.envs.action_free`) is computed once per state, not once per
+step: each level that is stepped again computes it for its children inside its own
+loop, where it is stored, and the next level reads it. (Computed outside the loops,
+XLA put it into every kernel that reads it, twice per state.) The leaves never need
+it, so the tree computes it for ``A**0 + … + A**(depth−1)`` states, about half its
+steps for CartPole, and costs less than its steps stepped one by one from distinct
+states.
+
 Under ``vmap`` over roots, :func:`admissible` grows the roots' trees as one tree
 (:func:`admissible_of_roots`, its batching rule): level ``l`` holds the ``R·A**l``
 nodes of all the roots, so each level is one step of the whole batch, instead of a loop
@@ -60,6 +69,7 @@ from flax import struct
 
 from jaxshield.canopy import canopy_bytes, with_rows
 from jaxshield.envs import (
+    action_free,
     flatten_actions,
     inline_level,
     num_actions,
@@ -280,11 +290,18 @@ def admissible_of_roots(env, params, roots, unsafe: UnsafeSet | None, depth: int
             return test(unsafe, rows).reshape(-1)
     else:
         judge = unsafe_judge(env, params, unsafe)
-    frontier, bads, ends = roots, [], []
+    def judge_and_ahead(states):  # a level stepped again: its children's next step too
+        return judge(states), action_free(env, params, states)
+
+    frontier, ahead, bads, ends = roots, None, [], []
     for level in range(1, depth + 1):
-        nxt, _, end, bad = successors(env, params, frontier, judge=judge,
-                                      inline=inline_level(n_roots * n_act**level))
-        frontier = jax.tree.map(flatten_actions, nxt)
+        last = level == depth
+        nxt, _, end, tested = successors(env, params, frontier,
+                                         judge=judge if last else judge_and_ahead,
+                                         inline=inline_level(n_roots * n_act**level),
+                                         ahead=ahead)
+        bad, ahead = (tested, None) if last else tested
+        frontier, ahead = jax.tree.map(flatten_actions, (nxt, ahead))
         bads.append(flatten_actions(bad))
         ends.append(flatten_actions(end))
     if not bads:

@@ -216,3 +216,33 @@ def test_successors_written_out_or_looped_are_the_same_steps(env_id, n):
             assert bool(term[a, i]) == bool(want_term)
             # The unsafe test of that very child.
             assert bool(bad[a, i]) == bool(jaxshield.is_unsafe(boxes, observe(env, params, child)))
+
+
+@pytest.mark.parametrize("env_id,shared_values", [("Acrobot-v1", 0), ("CartPole-v1", 2),
+                                                   ("MountainCar-v0", 1)])
+def test_the_step_cut_in_two_is_the_step(env_id, shared_values):
+    """``per_action(shared(s), s, a)`` is ``model_step(s, a)``; the shared part holds
+    the action-free transcendental values (CartPole: ``cos θ`` and ``sin θ``; Acrobot's
+    depend on the torque), and a wrong cut (values swapped) changes the children."""
+    from jaxshield.envs import shared_and_per_action
+
+    env, params = make_env(env_id)
+    states = spec(env_id).sample_states(env, params, jax.random.key(3), 500)
+    shared, per_action = shared_and_per_action(env, params, jax.tree.map(lambda x: x[0], states))
+    values = jax.jit(jax.vmap(shared))(states)
+    assert len(values) == shared_values
+    if env_id == "CartPole-v1":
+        np.testing.assert_allclose(np.asarray(values[0]), np.cos(np.asarray(states.theta)),
+                                   rtol=1e-6, atol=1e-7)
+        np.testing.assert_allclose(np.asarray(values[1]), np.sin(np.asarray(states.theta)),
+                                   rtol=1e-6, atol=1e-7)
+    for a in range(num_actions(env)):
+        cut = jax.jit(jax.vmap(lambda s, a=a: per_action(shared(s), s, a)))(states)
+        whole = jax.jit(jax.vmap(lambda s, a=a: model_step(env, params, s, a)))(states)
+        for got, want in zip(jax.tree.leaves(cut), jax.tree.leaves(whole), strict=True):
+            np.testing.assert_array_equal(np.asarray(got), np.asarray(want))
+        if shared_values == 2:
+            swapped = jax.jit(jax.vmap(
+                lambda s, a=a: per_action(shared(s)[::-1], s, a)))(states)
+            assert not np.array_equal(np.asarray(swapped[0].theta_dot),
+                                      np.asarray(whole[0].theta_dot))

@@ -278,41 +278,48 @@ def test_negative_depth_raises():
 # The cost: exactly 2**(depth+1) - 2 model steps, counted from the jaxpr.
 
 
-def _count_cos(jaxpr, mult=1) -> int:
-    """Elements computed by ``cos`` in a jaxpr, sub-jaxprs included (scans × length)."""
+def _count(jaxpr, primitive: str, mult=1) -> int:
+    """Elements computed by ``primitive`` in a jaxpr, sub-jaxprs included (scans ×
+    length)."""
     total = 0
     for eqn in jaxpr.eqns:
         name = eqn.primitive.name
         assert name != "while", "a while loop hides its trip count from this count"
-        if name == "cos":
+        if name == primitive:
             total += mult * sum(int(np.prod(v.aval.shape)) for v in eqn.outvars)
         inner = mult * (eqn.params["length"] if name == "scan" else 1)
         for p in eqn.params.values():
             for sub in p if isinstance(p, tuple | list) else (p,):
                 if isinstance(sub, jax.extend.core.ClosedJaxpr):
-                    total += _count_cos(sub.jaxpr, inner)
+                    total += _count(sub.jaxpr, primitive, inner)
                 elif isinstance(sub, jax.extend.core.Jaxpr):
-                    total += _count_cos(sub, inner)
+                    total += _count(sub, primitive, inner)
     return total
 
 
-def test_one_cartpole_step_is_one_cos():
-    """The counting device: CartPole's step calls cos once, observe never."""
+def test_one_cartpole_step_is_one_cos_and_four_divisions():
+    """The counting device: CartPole's step calls cos once and divides four times,
+    observe does neither."""
     state = _index(_states(np.zeros((1, 4))), 0)
     step = jax.make_jaxpr(lambda s: model_step(ENV, PARAMS, s, 1))(state)
-    assert _count_cos(step.jaxpr) == 1
-    assert _count_cos(jax.make_jaxpr(lambda s: observe(ENV, PARAMS, s))(state).jaxpr) == 0
+    assert _count(step.jaxpr, "cos") == 1 and _count(step.jaxpr, "div") == 4
+    seen = jax.make_jaxpr(lambda s: observe(ENV, PARAMS, s))(state).jaxpr
+    assert _count(seen, "cos") == 0 and _count(seen, "div") == 0
 
 
 @pytest.mark.parametrize("depth", range(0, 11))
 def test_tree_costs_exactly_2_pow_depth_plus_1_minus_2_steps(depth):
+    """Every step's arithmetic once per step (its divisions), and what does not depend
+    on the action (``cos θ``) once per state stepped: the root and every level but
+    the leaves, ``2**depth - 1`` states."""
     state = _index(_states(np.zeros((1, 4))), 0)
     box = Boxes(low=jnp.array([[-1.0, -1.0, 0.1, -1.0]]), high=jnp.array([[1.0, 1.0, 0.2, 1.0]]))
     want = 2 ** (depth + 1) - 2
     assert tree_steps(2, depth) == want
     for fn in (admissible, lambda *a: expand(*a).obs):
         jaxpr = jax.make_jaxpr(lambda s, u, fn=fn: fn(ENV, PARAMS, s, u, depth))(state, box)
-        assert _count_cos(jaxpr.jaxpr) == want
+        assert _count(jaxpr.jaxpr, "div") == 4 * want
+        assert _count(jaxpr.jaxpr, "cos") == 2**depth - 1
 
 
 def test_tree_steps_other_branching():
