@@ -109,29 +109,25 @@ def inline_level(states: int) -> bool:
     return states <= INLINE_STATES
 
 
-# Elementwise functions worth computing once per state when their argument does not
-# depend on the action (:func:`shared_and_per_action`).
-_TRANSCENDENTAL = frozenset({
-    "sin", "cos", "tan", "asin", "acos", "atan", "atan2", "sinh", "cosh", "tanh",
-    "asinh", "acosh", "atanh", "exp", "exp2", "expm1", "log", "log1p", "logistic", "pow",
-    "sqrt", "rsqrt", "cbrt", "erf", "erfc", "erf_inv", "lgamma", "digamma",
-})
+# What :func:`shared_and_per_action` computes once per state when its argument does not
+# depend on the action: the trigonometric functions. (XLA rewrites others together with
+# what reads them, e.g. exp(a)·exp(b) or 1/sqrt(x); cut from their readers they would
+# round differently.)
+_SHARED_FUNCTIONS = frozenset({"sin", "cos", "tan"})
 
 
 def shared_and_per_action(env, params, state):
     """:func:`model_step` cut in two: ``(shared(state) -> residuals, per_action(residuals,
     state, action) -> (state', reward, terminated))``, for one unbatched ``state``.
 
-    ``shared`` computes the step's transcendental functions whose argument does not
+    ``shared`` computes the step's trigonometric functions whose argument does not
     depend on the action (CartPole's ``cos θ`` and ``sin θ``); ``per_action`` is the
     rest of the step's own jaxpr, unchanged, reading those values instead of computing
     them. Every other operation stays where it was, so XLA simplifies the arithmetic as
-    it does in :func:`model_step` and the children have its bits. (Cut wider, with the
-    action-free products computed once too, XLA rewrote the rest differently, and some
-    velocities moved by an ulp.) :func:`successors` computes the shared part once per
-    state, outside its loop over the actions: inside the loop XLA hoists it, but into
-    every kernel that reads it, so each state's ``cos θ`` and ``sin θ`` were computed
-    twice.
+    it does in :func:`model_step` and the children have its bits (tested for every
+    supported environment). :func:`successors` steps with the two parts, so a state's
+    shared values are computed once for all its actions, and only once when they are
+    stored before the actions' loop reads them (:func:`action_free`).
     """
     from jax.extend.core import ClosedJaxpr, Jaxpr, Literal, jaxpr_as_fun
 
@@ -147,7 +143,7 @@ def shared_and_per_action(env, params, state):
     for eqn in jaxpr.eqns:
         if any(is_var(v) and v in varying for v in eqn.invars):
             varying.update(eqn.outvars)
-    shared_eqns = [eqn for eqn in jaxpr.eqns if eqn.primitive.name in _TRANSCENDENTAL
+    shared_eqns = [eqn for eqn in jaxpr.eqns if eqn.primitive.name in _SHARED_FUNCTIONS
                    and not any(v in varying for v in eqn.outvars)]
     # What the shared functions read, back to the state: computed in both parts.
     producer = {v: eqn for eqn in jaxpr.eqns for v in eqn.outvars}
@@ -179,8 +175,11 @@ def shared_and_per_action(env, params, state):
 def action_free(env, params, states) -> list:
     """``states [F, ...] ->`` the action-free values of their next step (``[F]`` arrays,
     :func:`shared_and_per_action`): what :func:`successors` needs of each state besides
-    the state itself. A level that will be stepped again can compute them for its
-    children inside its own loop (a ``judge``), where they are stored once."""
+    the state itself (its ``ahead``). Computed where the states are stored, inside the
+    loop that makes them (a level's ``judge``) or the conditional that picks them: XLA
+    then stores them once. Computed just before the actions' loop, it fused them into
+    each kernel hoisted out of the loop that reads them, and each state's ``cos θ`` and
+    ``sin θ`` were computed twice."""
     shared, _ = shared_and_per_action(env, params, jax.tree.map(lambda x: x[0], states))
     return jax.vmap(shared)(states)
 
