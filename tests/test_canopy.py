@@ -224,6 +224,15 @@ def _run(cfg: Config, reuse: bool, seeds: int = SEEDS):
         runners, cfg.total_steps, 0)
 
 
+def _assert_same_run(carried, c_steps, whole, w_steps) -> None:
+    """Every per-decision output and the final runner (the canopy aside) identical."""
+    for name in vars(w_steps):
+        np.testing.assert_array_equal(getattr(c_steps, name), getattr(w_steps, name),
+                                      err_msg=name)
+    assert _leaves_equal(carried.replace(canopy=None, key=None),
+                         whole.replace(canopy=None, key=None))
+
+
 BASE = Config(preset="batched", invalid_regions=2, total_steps=1000, memory=8)
 CASES = {
     "backtrack": BASE.replace(shield="backtrack", depth=1),
@@ -244,11 +253,7 @@ def test_training_with_a_carried_tree_equals_the_full_tree(case):
     carried, c_steps = _run(cfg, True)
     whole, w_steps = _run(cfg, False)
     assert whole.canopy is None and carried.canopy is not None
-    for name in vars(w_steps):
-        np.testing.assert_array_equal(getattr(c_steps, name), getattr(w_steps, name),
-                                      err_msg=name)
-    assert _leaves_equal(carried.replace(canopy=None, key=None),
-                         whole.replace(canopy=None, key=None))
+    _assert_same_run(carried, c_steps, whole, w_steps)
     done = np.asarray(w_steps.done).sum()
     assert done > SEEDS * (2 if case == "halt" else 5)  # many episode ends, each a replant
     if case == "halt":
@@ -267,11 +272,7 @@ def test_training_one_seed_with_a_carried_tree_equals_the_full_tree():
     cfg = CASES["backtrack"].replace(depth=2, invalid_regions=6)
     carried, c_steps = _run(cfg, True, seeds=1)
     whole, w_steps = _run(cfg, False, seeds=1)
-    for name in vars(w_steps):
-        np.testing.assert_array_equal(getattr(c_steps, name), getattr(w_steps, name),
-                                      err_msg=name)
-    assert _leaves_equal(carried.replace(canopy=None, key=None),
-                         whole.replace(canopy=None, key=None))
+    _assert_same_run(carried, c_steps, whole, w_steps)
     assert np.asarray(w_steps.done).sum() > 5 and np.asarray(w_steps.dead_end).sum() > 0
 
 
