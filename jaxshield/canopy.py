@@ -110,11 +110,10 @@ def grow(env, params, canopy: Canopy, unsafe: UnsafeSet | None, level: int,
     nxt, _, term, bad = successors(env, params, canopy.state,  # [A·L, ...]
                                    judge=unsafe_judge(env, params, unsafe), inline=inline,
                                    flat=True, ahead=ahead)
-    n_act = term.shape[0] // canopy.unsafe.shape[0]
     return Canopy(
         state=nxt,
-        unsafe=jnp.tile(canopy.unsafe, n_act) | jnp.where(bad, bit, zero),
-        ended=jnp.tile(canopy.ended, n_act) | jnp.where(term, bit, zero),
+        unsafe=jnp.tile(canopy.unsafe, num_actions(env)) | jnp.where(bad, bit, zero),
+        ended=jnp.tile(canopy.ended, num_actions(env)) | jnp.where(term, bit, zero),
     )
 
 

@@ -132,10 +132,10 @@ def shared_and_per_action(env, params, state):
     from jax.extend.core import ClosedJaxpr, Jaxpr, Literal, jaxpr_as_fun
 
     leaves, tree = jax.tree.flatten(state)
-    closed = jax.make_jaxpr(lambda xs, a: model_step(env, params, tree.unflatten(xs), a))(
+    closed, out_shape = jax.make_jaxpr(
+        lambda xs, a: model_step(env, params, tree.unflatten(xs), a), return_shape=True)(
         leaves, jnp.int32(0))
-    out_tree = jax.tree.structure(jax.eval_shape(
-        lambda xs: model_step(env, params, tree.unflatten(xs), jnp.int32(0)), leaves))
+    out_tree = jax.tree.structure(out_shape)
     jaxpr = closed.jaxpr
     *state_vars, action_var = jaxpr.invars
     is_var = lambda v: not isinstance(v, Literal)  # noqa: E731
@@ -223,9 +223,10 @@ def successors(env, params, states, judge=None, inline: bool = False, flat: bool
     differently in about one state in five: XLA fuses by layout. Beyond that XLA
     promises nothing across programs.)
     """
-    _, per_action = shared_and_per_action(env, params, jax.tree.map(lambda x: x[0], states))
+    shared, per_action = shared_and_per_action(env, params,
+                                               jax.tree.map(lambda x: x[0], states))
     if ahead is None:  # once per state, before the actions' loop
-        ahead = action_free(env, params, states)
+        ahead = jax.vmap(shared)(states)
 
     def under(action):
         nxt, reward, term = jax.vmap(lambda r, s: per_action(r, s, action))(ahead, states)

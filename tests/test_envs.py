@@ -222,7 +222,7 @@ def test_successors_written_out_or_looped_are_the_same_steps(env_id, n):
                                                    ("MountainCar-v0", 1)])
 def test_the_step_cut_in_two_is_the_step(env_id, shared_values):
     """``per_action(shared(s), s, a)`` is ``model_step(s, a)``; the shared part holds
-    the action-free transcendental values (CartPole: ``cos θ`` and ``sin θ``; Acrobot's
+    the action-free trigonometric values (CartPole: ``cos θ`` and ``sin θ``; Acrobot's
     depend on the torque), and a wrong cut (values swapped) changes the children."""
     from jaxshield.envs import shared_and_per_action
 
