@@ -69,6 +69,11 @@ from jaxshield.seedwise import rows_where, with_rows
 # Bits per path: the deepest look-ahead a canopy can carry.
 MAX_DEPTH = 32
 
+# A replanted tree written out with at least this many leaves (all its rows together)
+# stores each level's bits (:func:`stored`); in a smaller one the levels' kernels cost
+# more than the ancestry its leaves test again.
+STORED_LEAVES = 256
+
 # ``renew``'s ways forward for one seed.
 KEEP, FOLLOW, REPLANT = 0, 1, 2
 
@@ -105,7 +110,9 @@ def grow(env, params, canopy: Canopy, unsafe: UnsafeSet | None, level: int,
     into the leaves' kernels, which step the ancestors again. For a small tree that
     costs less than a loop per level (at depth 8, about 60 kernels per replanted group
     of rows instead of about 220); at depth 12 it cost more (``tuned``, 32 seeds:
-    4.15× the unshielded run against 3.7× looped). ``ahead``: the leaves'
+    4.15× the unshielded run against 3.7× looped). A replanted tree written out with
+    :data:`STORED_LEAVES` leaves or more keeps its chain apart (:func:`stored`):
+    one more kernel per level, each level tested once. ``ahead``: the leaves'
     :func:`jaxshield.envs.action_free` values, if computed already.
     """
     bit, zero, n_act = jnp.uint32(1 << (level - 1)), jnp.uint32(0), num_actions(env)
@@ -117,6 +124,26 @@ def grow(env, params, canopy: Canopy, unsafe: UnsafeSet | None, level: int,
         unsafe=jnp.tile(canopy.unsafe, n_act) | jnp.where(bad, bit, zero),
         ended=jnp.tile(canopy.ended, n_act) | jnp.where(term, bit, zero),
     )
+
+
+def stored(canopy: Canopy) -> Canopy:
+    """``canopy`` as it is, its bits computed by a reduction (an OR with zero) so that
+    XLA stores them.
+
+    Written out, each level's bits are its parents' tiled and OR-ed with its own
+    tests, and XLA's CPU fusion merges that chain into the one kernel that writes the
+    deepest level's: every leaf then steps and tests its whole ancestry again (a tree
+    replanted at depth 8 tested each of its 128 leaves' 6 ancestors, and computed
+    their sines: as many tests as the grown level of 32 seeds). A reduction is a kernel
+    XLA does not merge into one that reads its elements more than once, so each
+    level's bits are computed once, from its stored parents; both flags in one kernel.
+    (``optimization_barrier`` does not do it: the CPU pipeline drops it before fusion.)
+    """
+    zero = jnp.uint32(0)
+    unsafe, ended = jax.lax.reduce(
+        tuple(jnp.stack([bits, jnp.zeros_like(bits)]) for bits in (canopy.unsafe, canopy.ended)),
+        (zero, zero), lambda x, y: (x[0] | y[0], x[1] | y[1]), (0,))
+    return canopy.replace(unsafe=unsafe, ended=ended)
 
 
 def check_depth(depth: int) -> None:
@@ -244,12 +271,15 @@ def _renewal(env, params, depth: int, keeps: bool):
     def shorter(state, unsafe, rows=1):
         """The tree's levels ``1 … depth-1`` from a root, of ``rows`` roots grown at
         once under ``vmap``: written out when its deepest level is small (the whole
-        tree's rule, over all the rows' leaves), else every level looped (see
-        :func:`grow`)."""
-        inline = inline_level(rows * n_act**(depth - 1))
+        tree's rule, over all the rows' leaves), each level's bits :func:`stored` when
+        it is not tiny, else every level looped (see :func:`grow`)."""
+        leaves = rows * n_act**(depth - 1)
+        inline, store = inline_level(leaves), leaves >= STORED_LEAVES
         canopy = seedling(state)
         for level in range(1, depth):
             canopy = grow(env, params, canopy, unsafe, level, inline=inline)
+            if inline and store and level < depth - 1:
+                canopy = stored(canopy)
         return canopy
 
     # The base (depth - 1 levels) is A blocks of sibling leaves, A**(depth-2) each:

@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 
 from jaxshield import Config, admissible, envs, expand, make_env, random_boxes
+from jaxshield import canopy as canopy_module
 from jaxshield.canopy import (
     FOLLOW,
     KEEP,
@@ -148,15 +149,21 @@ def test_follow_keeps_the_leaves_under_its_action_on_hand_made_leaves():
     assert subs.state.tolist() == [[2, 5, 8], [10, 13, 16]]
 
 
-@pytest.mark.parametrize("depth,small", [(4, 1024), (6, 1024), (6, 64)])
-def test_renew_under_vmap_takes_every_branch_exactly(depth, small, monkeypatch):
+@pytest.mark.parametrize("depth,small,stored_from",
+                         [(4, 1024, 256), (4, 1024, 8), (6, 1024, 256), (6, 1024, 64),
+                          (6, 64, 256)])
+def test_renew_under_vmap_takes_every_branch_exactly(depth, small, stored_from,
+                                                     monkeypatch):
     """The batched rule (seed axis explicit): no replant, one group of a few rows, two
     groups, every row in groups; each
     seed's canopy is the old one for KEEP and otherwise the tree of its new root, as a
     batched plant computes it and as the unbatched rule does, bit for bit. At depth 4
     the seeds' new level is written out, at depth 6 it is looped; the replanted rows'
-    tree is written out unless the written-out size is lowered to ``small = 64``."""
+    tree is written out unless the written-out size is lowered to ``small = 64``, and
+    its levels' bits are stored apart (``canopy.stored``) when ``stored_from`` is at
+    most its leaves (at depth 4 also the unbatched rule's tree of 8 leaves)."""
     monkeypatch.setattr(envs, "INLINE_STATES", small)
+    monkeypatch.setattr(canopy_module, "STORED_LEAVES", stored_from)
     seeds = 32
     assert rows_at_once(seeds) == 4
     assert inline_level(seeds * 2**depth) == (depth == 4)
@@ -337,3 +344,35 @@ def test_the_carried_mask_is_the_full_trees_at_every_decision():
         for k in moves:
             moves[k] += int(np.asarray(getattr(m, k)).sum())
     assert min(moves.values()) > 0, moves
+
+
+def test_a_replanted_tree_tests_each_state_once(monkeypatch):
+    """Written out, a replanted tree's bits are OR-ed level by level; :func:`stored`
+    keeps XLA from merging that chain into the deepest level's kernel, where each leaf
+    stepped and tested its ancestry again (and computed its ancestors' sines). Same
+    bits; at depth 9 (one row of 256 leaves) at least one sine and one test of the
+    unsafe region fewer per leaf and level."""
+    from compiled import evaluated
+
+    seeds, depth = 8, 9
+    roots, boxes = _roots_and_regions(seeds, seed=5)
+    planted = jax.jit(jax.vmap(lambda s, u: plant(ENV, PARAMS, s, u, depth)))(roots, boxes)
+    actions = jax.random.bernoulli(jax.random.key(6), 0.5, (seeds,)).astype(jnp.int32)
+    how = jnp.asarray(np.where(np.arange(seeds) == 5, REPLANT, FOLLOW))
+    args = (planted, boxes, roots, actions, how)
+
+    def compiled():
+        return jax.jit(jax.vmap(lambda c, u, r, a, h: renew(ENV, PARAMS, c, u, r, a, h, depth))
+                       ).lower(*args).compile()
+
+    assert canopy_module.STORED_LEAVES <= 2 ** (depth - 1) <= envs.INLINE_STATES
+    kept = compiled()
+    monkeypatch.setattr(canopy_module, "stored", lambda c: c)
+    merged = compiled()
+    out = kept(*args)
+    assert _leaves_equal(out, merged(*args))
+    leaves, levels = 2 ** (depth - 1), depth - 2
+    assert (evaluated(merged.as_text(), "sine") - evaluated(kept.as_text(), "sine")
+            >= leaves * levels // 2)
+    assert (evaluated(merged.as_text(), "compare") - evaluated(kept.as_text(), "compare")
+            >= leaves * levels)
