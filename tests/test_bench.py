@@ -94,12 +94,15 @@ def test_a_trial_repeats_the_next_chunk_without_advancing_it():
 
 def test_the_thread_tables_rows_skip_the_carried_tree(monkeypatch):
     """Without ``carried`` a look-ahead row has the whole tree's columns (what the
-    threads table shows) and times nothing of the carried tree; with it, both."""
+    threads table shows) and times nothing of the carried tree; with it, both, the
+    carried decision made by the training loop's renewal (a run that cannot halt)."""
     from jaxshield.bench import lookahead
 
-    planted = []
-    real_plant = lookahead.plant
+    planted, renewed = [], []
+    real_plant, real_renew = lookahead.plant, lookahead.renew
     monkeypatch.setattr(lookahead, "plant", lambda *a: planted.append(a) or real_plant(*a))
+    monkeypatch.setattr(lookahead, "renew",
+                        lambda *a, **k: renewed.append(k) or real_renew(*a, **k))
     (whole,) = lookahead.lookahead_rows(depths=(2,), repeats=1, carried=False)
     assert not planted and not any(k.startswith("regrow") for k in whole)
     for key in ("us_per_decision", "raw_us", "ratio", "batch_us", "batch_raw_us",
@@ -107,3 +110,4 @@ def test_the_thread_tables_rows_skip_the_carried_tree(monkeypatch):
         assert whole[key] > 0
     (both,) = lookahead.lookahead_rows(depths=(2,), repeats=1)
     assert planted and both.keys() >= whole.keys() | {"regrow_us", "regrow_ratio"}
+    assert renewed and all(k == {"keeps": False} for k in renewed)

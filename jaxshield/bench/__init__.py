@@ -247,9 +247,10 @@ def main(args) -> int:
           "quartiles; the other ratios pair runs that alternate.", "",
           "Look-ahead decision (µs) against the raw cost of its 2^(n+1) − 2 model steps:", "",
           lookahead.markdown(report["lookahead"]),
-          "", "The carried tree's decision (follow the action taken, grow the new deepest "
-          "level of A^n states, mask) against the raw cost of its A^n model steps, and the "
-          "whole tree's decision over it:", "",
+          "", "The carried tree's decision as the training loop makes it (its renewal: "
+          "follow the action taken, grow the new deepest level of A^n states; then the "
+          "mask) against the raw cost of its A^n model steps, and the whole tree's "
+          "decision over it:", "",
           lookahead.regrow_markdown(report["lookahead"]),
           "", "Training, decisions per second (shield `backtrack`, one region per seed, the "
           "tree carried from one decision to the next; in brackets the cost against the "

@@ -27,7 +27,7 @@ import jax.numpy as jnp
 
 import jaxshield
 from jaxshield.bench import bracketed, machine, quartiles
-from jaxshield.canopy import canopy_admissible, follow, grow, plant
+from jaxshield.canopy import FOLLOW, canopy_admissible, plant, renew
 from jaxshield.envs import DEFAULT_ENV, model_step, observe, spec
 from jaxshield.safety import is_unsafe
 
@@ -131,11 +131,13 @@ def bench_depth(env, params, depth: int, repeats: int, key, carried: bool = True
     if not carried:
         return row
 
-    # The carried tree's decision: follow one action, grow the new deepest level, mask.
-    # It returns the mask and a sum over the new states (which the training loop keeps),
-    # not the states themselves: a call's dispatch costs per output buffer.
-    def regrow(canopy, action, unsafe):
-        grown = grow(env, params, follow(canopy, action, env.num_actions), unsafe, depth)
+    # The carried tree's decision as the training loop makes it: its renewal (follow one
+    # action, grow the new deepest level; the replant's conditional on a traced ``how``,
+    # never taken here) and the mask. It returns the mask and a sum over the new states
+    # (which the training loop keeps), not the states themselves: a call's dispatch
+    # costs per output buffer.
+    def regrow(canopy, action, unsafe, start, how):
+        grown = renew(env, params, canopy, unsafe, start, action, how, depth, keeps=False)
         kept = sum(jnp.sum(x) for x in jax.tree.leaves(grown))
         return canopy_admissible(grown, env.num_actions), kept
 
@@ -144,12 +146,13 @@ def bench_depth(env, params, depth: int, repeats: int, key, carried: bool = True
     canopyb = jax.jit(jax.vmap(lambda s, u: plant(env, params, s, u, depth),
                                in_axes=(0, None)))(roots, boxes)
     regrow1 = jax.jit(regrow)
-    regrowb = jax.jit(jax.vmap(regrow, in_axes=(0, 0, None)))
+    regrowb = jax.jit(jax.vmap(regrow, in_axes=(0, 0, None, 0, 0)))
     acts = jax.random.randint(k_act, (BATCH,), 0, env.num_actions)
+    follows = jnp.full((BATCH,), FOLLOW, jnp.int32)
     first = lambda tree, n: jax.tree.map(lambda x: x[:n], tree)  # noqa: E731
-    g1, gr1, gq1 = _time_pair(regrow1, (canopy1, acts[0], boxes), raw,
+    g1, gr1, gq1 = _time_pair(regrow1, (canopy1, acts[0], boxes, root, follows[0]), raw,
                               (first(states1, leaves), acts1[:leaves], boxes), repeats)
-    gb, grb, gqb = _time_pair(regrowb, (canopyb, acts, boxes), raw,
+    gb, grb, gqb = _time_pair(regrowb, (canopyb, acts, boxes, roots, follows), raw,
                               (first(statesb, leaves * BATCH), actsb[:leaves * BATCH],
                                boxes), repeats)
     return {
