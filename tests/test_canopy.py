@@ -346,12 +346,12 @@ def test_the_carried_mask_is_the_full_trees_at_every_decision():
     assert min(moves.values()) > 0, moves
 
 
-def test_a_replanted_tree_tests_each_state_once(monkeypatch):
+def test_a_replanted_trees_leaves_do_not_test_their_ancestry_again(monkeypatch):
     """Written out, a replanted tree's bits are OR-ed level by level; :func:`stored`
     keeps XLA from merging that chain into the deepest level's kernel, where each leaf
     stepped and tested its ancestry again (and computed its ancestors' sines). Same
-    bits; at depth 9 (one row of 256 leaves) at least one sine and one test of the
-    unsafe region fewer per leaf and level."""
+    bits; at depth 9 (one row of 256 leaves) at least one comparison per leaf and level
+    fewer, and a sine per leaf every other level."""
     from compiled import evaluated
 
     seeds, depth = 8, 9
