@@ -202,6 +202,22 @@ def test_renew_under_vmap_takes_every_branch_exactly(depth, small, stored_from,
             assert _leaves_equal(alone, ref), (replants, s, how[s])
 
 
+def _one_replant(seeds: int, depth: int, row: int, seed: int):
+    """A compiler of the batched renewal of ``seeds`` planted canopies (every seed
+    following its action but ``row``, replanted), and its arguments."""
+    roots, boxes = _roots_and_regions(seeds, seed=seed)
+    planted = jax.jit(jax.vmap(lambda s, u: plant(ENV, PARAMS, s, u, depth)))(roots, boxes)
+    actions = jax.random.bernoulli(jax.random.key(seed + 1), 0.5, (seeds,)).astype(jnp.int32)
+    how = jnp.asarray(np.where(np.arange(seeds) == row, REPLANT, FOLLOW))
+    args = (planted, boxes, roots, actions, how)
+
+    def compiled():
+        return jax.jit(jax.vmap(lambda c, u, r, a, h: renew(ENV, PARAMS, c, u, r, a, h, depth))
+                       ).lower(*args).compile()
+
+    return compiled, args
+
+
 @pytest.mark.parametrize("depth", [2, 6])
 def test_renew_computes_a_familys_angle_once(depth, monkeypatch):
     """The followed or replanted leaves are ``A`` blocks of siblings, which share ``cos θ``
@@ -209,21 +225,10 @@ def test_renew_computes_a_familys_angle_once(depth, monkeypatch):
     other blocks' worth less than with the sharing turned off, and gives the same bits."""
     from compiled import evaluated
 
-    from jaxshield import canopy
-
     seeds = 8
-    roots, boxes = _roots_and_regions(seeds, seed=3)
-    planted = jax.jit(jax.vmap(lambda s, u: plant(ENV, PARAMS, s, u, depth)))(roots, boxes)
-    actions = jax.random.bernoulli(jax.random.key(4), 0.5, (seeds,)).astype(jnp.int32)
-    how = jnp.asarray(np.where(np.arange(seeds) == 2, REPLANT, FOLLOW))
-    args = (planted, boxes, roots, actions, how)
-
-    def compiled():
-        return jax.jit(jax.vmap(lambda c, u, r, a, h: renew(ENV, PARAMS, c, u, r, a, h, depth))
-                       ).lower(*args).compile()
-
+    compiled, args = _one_replant(seeds, depth, row=2, seed=3)
     shared = compiled()
-    monkeypatch.setattr(canopy, "siblings_share", lambda env, params: False)
+    monkeypatch.setattr(canopy_module, "siblings_share", lambda env, params: False)
     each = compiled()
     assert _leaves_equal(shared(*args), each(*args))
     other_blocks = seeds * (2 ** (depth - 1) - 2 ** (depth - 2))
@@ -354,17 +359,8 @@ def test_a_replanted_trees_leaves_do_not_test_their_ancestry_again(monkeypatch):
     fewer, and a sine per leaf every other level."""
     from compiled import evaluated
 
-    seeds, depth = 8, 9
-    roots, boxes = _roots_and_regions(seeds, seed=5)
-    planted = jax.jit(jax.vmap(lambda s, u: plant(ENV, PARAMS, s, u, depth)))(roots, boxes)
-    actions = jax.random.bernoulli(jax.random.key(6), 0.5, (seeds,)).astype(jnp.int32)
-    how = jnp.asarray(np.where(np.arange(seeds) == 5, REPLANT, FOLLOW))
-    args = (planted, boxes, roots, actions, how)
-
-    def compiled():
-        return jax.jit(jax.vmap(lambda c, u, r, a, h: renew(ENV, PARAMS, c, u, r, a, h, depth))
-                       ).lower(*args).compile()
-
+    depth = 9
+    compiled, args = _one_replant(8, depth, row=5, seed=5)
     assert canopy_module.STORED_LEAVES <= 2 ** (depth - 1) <= envs.INLINE_STATES
     kept = compiled()
     monkeypatch.setattr(canopy_module, "stored", lambda c: c)
