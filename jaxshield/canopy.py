@@ -138,6 +138,12 @@ def stored(canopy: Canopy) -> Canopy:
     XLA does not merge into one that reads its elements more than once, so each
     level's bits are computed once, from its stored parents; both flags in one kernel.
     (``optimization_barrier`` does not do it: the CPU pipeline drops it before fusion.)
+    ``unsafe`` and ``ended`` keep their shape ``[L]``; the states are untouched.
+
+    >>> bits = jnp.array([1, 4, 5], jnp.uint32)
+    >>> kept = stored(Canopy(state=jnp.zeros(3), unsafe=bits, ended=bits << 1))
+    >>> kept.unsafe.tolist(), kept.ended.tolist()
+    ([1, 4, 5], [2, 8, 10])
     """
     zero = jnp.uint32(0)
     unsafe, ended = jax.lax.reduce(
