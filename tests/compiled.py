@@ -10,7 +10,9 @@ def evaluated(hlo: str, op: str) -> int:
     body times its known trip count, the costlier branch of a conditional, and inside a
     fusion once per element of the fusion's output (XLA's CPU kernels evaluate a fused
     operation for every output element that reads it: an operation fused into a
-    broadcast or a concatenation of its copies runs once per copy)."""
+    broadcast or a concatenation of its copies runs once per copy). A fusion that
+    updates a buffer in place (its root a ``dynamic-update-slice``) evaluates only the
+    elements of the slice it writes."""
     comps, entry = {}, None
     for block in re.split(r"\n(?=\S.*\{\n)", hlo):
         words = block.split("\n", 1)[0].split(" ")
@@ -21,6 +23,21 @@ def evaluated(hlo: str, op: str) -> int:
     def size(shape: str) -> int:  # the largest array of a shape or a tuple of shapes
         return max(math.prod(int(d) for d in dims.split(",") if d)
                    for dims in re.findall(r"\[([\d,]*)\]", shape))
+
+    def written(fusion: str) -> int:  # the elements a fused computation writes
+        lines = comps[fusion].split("\n")[1:]
+        shapes = {m.group(1): m.group(2) for m in (
+            re.match(r"\s*(?:ROOT )?%([\w.\-]+) = (\(.*?\)|\S+) ", line) for line in lines) if m}
+        root = next(line for line in lines if line.lstrip().startswith("ROOT "))
+        outs = re.match(r"\s*ROOT %[\w.\-]+ = (\(.*?\)|\S+) (\S+)\((.*)\)", root)
+        parts = (re.findall(r"%([\w.\-]+)", outs.group(3)) if outs.group(2) == "tuple"
+                 else [re.match(r"\s*ROOT %([\w.\-]+)", root).group(1)])
+        counts = []
+        for part in parts:
+            line = next(x for x in lines if re.match(rf"\s*(?:ROOT )?%{re.escape(part)} = ", x))
+            update = re.search(r" dynamic-update-slice\(%[\w.\-]+, %([\w.\-]+)", line)
+            counts.append(size(shapes[update.group(1)] if update else shapes[part]))
+        return max(counts)
 
     @functools.cache
     def elements(name, per_output=0):
@@ -36,7 +53,7 @@ def evaluated(hlo: str, op: str) -> int:
                 continue
             fused = re.search(r"= (\(.*?\)|\S+) fusion\(.*calls=%([\w.\-]+)", line)
             if fused:
-                total += elements(fused.group(2), size(fused.group(1)))
+                total += elements(fused.group(2), written(fused.group(2)))
                 continue
             for callee in re.findall(r"(?:calls|to_apply)=%([\w.\-]+)", line):
                 total += elements(callee)
