@@ -280,11 +280,12 @@ def _renewal(env, params, depth: int, keeps: bool):
         tree's rule, over all the rows' leaves), each level's bits :func:`stored` when
         it is not tiny, else every level looped (see :func:`grow`)."""
         leaves = rows * n_act**(depth - 1)
-        inline, store = inline_level(leaves), leaves >= STORED_LEAVES
+        inline = inline_level(leaves)
+        store = inline and leaves >= STORED_LEAVES
         canopy = seedling(state)
         for level in range(1, depth):
             canopy = grow(env, params, canopy, unsafe, level, inline=inline)
-            if inline and store and level < depth - 1:
+            if store and level < depth - 1:
                 canopy = stored(canopy)
         return canopy
 

@@ -25,19 +25,18 @@ def evaluated(hlo: str, op: str) -> int:
                    for dims in re.findall(r"\[([\d,]*)\]", shape))
 
     def written(fusion: str) -> int:  # the elements a fused computation writes
-        lines = comps[fusion].split("\n")[1:]
-        shapes = {m.group(1): m.group(2) for m in (
-            re.match(r"\s*(?:ROOT )?%([\w.\-]+) = (\(.*?\)|\S+) ", line) for line in lines) if m}
-        root = next(line for line in lines if line.lstrip().startswith("ROOT "))
-        outs = re.match(r"\s*ROOT %[\w.\-]+ = (\(.*?\)|\S+) (\S+)\((.*)\)", root)
-        parts = (re.findall(r"%([\w.\-]+)", outs.group(3)) if outs.group(2) == "tuple"
-                 else [re.match(r"\s*ROOT %([\w.\-]+)", root).group(1)])
-        counts = []
-        for part in parts:
-            line = next(x for x in lines if re.match(rf"\s*(?:ROOT )?%{re.escape(part)} = ", x))
-            update = re.search(r" dynamic-update-slice\(%[\w.\-]+, %([\w.\-]+)", line)
-            counts.append(size(shapes[update.group(1)] if update else shapes[part]))
-        return max(counts)
+        defs = {m.group(2): (m.group(1) is not None, m.group(3), m.group(4)) for m in (
+            re.match(r"\s*(ROOT )?%([\w.\-]+) = (\(.*?\)|\S+) (.*)", line)
+            for line in comps[fusion].split("\n")[1:]) if m}
+        root = next(name for name, (is_root, _, _) in defs.items() if is_root)
+        rest = defs[root][2]
+        parts = re.findall(r"%([\w.\-]+)", rest) if rest.startswith("tuple(") else [root]
+
+        def slice_or_all(name):  # an in-place update writes its update operand
+            update = re.match(r"dynamic-update-slice\(%[\w.\-]+, %([\w.\-]+)", defs[name][2])
+            return size(defs[update.group(1) if update else name][1])
+
+        return max(slice_or_all(part) for part in parts)
 
     @functools.cache
     def elements(name, per_output=0):
