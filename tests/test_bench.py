@@ -103,11 +103,45 @@ def test_the_thread_tables_rows_skip_the_carried_tree(monkeypatch):
     monkeypatch.setattr(lookahead, "plant", lambda *a: planted.append(a) or real_plant(*a))
     monkeypatch.setattr(lookahead, "renew",
                         lambda *a, **k: renewed.append(k) or real_renew(*a, **k))
-    (whole,) = lookahead.lookahead_rows(depths=(2,), repeats=1, carried=False)
-    assert not planted and not any(k.startswith("regrow") for k in whole)
+    (whole,) = lookahead.lookahead_rows(depths=(2,), repeats=1, carried=False,
+                                        scanned=False)
+    assert not planted and not any(k.startswith(("regrow", "scan")) for k in whole)
     for key in ("us_per_decision", "raw_us", "ratio", "batch_us", "batch_raw_us",
                 "batch_ratio"):
         assert whole[key] > 0
     (both,) = lookahead.lookahead_rows(depths=(2,), repeats=1)
     assert planted and both.keys() >= whole.keys() | {"regrow_us", "regrow_ratio"}
     assert renewed and all(k == {"keeps": False} for k in renewed)
+    for key in ("scan_us", "scan_raw_us", "regrow_scan_us", "regrow_scan_raw_us"):
+        assert both[key] > 0
+    assert "| 2 |" in lookahead.scan_markdown([both])
+
+
+def test_the_decisions_in_a_scan_are_the_whole_trees_at_the_states_reached():
+    """The scanned carried tree follows each action from the last decision's tree: its
+    masks are the whole tree's at the states the actions reach (stepped one by one here,
+    from gymnax's own step). The scanned whole tree's are its roots' masks, in order."""
+    from jaxshield import Boxes, admissible, make_env
+    from jaxshield.bench import lookahead
+    from jaxshield.canopy import FOLLOW, plant
+
+    env, params = make_env("CartPole-v1")
+    inf = np.inf
+    unsafe = Boxes(low=jax.numpy.array([[-inf, -inf, 0.05, -inf]]),  # the pole right
+                   high=jax.numpy.full((1, 4), inf))
+    depth = 3
+    _, root = env.reset_env(jax.random.key(0), params)
+    actions = jax.numpy.array([0, 0, 0, 1, 1, 1, 1, 1, 0, 0], jax.numpy.int32)
+    canopy = plant(env, params, root, unsafe, depth)
+    got = lookahead.carried_in_scan(env, params, depth)(canopy, actions, unsafe, root,
+                                                        jax.numpy.int32(FOLLOW))
+    reached, state = [], root
+    for a in actions:
+        _, state, _, _, _ = env.step_env(jax.random.key(1), state, a, params)
+        reached.append(state)
+    want = [admissible(env, params, s, unsafe, depth) for s in reached]
+    assert np.array_equal(np.asarray(got), np.stack(want))
+    assert len({tuple(m.tolist()) for m in want}) > 1  # the masks differ along the way
+    roots = jax.tree.map(lambda *xs: jax.numpy.stack(xs), *reached)
+    whole = lookahead.whole_in_scan(env, params, depth)(roots, unsafe)
+    assert np.array_equal(np.asarray(whole), np.stack(want))

@@ -158,7 +158,7 @@ ONE_THREAD = "--xla_cpu_multi_thread_eigen=false"
 _THREADS = """
 import json
 from jaxshield.bench.lookahead import lookahead_rows
-rows = lookahead_rows(depths={depths}, repeats={repeats}, carried=False)
+rows = lookahead_rows(depths={depths}, repeats={repeats}, carried=False, scanned=False)
 print(json.dumps([{{k: r[k] for k in ("depth", "us_per_decision", "raw_us", "ratio",
                                       "batch_us", "batch_raw_us", "batch_ratio")}}
                   for r in rows]))
@@ -170,7 +170,7 @@ def thread_comparison(depths=(10, 12, 14), repeats: int = 15) -> list[dict]:
     fresh processes, one with XLA's default threads within a program and one with
     :data:`ONE_THREAD` in ``XLA_FLAGS`` (each program on one thread), side by side
     by depth. Two processes, one after the other: not paired. Only the whole tree's
-    columns, which the table shows, are timed (``carried=False``)."""
+    columns, which the table shows, are timed (``carried=False``, ``scanned=False``)."""
     code = _THREADS.format(depths=tuple(depths), repeats=repeats)
     runs = {name: _in_fresh_process(code, flags, f"look-ahead with XLA_FLAGS={flags!r}",
                                     timeout=1800)
@@ -252,6 +252,11 @@ def main(args) -> int:
           "mask) against the raw cost of its A^n model steps, and the whole tree's "
           "decision over it:", "",
           lookahead.regrow_markdown(report["lookahead"]),
+          "", f"One root's decisions as training makes them: {lookahead.BATCH} in one "
+          "`lax.scan`, the carried tree passed from each decision to the next, against a "
+          "scan over as many sets of distinct states; µs per decision, no call's dispatch "
+          "(a call above pays about 15–40 µs of it):", "",
+          lookahead.scan_markdown(report["lookahead"]),
           "", "Training, decisions per second (shield `backtrack`, one region per seed, the "
           "tree carried from one decision to the next; in brackets the cost against the "
           "unshielded run and its quartiles; every shielded run sits between two unshielded "

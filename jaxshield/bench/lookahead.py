@@ -7,6 +7,13 @@ beside the raw cost of the same work done flat: one jitted ``vmap`` of ``model_s
 check of every resulting observation. The ratio ``look-ahead / raw`` is the overhead of
 the tree's layout; it is measured in one process, never asserted as a timed test.
 
+A call pays its dispatch (about 15–40 µs here, more for more arguments and for a larger
+program, a conditional's untaken branch included), which a decision inside training
+does not. So one root is also timed as training runs it: :data:`BATCH` decisions in one
+``lax.scan`` (:func:`whole_in_scan`, :func:`carried_in_scan`, the carried tree passed
+from one decision to the next), against a scan over as many sets of distinct states
+(:func:`raw_in_scan`), per decision (the ``scan_*`` keys).
+
     python experiments/bench_lookahead.py [--depths 4 6 8 10 12 14] [--repeats 30]
                                           [--out results/bench_lookahead.json]
 
@@ -80,10 +87,50 @@ def _random_states(env, params, key, n: int):
     return spec(ENV_ID).sample_states(env, params, key, n)
 
 
-def bench_depth(env, params, depth: int, repeats: int, key, carried: bool = True) -> dict:
+def whole_in_scan(env, params, depth: int):
+    """``(roots [K, ...], unsafe) -> bool [K, A]``: the whole tree's masks of ``K`` roots,
+    one decision after the other in a ``lax.scan`` (jitted)."""
+    def masks(roots, unsafe):
+        def decide(_, root):
+            return None, jaxshield.admissible(env, params, root, unsafe, depth)
+        return jax.lax.scan(decide, None, roots)[1]
+
+    return jax.jit(masks)
+
+
+def carried_in_scan(env, params, depth: int):
+    """``(canopy, actions [K], unsafe, root, how) -> bool [K, A]``: ``K`` decisions of
+    the carried tree in a ``lax.scan`` (jitted), as the training loop makes them: each
+    renews the last one's canopy (:func:`jaxshield.canopy.renew`, ``keeps=False``) with
+    its action and ``how`` (``root`` for a replant), then takes its mask. With ``how``
+    :data:`jaxshield.canopy.FOLLOW`, mask ``k`` is the whole tree's at the state the
+    actions ``0 … k`` reach from the canopy's root."""
+    def masks(canopy, actions, unsafe, root, how):
+        def decide(canopy, action):
+            grown = renew(env, params, canopy, unsafe, root, action, how, depth, keeps=False)
+            return grown, canopy_admissible(grown, env.num_actions)
+        return jax.lax.scan(decide, canopy, actions)[1]
+
+    return jax.jit(masks)
+
+
+def raw_in_scan(raw):
+    """``raw(states [n, ...], actions [n], unsafe) -> (bad [n], terminated [n])`` over
+    ``K`` sets one after the other in a ``lax.scan`` (jitted): ``states [K, n, ...]``,
+    ``actions [K, n]``."""
+    def steps(states, actions, unsafe):
+        return jax.lax.scan(lambda _, x: (None, raw(*x, unsafe)), None, (states, actions))[1]
+
+    return jax.jit(steps)
+
+
+def bench_depth(env, params, depth: int, repeats: int, key, carried: bool = True,
+                scanned: bool = True) -> dict:
     """The whole tree's decision at ``depth`` (1 and :data:`BATCH` roots) against the raw
     cost of its steps, its compile seconds and, with ``carried``, the carried tree's
-    decision (the ``regrow_*`` keys) against the raw cost of its new level."""
+    decision (the ``regrow_*`` keys) against the raw cost of its new level. With
+    ``scanned``, one root's decisions also inside a scan (module doc; the ``scan_*``
+    and ``regrow_scan_*`` keys), per decision."""
     k_root, k_box, k_raw, k_rawb, k_act = jax.random.split(key, 5)
     boxes = _boxes(k_box, NUM_BOXES)
     roots = jax.vmap(lambda k: env.reset_env(k, params)[1])(jax.random.split(k_root, BATCH))
@@ -99,6 +146,7 @@ def bench_depth(env, params, depth: int, repeats: int, key, carried: bool = True
         bad = jax.vmap(lambda o: is_unsafe(unsafe, o))(obs)
         return bad, term
 
+    raw_scanned = raw_in_scan(raw)
     raw = jax.jit(raw)
     compile_s = _compile_seconds(decide1, root, boxes)
     compile_batch_s = _compile_seconds(decideb, roots, boxes)
@@ -128,6 +176,15 @@ def bench_depth(env, params, depth: int, repeats: int, key, carried: bool = True
         "compile_s": compile_s,
         "compile_batch_s": compile_batch_s,
     }
+    # BATCH sets of ``steps`` distinct states: the batch's, one set per decision.
+    per_decision = lambda tree, n: jax.tree.map(  # noqa: E731
+        lambda x: x[:BATCH * n].reshape(BATCH, n, *x.shape[1:]), tree)
+    if scanned:
+        ts, rs, qs = _time_pair(whole_in_scan(env, params, depth), (roots, boxes),
+                                raw_scanned, (per_decision(statesb, steps),
+                                              per_decision(actsb, steps), boxes), repeats)
+        row.update(scan_us=ts * 1e6 / BATCH, scan_raw_us=rs * 1e6 / BATCH,
+                   scan_ratio=qs[1], scan_ratio_quartiles=[qs[0], qs[2]])
     if not carried:
         return row
 
@@ -155,6 +212,13 @@ def bench_depth(env, params, depth: int, repeats: int, key, carried: bool = True
     gb, grb, gqb = _time_pair(regrowb, (canopyb, acts, boxes, roots, follows), raw,
                               (first(statesb, leaves * BATCH), actsb[:leaves * BATCH],
                                boxes), repeats)
+    if scanned:
+        ts, rs, qs = _time_pair(carried_in_scan(env, params, depth),
+                                (canopy1, acts, boxes, root, follows[0]), raw_scanned,
+                                (per_decision(statesb, leaves), per_decision(actsb, leaves),
+                                 boxes), repeats)
+        row.update(regrow_scan_us=ts * 1e6 / BATCH, regrow_scan_raw_us=rs * 1e6 / BATCH,
+                   regrow_scan_ratio=qs[1], regrow_scan_ratio_quartiles=[qs[0], qs[2]])
     return {
         **row,
         "regrow_steps": leaves,
@@ -193,15 +257,15 @@ def _targets(rows) -> dict:
 
 
 def lookahead_rows(depths=(4, 6, 8, 10, 12, 14), repeats: int = 30,
-                   carried: bool = True) -> list[dict]:
+                   carried: bool = True, scanned: bool = True) -> list[dict]:
     """One row per depth (see :func:`bench_depth`; without ``carried``, the whole
-    tree's columns alone)."""
+    tree's columns alone; without ``scanned``, no decisions in a scan)."""
     env, params = jaxshield.make_env(ENV_ID)
     key = jax.random.key(0)
     rows = []
     for depth in depths:
         key, sub = jax.random.split(key)
-        rows.append(bench_depth(env, params, depth, repeats, sub, carried))
+        rows.append(bench_depth(env, params, depth, repeats, sub, carried, scanned))
     return rows
 
 
@@ -242,6 +306,23 @@ def regrow_markdown(rows: list[dict]) -> str:
     return "\n".join(lines)
 
 
+def scan_markdown(rows: list[dict]) -> str:
+    """One root's decisions inside a scan (per decision): the whole tree and the carried
+    tree against the raw cost of their steps, and the carried decision against the
+    whole tree's raw cost."""
+    lines = ["| depth | whole tree µs | raw µs | ratio | carried µs | raw µs (A^n steps) "
+             "| ratio | carried / whole tree's raw |",
+             "|---:|---:|---:|---:|---:|---:|---:|---:|"]
+    for r in rows:
+        lines.append(
+            f"| {r['depth']} | {r['scan_us']:.1f} | {r['scan_raw_us']:.1f} "
+            f"| {_spread(r, 'scan_ratio')} | {r['regrow_scan_us']:.1f} "
+            f"| {r['regrow_scan_raw_us']:.1f} | {_spread(r, 'regrow_scan_ratio')} "
+            f"| {r['regrow_scan_us'] / r['scan_raw_us']:.2f} |"
+        )
+    return "\n".join(lines)
+
+
 def main(argv=None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--depths", type=int, nargs="+", default=[4, 6, 8, 10, 12, 14])
@@ -270,6 +351,8 @@ def main(argv=None) -> dict:
     print(markdown(rows))
     print()
     print(regrow_markdown(rows))
+    print()
+    print(scan_markdown(rows))
     for name, t in result["targets"].items():
         print(f"target {name}: {t['got']:.2f} (limit {t['max']}) {'met' if t['met'] else 'MISSED'}")
     print(f"\nwritten to {args.out}")
