@@ -5,6 +5,8 @@
 - the look-ahead decision against the raw cost of its ``2**(n+1) - 2`` model steps, and
   its compile time per depth,
 - the carried tree's decision (one new level) against the raw cost of its steps,
+- one root's decisions of both inside a ``lax.scan``, as training makes them (no call's
+  dispatch),
 - shielded against unshielded training per decision, and the carried tree against the
   whole tree inside training,
 - seeds per minute of a sweep for 1, 8, 32 and 128 seeds,
