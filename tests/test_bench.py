@@ -1,6 +1,7 @@
 """The benchmarks' estimators: bracketed ratios, their spread, and the run order."""
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
@@ -126,15 +127,14 @@ def test_the_decisions_in_a_scan_are_the_whole_trees_at_the_states_reached():
     from jaxshield.canopy import FOLLOW, plant
 
     env, params = make_env("CartPole-v1")
-    inf = np.inf
-    unsafe = Boxes(low=jax.numpy.array([[-inf, -inf, 0.05, -inf]]),  # the pole right
-                   high=jax.numpy.full((1, 4), inf))
+    unsafe = Boxes(low=jnp.array([[-jnp.inf, -jnp.inf, 0.05, -jnp.inf]]),  # pole right
+                   high=jnp.full((1, 4), jnp.inf))
     depth = 3
     _, root = env.reset_env(jax.random.key(0), params)
-    actions = jax.numpy.array([0, 0, 0, 1, 1, 1, 1, 1, 0, 0], jax.numpy.int32)
+    actions = jnp.array([0, 0, 0, 1, 1, 1, 1, 1, 0, 0], jnp.int32)
     canopy = plant(env, params, root, unsafe, depth)
     got = lookahead.carried_in_scan(env, params, depth)(canopy, actions, unsafe, root,
-                                                        jax.numpy.int32(FOLLOW))
+                                                        jnp.int32(FOLLOW))
     reached, state = [], root
     for a in actions:
         _, state, _, _, _ = env.step_env(jax.random.key(1), state, a, params)
@@ -142,6 +142,6 @@ def test_the_decisions_in_a_scan_are_the_whole_trees_at_the_states_reached():
     want = [admissible(env, params, s, unsafe, depth) for s in reached]
     assert np.array_equal(np.asarray(got), np.stack(want))
     assert len({tuple(m.tolist()) for m in want}) > 1  # the masks differ along the way
-    roots = jax.tree.map(lambda *xs: jax.numpy.stack(xs), *reached)
+    roots = jax.tree.map(lambda *xs: jnp.stack(xs), *reached)
     whole = lookahead.whole_in_scan(env, params, depth)(roots, unsafe)
     assert np.array_equal(np.asarray(whole), np.stack(want))

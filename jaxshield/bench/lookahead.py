@@ -180,11 +180,9 @@ def bench_depth(env, params, depth: int, repeats: int, key, carried: bool = True
     per_decision = lambda tree, n: jax.tree.map(  # noqa: E731
         lambda x: x[:BATCH * n].reshape(BATCH, n, *x.shape[1:]), tree)
     if scanned:
-        ts, rs, qs = _time_pair(whole_in_scan(env, params, depth), (roots, boxes),
-                                raw_scanned, (per_decision(statesb, steps),
-                                              per_decision(actsb, steps), boxes), repeats)
-        row.update(scan_us=ts * 1e6 / BATCH, scan_raw_us=rs * 1e6 / BATCH,
-                   scan_ratio=qs[1], scan_ratio_quartiles=[qs[0], qs[2]])
+        row.update(_per_decision_keys("scan", _time_pair(
+            whole_in_scan(env, params, depth), (roots, boxes), raw_scanned,
+            (per_decision(statesb, steps), per_decision(actsb, steps), boxes), repeats)))
     if not carried:
         return row
 
@@ -213,12 +211,10 @@ def bench_depth(env, params, depth: int, repeats: int, key, carried: bool = True
                               (first(statesb, leaves * BATCH), actsb[:leaves * BATCH],
                                boxes), repeats)
     if scanned:
-        ts, rs, qs = _time_pair(carried_in_scan(env, params, depth),
-                                (canopy1, acts, boxes, root, follows[0]), raw_scanned,
-                                (per_decision(statesb, leaves), per_decision(actsb, leaves),
-                                 boxes), repeats)
-        row.update(regrow_scan_us=ts * 1e6 / BATCH, regrow_scan_raw_us=rs * 1e6 / BATCH,
-                   regrow_scan_ratio=qs[1], regrow_scan_ratio_quartiles=[qs[0], qs[2]])
+        row.update(_per_decision_keys("regrow_scan", _time_pair(
+            carried_in_scan(env, params, depth), (canopy1, acts, boxes, root, follows[0]),
+            raw_scanned, (per_decision(statesb, leaves), per_decision(actsb, leaves), boxes),
+            repeats)))
     return {
         **row,
         "regrow_steps": leaves,
@@ -231,6 +227,15 @@ def bench_depth(env, params, depth: int, repeats: int, key, carried: bool = True
         "regrow_batch_ratio": gqb[1],
         "regrow_batch_ratio_quartiles": [gqb[0], gqb[2]],
     }
+
+
+def _per_decision_keys(prefix: str, timed) -> dict:
+    """A scanned pair's :func:`_time_pair` result as row keys, per decision (one scan
+    makes :data:`BATCH` of them): ``{prefix}_us``, ``{prefix}_raw_us``, ``{prefix}_ratio``
+    and its quartiles."""
+    scanned, raw, (low, ratio, high) = timed
+    return {f"{prefix}_us": scanned * 1e6 / BATCH, f"{prefix}_raw_us": raw * 1e6 / BATCH,
+            f"{prefix}_ratio": ratio, f"{prefix}_ratio_quartiles": [low, high]}
 
 
 def _compile_seconds(fn, *args) -> float:
