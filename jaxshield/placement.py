@@ -3,22 +3,16 @@
 The seed axis is laid out by ``NamedSharding(seed_mesh(devices), PartitionSpec("seeds"))``:
 the seeds are padded to a multiple of the device count (with copies of the first seed)
 and device ``i`` of the mesh holds the ``i``-th contiguous block. Each block is then run
-by the *single-device* program of its batch rather than by one program partitioned over
-the mesh. That is what makes a seed's results independent of the device count: XLA
-optimises a partitioned module differently (it keeps, for example, a division by a
-broadcast scalar that the one-device module turns into a multiplication by its
-reciprocal; ``shard_map`` over the mesh differs the same way), and those last-bit
-differences in the Adam update grow, over thousands of decisions, into different
-actions. A seed's row of a single-device ``vmap`` does not depend on the batch around it
-(on the CPU, where this is tested), so blocks of 8 on four devices give the bits of one
-batch of 32 on one.
+by the *single-device* program of its batch, the same executable on every device, rather
+than by one program partitioned over the mesh. That is what makes a seed's results
+independent of the device count: XLA optimises a partitioned module differently (it
+keeps, for example, a division by a broadcast scalar that the one-device module turns
+into a multiplication by its reciprocal), and those last-bit differences in the Adam
+update grow, over thousands of decisions, into different actions. A seed's row of a
+single-device ``vmap`` does not depend on the batch around it (on the CPU, where this is
+tested), so blocks of 8 on four devices give the bits of one batch of 32 on one.
 
-Blocks run concurrently from a thread pool (XLA releases the GIL). On accelerators each
-device compiles the program for itself and runs its block in its own memory. CPU devices
-share the host's memory and run the same machine code, so there the program is compiled
-once, for the first block's device, and every block runs on that one executable, side by
-side from the pool: ``N`` CPU devices cost one compile, not ``N``, and each block still
-runs the very program it would run alone (:meth:`BlockPool.compile`). With several
+Blocks run concurrently from a thread pool (XLA releases the GIL). With several
 processes (``jax.distributed``), each process holds and runs the blocks of its own
 devices: :attr:`SeedLayout.local_seeds`.
 
@@ -99,8 +93,8 @@ def layout(seeds: np.ndarray, devices: Sequence[jax.Device] | None = None) -> Se
 class BlockPool:
     """Runs one function on every block of a :class:`SeedLayout`, concurrently.
 
-    A value is held as a list of per-block pytrees, block ``i``'s committed to
-    :meth:`home` ``(i)``. Use as a context manager (it owns a thread pool).
+    A value is held as a list of per-block pytrees, each committed to its block's
+    device. Use as a context manager (it owns a thread pool).
     """
 
     def __init__(self, lay: SeedLayout) -> None:
@@ -118,11 +112,6 @@ class BlockPool:
         """Every block is on a CPU device: they all share this host's memory."""
         return all(dev.platform == "cpu" for dev, _ in self.layout.blocks)
 
-    def home(self, i: int) -> jax.Device:
-        """Where block ``i``'s values live and run: its own device on accelerators, the
-        first block's device for every block on the host (one executable for all)."""
-        return self.layout.blocks[0 if self.on_host else i][0]
-
     def map(self, fn: Callable[[int, jax.Device, Any], Any], values: Sequence[Any]) -> list[Any]:
         """``[fn(i, device_i, values[i]) for each block i]``, run in parallel."""
         jobs = [self._pool.submit(fn, i, dev, v)
@@ -130,12 +119,9 @@ class BlockPool:
         return [j.result() for j in jobs]
 
     def compile(self, fn: Any, values: Sequence[Any], *args: Any) -> list[jax.stages.Compiled]:
-        """The jitted ``fn(values[i], *args)`` compiled for every block (``values`` from
-        :meth:`scatter`, every block of one shape): on the host once, for all blocks;
-        on accelerators once per device, in parallel. Lowered on this thread."""
-        if self.on_host:
-            return [fn.lower(values[0], *args).compile()] * len(values)
-        lowered = [fn.lower(v, *args) for v in values]
+        """The jitted ``fn(values[i], *args)`` compiled for every block: lowered here,
+        compiled in parallel."""
+        lowered = [fn.lower(v, *args) for v in values]  # tracing stays on this thread
         return self.map(lambda i, d, low: low.compile(), lowered)
 
     def call(self, compiled: Sequence[jax.stages.Compiled], values: Sequence[Any],
@@ -153,8 +139,8 @@ class BlockPool:
             tree = jax.tree.map(like_leaf, like, tree)
         rows = [s.stop - s.start for _, s in self.layout.blocks]
         cuts = [slice(end - n, end) for n, end in zip(rows, np.cumsum(rows), strict=True)]
-        return [jax.device_put(jax.tree.map(lambda x, c=cut: x[c], tree), self.home(i))
-                for i, cut in enumerate(cuts)]
+        return [jax.device_put(jax.tree.map(lambda x, c=cut: x[c], tree), dev)
+                for (dev, _), cut in zip(self.layout.blocks, cuts, strict=True)]
 
     def gather(self, values: Sequence[Any]) -> Any:
         """Blocks -> one host pytree of NumPy arrays, blocks concatenated on axis 0.

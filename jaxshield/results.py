@@ -1,8 +1,7 @@
 """``run(cfg, seeds) -> Results``: build once, jit once, run every seed, return host arrays.
 
-The seeds are ``vmap``-ped through one compiled training loop per block of seeds (one
-block per device, laid out by :mod:`jaxshield.placement`; on the CPU every block runs
-on one executable, compiled once), cut into chunks of decisions so that
+The seeds are ``vmap``-ped through one compiled training loop per device (blocks of
+seeds laid out by :mod:`jaxshield.placement`), cut into chunks of decisions so that
 progress can be shown and checkpoints written without a host sync inside a chunk; since
 iteration ``t`` draws from ``fold_in(key, t)``, a chunked run equals a single scan
 exactly. The result holds per-episode arrays ``[seeds, episodes]`` (NaN-padded) and

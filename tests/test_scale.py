@@ -30,7 +30,7 @@ SRC = textwrap.dedent("""
     cfg = js.Config(preset="batched", shield="backtrack", depth=2, invalid_regions=1,
                     total_steps=600,
                     learning_starts=20)
-    chunk = 200  # divides the 600 decisions: one chunk length, so one chunk program
+    chunk = 200  # divides the 600 decisions: one chunk program per device, not two
     seeds = [0, 3, 5]  # not a multiple of the device count
     # Record where the blocks of every call ran: one block per device.
     call, ran_on = placement.BlockPool.call, []
@@ -39,8 +39,8 @@ SRC = textwrap.dedent("""
         ran_on.append([jax.tree.leaves(o)[0].devices() for o in outs])
         return outs
     placement.BlockPool.call = recording
-    # Build, compile and run each block on its own device, as on accelerators (CPU
-    # devices share one memory, so by default the first device does it for all blocks).
+    # Build each block on its own device too, as on accelerators (CPU devices share one
+    # memory, so by default one device builds them all).
     on_host = placement.BlockPool.on_host
     placement.BlockPool.on_host = property(lambda self: False)
     _, four = js.run(cfg, seeds, progress=False, chunk_steps=chunk, keep_steps=True)
@@ -67,19 +67,8 @@ SRC = textwrap.dedent("""
     except KeyboardInterrupt:
         pass
     ckpt.save = save
-    # Resumed on the host's four devices (the default on the CPU), the four blocks share
-    # one executable: the run compiles its init and its chunk once each, not once per
-    # device, and every block runs on the first device (one memory), side by side.
-    compile_, compiled = jax.stages.Lowered.compile, []
-    def counting(self, *args, **kwargs):
-        compiled.append(self)
-        return compile_(self, *args, **kwargs)
-    jax.stages.Lowered.compile, placement.BlockPool.call, ran_on = counting, recording, []
     _, resumed = js.run(cfg, seeds, progress=False, chunk_steps=chunk, checkpoint=path,
                         resume=True, keep_steps=True)
-    jax.stages.Lowered.compile, placement.BlockPool.call = compile_, call
-    assert len(compiled) == 2, len(compiled)
-    assert ran_on and all(r == [{jax.devices()[0]}] * 4 for r in ran_on), ran_on
     for k in single:
         assert np.array_equal(resumed[k], single[k]), k
 
