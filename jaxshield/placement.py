@@ -12,9 +12,14 @@ update grow, over thousands of decisions, into different actions. A seed's row o
 single-device ``vmap`` does not depend on the batch around it (on the CPU, where this is
 tested), so blocks of 8 on four devices give the bits of one batch of 32 on one.
 
-Blocks run concurrently from a thread pool (XLA releases the GIL). With several
-processes (``jax.distributed``), each process holds and runs the blocks of its own
-devices: :attr:`SeedLayout.local_seeds`.
+Blocks run concurrently from a thread pool (XLA releases the GIL), each on its own
+device with its own copy of the executable, even on the CPU where the copies are the same
+machine code: the executions of one CPU device run one after the other, so blocks
+sharing one device's executable would compile once but run no faster than one device
+(measured: a 32-seed sweep at depth 4 on 2 devices, 8,200 against 16,800-19,100
+decisions per second). A ``shard_map`` over the mesh compiles once too, but gives other
+bits (as a partitioned module does). With several processes (``jax.distributed``), each
+process holds and runs the blocks of its own devices: :attr:`SeedLayout.local_seeds`.
 
 >>> import numpy as np
 >>> lay = layout(np.array([4, 7, 9]))

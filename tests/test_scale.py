@@ -67,8 +67,14 @@ SRC = textwrap.dedent("""
     except KeyboardInterrupt:
         pass
     ckpt.save = save
+    # Resumed on the host's four devices (the default path on the CPU): each block still
+    # runs on a device of its own, its own executable, since the executions of one CPU
+    # device run one after the other (blocks sharing one device run no faster than one).
+    placement.BlockPool.call, ran_on = recording, []
     _, resumed = js.run(cfg, seeds, progress=False, chunk_steps=chunk, checkpoint=path,
                         resume=True, keep_steps=True)
+    placement.BlockPool.call = call
+    assert ran_on and all(r == [{d} for d in jax.devices()] for r in ran_on), ran_on
     for k in single:
         assert np.array_equal(resumed[k], single[k]), k
 
