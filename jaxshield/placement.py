@@ -3,7 +3,7 @@
 The seed axis is laid out by ``NamedSharding(seed_mesh(devices), PartitionSpec("seeds"))``:
 the seeds are padded to a multiple of the device count (with copies of the first seed)
 and device ``i`` of the mesh holds the ``i``-th contiguous block. Each block is then run
-by the *single-device* program of its batch, the same executable on every device, rather
+by the *single-device* program of its batch, the same program on every device, rather
 than by one program partitioned over the mesh. That is what makes a seed's results
 independent of the device count: XLA optimises a partitioned module differently (it
 keeps, for example, a division by a broadcast scalar that the one-device module turns

@@ -38,6 +38,8 @@ SRC = textwrap.dedent("""
         outs = call(self, compiled, values, *args)
         ran_on.append([jax.tree.leaves(o)[0].devices() for o in outs])
         return outs
+    def each_block_ran_on_its_own_device():
+        return ran_on and all(r == [{d} for d in jax.devices()] for r in ran_on)
     placement.BlockPool.call = recording
     # Build each block on its own device too, as on accelerators (CPU devices share one
     # memory, so by default one device builds them all).
@@ -45,7 +47,7 @@ SRC = textwrap.dedent("""
     placement.BlockPool.on_host = property(lambda self: False)
     _, four = js.run(cfg, seeds, progress=False, chunk_steps=chunk, keep_steps=True)
     placement.BlockPool.call, placement.BlockPool.on_host = call, on_host
-    assert ran_on and all(r == [{d} for d in jax.devices()] for r in ran_on), ran_on
+    assert each_block_ran_on_its_own_device(), ran_on
     _, single = js.run(cfg, seeds, progress=False, devices=one, keep_steps=True)
     assert (single["loss"] != 0).sum() > 1000  # learning did happen
     # Blocks of another size are another program; with no multiply and add fused
@@ -74,7 +76,7 @@ SRC = textwrap.dedent("""
     _, resumed = js.run(cfg, seeds, progress=False, chunk_steps=chunk, checkpoint=path,
                         resume=True, keep_steps=True)
     placement.BlockPool.call = call
-    assert ran_on and all(r == [{d} for d in jax.devices()] for r in ran_on), ran_on
+    assert each_block_ran_on_its_own_device(), ran_on
     for k in single:
         assert np.array_equal(resumed[k], single[k]), k
 
