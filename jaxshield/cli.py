@@ -83,8 +83,7 @@ def _add_config_args(p: argparse.ArgumentParser, many: bool = False) -> None:
     p.add_argument("--quiet", action="store_true", help="no cost estimate, no progress bar")
     p.add_argument("--cpu-devices", type=positive_int, metavar="N",
                    help="split the CPU into N devices (about a core each) and lay the seeds "
-                        "over them: faster long runs, one compilation per device, the same "
-                        "results")
+                        "over them: faster long runs, compiled once, the same results")
     g = p.add_argument_group(
         "several hosts", "start the same command on every host; each writes its own seeds' "
         "results (train: a .processN suffix on --out; sweep: a processN/ subfolder)")

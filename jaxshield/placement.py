@@ -13,13 +13,16 @@ single-device ``vmap`` does not depend on the batch around it (on the CPU, where
 tested), so blocks of 8 on four devices give the bits of one batch of 32 on one.
 
 Blocks run concurrently from a thread pool (XLA releases the GIL), each on its own
-device with its own copy of the executable, even on the CPU where the copies are the same
-machine code: the executions of one CPU device run one after the other, so blocks
-sharing one device's executable would compile once but run no faster than one device
+device with its own executable: the executions of one CPU device run one after the
+other, so blocks sharing one device's executable would run no faster than one device
 (measured: a 32-seed sweep at depth 4 on 2 devices, 8,200 against 16,800-19,100
-decisions per second). A ``shard_map`` over the mesh compiles once too, but gives other
-bits (as a partitioned module does). With several processes (``jax.distributed``), each
-process holds and runs the blocks of its own devices: :attr:`SeedLayout.local_seeds`.
+decisions per second). On the CPU the devices' executables are the same machine code,
+so the program is compiled once, for the first block's device, and every other device
+loads a copy of that compiled program bound to itself (:class:`Serialized`), in a moment
+and with the first block's bits; accelerators compile one per device. A ``shard_map``
+over the mesh compiles once too, but gives other bits (as a partitioned module does).
+With several processes (``jax.distributed``), each process holds and runs the blocks of
+its own devices: :attr:`SeedLayout.local_seeds`.
 
 >>> import numpy as np
 >>> lay = layout(np.array([4, 7, 9]))
@@ -29,6 +32,8 @@ process holds and runs the blocks of its own devices: :attr:`SeedLayout.local_se
 
 from __future__ import annotations
 
+import io
+import pickle
 from collections.abc import Callable, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
@@ -124,10 +129,24 @@ class BlockPool:
         return [j.result() for j in jobs]
 
     def compile(self, fn: Any, values: Sequence[Any], *args: Any) -> list[jax.stages.Compiled]:
-        """The jitted ``fn(values[i], *args)`` compiled for every block: lowered here,
-        compiled in parallel."""
-        lowered = [fn.lower(v, *args) for v in values]  # tracing stays on this thread
-        return self.map(lambda i, d, low: low.compile(), lowered)
+        """The jitted ``fn(values[i], *args)`` compiled for every block.
+
+        On CPU devices, blocks of one shape share one compilation: the first block's
+        program is compiled and every other block gets a copy of it loaded on its own
+        device (:class:`Serialized`). Otherwise (accelerators, blocks of other shapes, or a
+        copy this JAX cannot make) each block's program is lowered here and compiled in
+        parallel.
+        """
+        done: list[jax.stages.Compiled | None] = [None] * len(values)
+        if self.on_host and len(values) > 1 and _same_shapes(values):
+            done[0] = fn.lower(values[0], *args).compile()
+            program = Serialized.of(done[0])
+            if program is not None:
+                done = self.map(lambda i, d, c: c if i == 0 else program.load(d), done)
+        # The rest: lowered here (tracing stays on this thread), compiled in parallel.
+        todo = [fn.lower(v, *args) if c is None else c for c, v in zip(done, values, strict=True)]
+        return self.map(lambda i, d, c: c.compile() if isinstance(c, jax.stages.Lowered) else c,
+                        todo)
 
     def call(self, compiled: Sequence[jax.stages.Compiled], values: Sequence[Any],
              *args: Any) -> list[Any]:
@@ -154,6 +173,82 @@ class BlockPool:
         """
         hosts = self.map(lambda i, d, v: jax.tree.map(host_array, v), values)
         return jax.tree.map(lambda *xs: np.concatenate(xs), *hosts)
+
+
+def _same_shapes(values: Sequence[Any]) -> bool:
+    """Whether every block's pytree has the first block's structure, shapes and dtypes
+    (then the blocks' programs differ only in their device)."""
+    def shapes(tree: Any) -> tuple:
+        leaves, structure = jax.tree.flatten(tree)
+        return structure, [(np.shape(x), jax.typeof(x).dtype) for x in leaves]
+
+    first = shapes(values[0])
+    return all(shapes(v) == first for v in values[1:])
+
+
+class _OnDevice(pickle.Unpickler):
+    """Reads what ``jax.experimental.serialize_executable.serialize`` wrote, with every
+    device it names replaced by ``device`` and the executable loaded for ``device``."""
+
+    def __init__(self, data: bytes, device: jax.Device) -> None:
+        super().__init__(io.BytesIO(data))
+        self.device = device
+
+    def persistent_load(self, pid: tuple) -> Any:
+        from jax._src.lib import xla_client as xc
+
+        kind = pid[0]
+        if kind == "device":
+            return self.device
+        if kind == "client":
+            return self.device.client
+        if kind == "exec":
+            options = xc.CompileOptions()
+            options.device_assignment = xc.DeviceAssignment.create(np.array([[self.device.id]]))
+            return self.device.client.deserialize_executable(
+                pid[1], xc.DeviceList((self.device,)), options)
+        raise pickle.UnpicklingError(f"unknown persistent id {kind!r}")
+
+
+@dataclass(frozen=True)
+class Serialized:
+    """A compiled single-device program as bytes, to load again as an executable of its
+    own on another CPU device of this host: the same machine code, so the same bits,
+    with no compilation (``jax.experimental.serialize_executable``'s format).
+
+    >>> f = jax.jit(lambda x: 2 * x).lower(np.float32(1)).compile()
+    >>> Serialized.of(f).load(jax.devices()[0])(np.float32(3)).item()
+    6.0
+    """
+
+    data: bytes
+    in_tree: Any
+    out_tree: Any
+
+    @classmethod
+    def of(cls, compiled: jax.stages.Compiled) -> Serialized | None:
+        """``compiled``'s bytes; ``None`` if this JAX cannot serialize it."""
+        from jax.experimental import serialize_executable
+
+        try:
+            return cls(*serialize_executable.serialize(compiled))
+        except Exception:  # noqa: BLE001  (an older or newer JAX: compile instead)
+            return None
+
+    def load(self, device: jax.Device) -> jax.stages.Compiled | None:
+        """The program as an executable on ``device`` that reads and writes arrays on
+        ``device``; ``None`` if this JAX cannot load it so (then compile for it)."""
+        try:
+            executable, args_info, no_kwargs = _OnDevice(self.data, device).load()
+            loaded = executable.load()
+            copy = jax.stages.Compiled(loaded, [], self.in_tree.unflatten(args_info),
+                                       self.out_tree, no_kwargs=no_kwargs)
+            shardings = jax.tree.leaves((copy.input_shardings, copy.output_shardings))
+            on = {d for s in shardings for d in s.device_set}
+            runs_on = list(loaded.xla_executable.local_devices())
+        except Exception:  # noqa: BLE001  (an older or newer JAX: compile instead)
+            return None
+        return copy if runs_on == [device] and on <= {device} else None
 
 
 def seed_keys(seeds: Sequence[int] | np.ndarray) -> jax.Array:

@@ -69,16 +69,35 @@ SRC = textwrap.dedent("""
     except KeyboardInterrupt:
         pass
     ckpt.save = save
-    # Resumed on the host's four devices (the default path on the CPU): each block still
-    # runs on a device of its own, its own executable, since the executions of one CPU
+    # Resumed on the host's four devices (the default path on the CPU): the run compiles
+    # its init and its chunk once each, not once per device, yet each block runs on a
+    # device of its own, its own copy of the executable, since the executions of one CPU
     # device run one after the other (blocks sharing one device run no faster than one).
-    placement.BlockPool.call, ran_on = recording, []
+    compile_, compiled = jax.stages.Lowered.compile, []
+    def counting(self, *args, **kwargs):
+        compiled.append(self)
+        return compile_(self, *args, **kwargs)
+    jax.stages.Lowered.compile, placement.BlockPool.call, ran_on = counting, recording, []
     _, resumed = js.run(cfg, seeds, progress=False, chunk_steps=chunk, checkpoint=path,
                         resume=True, keep_steps=True)
-    placement.BlockPool.call = call
+    jax.stages.Lowered.compile, placement.BlockPool.call = compile_, call
+    assert len(compiled) == 2, len(compiled)
     assert each_block_ran_on_its_own_device(), ran_on
     for k in single:
         assert np.array_equal(resumed[k], single[k]), k
+
+    # A copy this JAX cannot load is compiled instead, for its own device only.
+    load = placement.Serialized.load
+    placement.Serialized.load = lambda self, d: None if d.id == 2 else load(self, d)
+    jax.stages.Lowered.compile, compiled = counting, []
+    with placement.BlockPool(placement.layout(np.arange(8))) as pool:
+        xs = pool.scatter(np.arange(8, dtype=np.float32))
+        triple = pool.compile(jax.jit(lambda x, k: x * k), xs, np.float32(3))
+        outs = pool.call(triple, xs, np.float32(3))
+        assert [o.devices() for o in outs] == [{d} for d in jax.devices()]
+        assert np.array_equal(pool.gather(outs), np.arange(8) * 3)
+    jax.stages.Lowered.compile, placement.Serialized.load = compile_, load
+    assert len(compiled) == 2, len(compiled)  # the first block's and device 2's
 
     empty = js.Config(shield="none", invalid_regions=0, total_steps=300)  # no boxes at all
     on_one = js.run(empty, 3, progress=False, devices=one)

@@ -142,8 +142,8 @@ def _in_fresh_process(code: str, xla_flags: str, what: str, timeout: float):
 def device_scaling(device_counts=(1, 2, 4), seeds: int = 32, steps: int = 2_000) -> list[dict]:
     """One sweep on 1, 2, 4 forced host devices (each in a fresh process).
 
-    Every device compiles its own copy of the program (:mod:`jaxshield.placement`), so
-    the compile time is reported beside the throughput.
+    The first device compiles the program and every other device loads a copy of it
+    (:mod:`jaxshield.placement`); the compile time is reported beside the throughput.
     """
     rows = [_in_fresh_process(_SCALING.format(steps=steps, seeds=seeds),
                               f"--xla_force_host_platform_device_count={d}",

@@ -11,9 +11,9 @@ one case, read back from ``seeds.csv``, to the numbers its table row shows.
 With several devices (the study command splits the CPU into one device per core),
 :func:`run_each` runs as many cases at once as there are devices, each on one device
 with all its seeds: the program a case runs is the one it runs alone on one device, so
-its outputs are the same bit for bit, and every case is compiled once (laying one
-case's seeds over the devices instead would compile it once per device, and on a CPU
-XLA's compiler already spreads one compilation over the cores).
+its outputs are the same bit for bit, every case is compiled once, and the cases
+compile side by side (laying one case's seeds over the devices instead, the cases and
+their compilations would run one after the other).
 
 >>> cfg = base_config(1_000, shield="backtrack", depth=2)
 >>> (cfg.invalid_regions, cfg.on_violation, label({"mode": "backtrack", "depth": 2}))
