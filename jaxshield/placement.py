@@ -214,7 +214,8 @@ class _OnDevice(pickle.Unpickler):
 class Serialized:
     """A compiled single-device program as bytes, to load again as an executable of its
     own on another CPU device of this host: the same machine code, so the same bits,
-    with no compilation (``jax.experimental.serialize_executable``'s format).
+    with no compilation (``jax.experimental.serialize_executable``'s format; only bytes
+    this process made are ever loaded).
 
     >>> f = jax.jit(lambda x: 2 * x).lower(np.float32(1)).compile()
     >>> Serialized.of(f).load(jax.devices()[0])(np.float32(3)).item()
@@ -240,6 +241,8 @@ class Serialized:
         ``device``; ``None`` if this JAX cannot load it so (then compile for it)."""
         try:
             executable, args_info, no_kwargs = _OnDevice(self.data, device).load()
+            if executable.host_callbacks or executable.ordered_effects:
+                return None  # calls back into this process: not in the bytes
             loaded = executable.load()
             copy = jax.stages.Compiled(loaded, [], self.in_tree.unflatten(args_info),
                                        self.out_tree, no_kwargs=no_kwargs)

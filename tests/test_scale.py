@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 
 import jaxshield as js
+from jaxshield import placement
 
 SRC = textwrap.dedent("""
     import sys, numpy as np, jax, jaxshield as js
@@ -233,6 +234,25 @@ def test_killed_sweep_resumes_to_the_uninterrupted_result(tmp_path, subprocess_e
                            env=subprocess_env(), capture_output=True, text=True, timeout=300)
     assert again.returncode == 0 and "skipped" in again.stdout
     assert (killed / "sweep.csv").read_text().count("\n") == 2
+
+
+def test_a_copy_of_a_program_has_its_bits_and_one_that_calls_back_is_not_made():
+    """A loaded copy runs the compiled program (the same outputs, on its device); a
+    program that calls back into Python is compiled instead of copied (the callback is
+    not in the bytes)."""
+    x = np.linspace(-3, 3, 1001, dtype=np.float32)
+    f = jax.jit(lambda v: jax.numpy.sin(v) * 1.7 + v / 3).lower(x).compile()
+    copy = placement.Serialized.of(f).load(jax.devices()[0])
+    assert copy is not f and np.array_equal(copy(x), f(x))
+    assert copy(x).devices() == {jax.devices()[0]}
+
+    def noisy(v):
+        jax.debug.callback(lambda _: None, v)
+        return v * 2
+
+    g = jax.jit(noisy).lower(x).compile()
+    program = placement.Serialized.of(g)
+    assert program is None or program.load(jax.devices()[0]) is None
 
 
 @pytest.mark.parametrize("devices", [[], "cpu", [0], 3, "twice"])
