@@ -180,7 +180,7 @@ def _same_shapes(values: Sequence[Any]) -> bool:
     (then the blocks' programs differ only in their device)."""
     def shapes(tree: Any) -> tuple:
         leaves, structure = jax.tree.flatten(tree)
-        return structure, [(np.shape(x), jax.typeof(x).dtype) for x in leaves]
+        return structure, [(np.shape(x), getattr(x, "dtype", None)) for x in leaves]
 
     first = shapes(values[0])
     return all(shapes(v) == first for v in values[1:])
