@@ -131,22 +131,22 @@ class BlockPool:
     def compile(self, fn: Any, values: Sequence[Any], *args: Any) -> list[jax.stages.Compiled]:
         """The jitted ``fn(values[i], *args)`` compiled for every block.
 
-        On CPU devices, blocks of one shape share one compilation: the first block's
-        program is compiled and every other block gets a copy of it loaded on its own
-        device (:class:`Serialized`). Otherwise (accelerators, blocks of other shapes, or a
-        copy this JAX cannot make) each block's program is lowered here and compiled in
-        parallel.
+        The blocks are of one size (:func:`layout` pads the seeds), so their programs
+        differ only in their device. On CPU devices the first block's program is
+        compiled and every other block gets a copy of it loaded on its own device
+        (:class:`Serialized`). Otherwise (accelerators, or a copy this JAX cannot make)
+        each block's program is lowered here and compiled in parallel.
         """
-        done: list[jax.stages.Compiled | None] = [None] * len(values)
-        if self.on_host and len(values) > 1 and _same_shapes(values):
-            done[0] = fn.lower(values[0], *args).compile()
-            program = Serialized.of(done[0])
+        compiled: list[jax.stages.Compiled | None] = [None] * len(values)
+        if self.on_host and len(values) > 1:
+            compiled[0] = fn.lower(values[0], *args).compile()
+            program = Serialized.of(compiled[0])
             if program is not None:
-                done = self.map(lambda i, d, c: c if i == 0 else program.load(d), done)
+                compiled = self.map(lambda i, d, c: c if i == 0 else program.load(d), compiled)
         # The rest: lowered here (tracing stays on this thread), compiled in parallel.
-        todo = [fn.lower(v, *args) if c is None else c for c, v in zip(done, values, strict=True)]
-        return self.map(lambda i, d, c: c.compile() if isinstance(c, jax.stages.Lowered) else c,
-                        todo)
+        lowered = [fn.lower(v, *args) if c is None else None
+                   for c, v in zip(compiled, values, strict=True)]
+        return self.map(lambda i, d, c: lowered[i].compile() if c is None else c, compiled)
 
     def call(self, compiled: Sequence[jax.stages.Compiled], values: Sequence[Any],
              *args: Any) -> list[Any]:
@@ -173,17 +173,6 @@ class BlockPool:
         """
         hosts = self.map(lambda i, d, v: jax.tree.map(host_array, v), values)
         return jax.tree.map(lambda *xs: np.concatenate(xs), *hosts)
-
-
-def _same_shapes(values: Sequence[Any]) -> bool:
-    """Whether every block's pytree has the first block's structure, shapes and dtypes
-    (then the blocks' programs differ only in their device)."""
-    def shapes(tree: Any) -> tuple:
-        leaves, structure = jax.tree.flatten(tree)
-        return structure, [(np.shape(x), getattr(x, "dtype", None)) for x in leaves]
-
-    first = shapes(values[0])
-    return all(shapes(v) == first for v in values[1:])
 
 
 class _OnDevice(pickle.Unpickler):

@@ -9,6 +9,7 @@ import textwrap
 import time
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
@@ -241,7 +242,7 @@ def test_a_copy_of_a_program_has_its_bits_and_one_that_calls_back_is_not_made():
     program that calls back into Python is compiled instead of copied (the callback is
     not in the bytes)."""
     x = np.linspace(-3, 3, 1001, dtype=np.float32)
-    f = jax.jit(lambda v: jax.numpy.sin(v) * 1.7 + v / 3).lower(x).compile()
+    f = jax.jit(lambda v: jnp.sin(v) * 1.7 + v / 3).lower(x).compile()
     copy = placement.Serialized.of(f).load(jax.devices()[0])
     assert copy is not f and np.array_equal(copy(x), f(x))
     assert copy(x).devices() == {jax.devices()[0]}
