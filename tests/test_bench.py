@@ -64,19 +64,47 @@ def test_the_throughput_bench_brackets_every_shielded_run_at_the_same_point(monk
             log.append((self.name + " trial", self.clock))
             return self.cost
 
+    class FakeRaw:
+        def __init__(self, n_seeds, depth):
+            self.depth, self.times = depth, iter([4e-6, 1e-6, 2e-6])
+
+        def __call__(self):
+            log.append((f"raw{self.depth}", None))
+            return next(self.times)
+
     monkeypatch.setattr(training, "_Chunk", FakeChunk)
+    monkeypatch.setattr(training, "_WholeTreeRaw", FakeRaw)
     monkeypatch.setattr(training, "_timed", lambda chunk: chunk())
-    rows = training.bench_throughput("tuned", 2, 10, depths=(4,), repeats=2)
-    assert log == [("none trial", 0), ("backtrack4", 0), ("none trial", 0),
-                   ("backtrack4w", 0), ("none", 0),
-                   ("none trial", 10), ("backtrack4", 10), ("none trial", 10),
-                   ("backtrack4w", 10), ("none", 10)]
+    rows = training.bench_throughput("tuned", 2, 10, depths=(4,), repeats=3)
+    assert log == [(*run, ) for clock in (0, 10, 20) for run in (
+        ("none trial", clock), ("backtrack4", clock), ("none trial", clock),
+        ("backtrack4w", clock), ("none", clock), ("raw4", None))]
     by = {(r["depth"], r["reuse_tree"]): r for r in rows}
     assert by[4, True]["ratio_vs_unshielded"] == 2.0
     assert by[4, False]["ratio_vs_unshielded"] == 3.0
     assert by[4, True]["ratio_vs_rebuild"] == pytest.approx(2 / 3)
     assert by[4, True]["ratio_quartiles"] == [2.0, 2.0]
     assert by[0, True]["steps_per_second"] == 20.0
+    # The raw cost is the median of the repeats' (µs), on both rows of the depth.
+    assert by[4, True]["whole_tree_raw_us"] == by[4, False]["whole_tree_raw_us"] == 2.0
+    # Share: (2 - 1) s per 10 decisions of 2 seeds, all seeds: 1e5 µs; over 2 µs raw.
+    (line,) = [ln for ln in training.reuse_markdown(rows).splitlines() if ln.startswith("| tuned")]
+    assert line.split(" | ")[-3:] == ["100,000", "2", "50000.00 |"]
+
+
+def test_the_whole_trees_raw_steps_are_as_many_distinct_states_as_its_seeds_trees():
+    """One set per decision: ``seeds · (2^(n+1) − 2)`` states, all distinct, at least 8
+    sets in a scan; a call is a positive time per set."""
+    raw = training._WholeTreeRaw(3, 2)
+    assert raw.states_per_set == 3 * 6
+    assert raw.sets == training.RAW_STATES // 18
+    states, actions, boxes = raw.args
+    assert states.x.shape == actions.shape == (raw.sets, 18)
+    rows = np.stack([np.asarray(v).ravel() for v in (states.x, states.x_dot, states.theta,
+                                                       states.theta_dot)], axis=1)
+    assert len(np.unique(rows, axis=0)) == rows.shape[0]
+    assert 0 < raw() < 1e-2
+    assert training._WholeTreeRaw(32, 12).sets == 8
 
 
 def test_a_trial_repeats_the_next_chunk_without_advancing_it():

@@ -185,13 +185,6 @@ def thread_comparison(depths=(10, 12, 14), repeats: int = 15) -> list[dict]:
             for a, b in zip(runs["threads"], runs["one_thread"], strict=True)]
 
 
-def raw_rates(lookahead_rows: list[dict]) -> dict[int, float]:
-    """Raw fused model steps per second on distinct states, by root count (1, 32), at
-    the deepest benchmarked depth (the largest batch: the best rate)."""
-    deepest = max(lookahead_rows, key=lambda r: r["depth"])
-    return {1: deepest["raw_steps_per_s"], 32: deepest["batch_raw_steps_per_s"]}
-
-
 def _table(rows: list[dict], columns: list[tuple[str, str, str]]) -> str:
     head = "| " + " | ".join(c[1] for c in columns) + " |"
     rule = "|" + "---:|" * len(columns)
@@ -270,9 +263,10 @@ def main(args) -> int:
           "", "Inside training, the carried tree against the whole tree grown at every "
           "decision (the same runs, bit for bit), and the look-ahead's share of a carried "
           "decision (its time less the unshielded one's, all seeds) against the raw cost of "
-          "the whole tree's model steps for those seeds (fused steps on distinct states, "
-          "from the look-ahead rows at their deepest depth):", "",
-          training.reuse_markdown(report["training"], raw_rates(report["lookahead"])),
+          "the whole tree's model steps for those seeds (as many distinct states stepped "
+          "as one fused step, one set per decision in a `lax.scan`, timed in the same "
+          "repeats as the training runs):", "",
+          training.reuse_markdown(report["training"]),
           "", "The published learner (`paper`: 20 sequential single-sample steps per "
           "decision) against one batch step (`batched`), unshielded, decisions per second "
           "over all seeds:", "",

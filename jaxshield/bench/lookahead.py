@@ -114,6 +114,19 @@ def carried_in_scan(env, params, depth: int):
     return jax.jit(masks)
 
 
+def raw_steps(env, params):
+    """``(states [n, ...], actions [n], unsafe) -> (bad [n], terminated [n])``: one fused
+    model step of ``n`` distinct states, each with its own action, and the unsafe test of
+    every next observation: the raw cost a look-ahead is measured against (unjitted)."""
+    def raw(states, actions, unsafe):
+        nxt, _, term = jax.vmap(lambda s, a: model_step(env, params, s, a))(states, actions)
+        obs = jax.vmap(lambda s: observe(env, params, s))(nxt)
+        bad = jax.vmap(lambda o: is_unsafe(unsafe, o))(obs)
+        return bad, term
+
+    return raw
+
+
 def raw_in_scan(raw):
     """``raw(states [n, ...], actions [n], unsafe) -> (bad [n], terminated [n])`` over
     ``K`` sets one after the other in a ``lax.scan`` (jitted): ``states [K, n, ...]``,
@@ -140,12 +153,7 @@ def bench_depth(env, params, depth: int, repeats: int, key, carried: bool = True
     decideb = jax.jit(jax.vmap(lambda s, u: jaxshield.admissible(env, params, s, u, depth),
                                in_axes=(0, None)))
 
-    def raw(states, actions, unsafe):
-        nxt, _, term = jax.vmap(lambda s, a: model_step(env, params, s, a))(states, actions)
-        obs = jax.vmap(lambda s: observe(env, params, s))(nxt)
-        bad = jax.vmap(lambda o: is_unsafe(unsafe, o))(obs)
-        return bad, term
-
+    raw = raw_steps(env, params)
     raw_scanned = raw_in_scan(raw)
     raw = jax.jit(raw)
     compile_s = _compile_seconds(decide1, root, boxes)

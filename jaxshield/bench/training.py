@@ -11,7 +11,9 @@ so all of them are at the same point of training; the shield's cost is the media
 repeats of each shielded run's time over the mean of the two unshielded runs around it
 (:func:`jaxshield.bench.bracketed`), which cancels a drift of the machine's speed to
 first order, with the quartiles of those ratios as its spread (target: <= 1.2x at depth
-8, 32 seeds).
+8, 32 seeds). Each repeat also times the raw cost of one decision's whole tree for all
+the seeds (as many distinct states stepped as one fused step, :class:`_WholeTreeRaw`),
+which the look-ahead's share of a shielded decision is measured against.
 
 It also times one DQN learning call (:func:`jaxshield.train.learn`: the preset's ``G``
 batches drawn from the replay, then ``G`` steps of ``td_loss`` with its gradient and the
@@ -45,7 +47,7 @@ import optax
 from jaxshield import Config, ring
 from jaxshield.bench import bracketed, quartiles
 from jaxshield.dqn import fit_sequence
-from jaxshield.envs import spec
+from jaxshield.envs import make_env, spec
 from jaxshield.files import write_json
 from jaxshield.lookahead import tree_steps
 from jaxshield.memory import Transition
@@ -54,6 +56,7 @@ from jaxshield.runner import init_runner, make_loop
 from jaxshield.train import learn, make_parts
 
 LEARN_STEPS = 2000  # learning steps per timed scan
+RAW_STATES = 1 << 16  # states per timed scan of the whole tree's raw steps (at least 8 sets)
 
 
 class _Chunk:
@@ -90,6 +93,37 @@ def _timed(fn, *args) -> float:
     return time.perf_counter() - t0
 
 
+class _WholeTreeRaw:
+    """The raw cost of the whole tree's model steps of one decision of ``n_seeds`` seeds
+    at ``depth``: ``n_seeds · (2^(n+1) − 2)`` distinct random states stepped as one fused
+    step and tested against one region (:func:`jaxshield.bench.lookahead.raw_steps`), one
+    set per decision in a ``lax.scan`` (:func:`jaxshield.bench.lookahead.raw_in_scan`), as
+    training makes its decisions: no call's dispatch. A call returns seconds per set."""
+
+    def __init__(self, n_seeds: int, depth: int, key: jax.Array | None = None):
+        from jaxshield.bench import lookahead
+
+        env, params = make_env(lookahead.ENV_ID)
+        self.states_per_set = n_seeds * tree_steps(env.num_actions, depth)
+        self.sets = max(RAW_STATES // self.states_per_set, 8)
+        k_states, k_actions, k_box = jax.random.split(
+            jax.random.key(0) if key is None else key, 3)
+        n = self.sets * self.states_per_set
+        states = lookahead._random_states(env, params, k_states, n)
+        self.args = (
+            jax.tree.map(lambda x: x.reshape(self.sets, self.states_per_set, *x.shape[1:]),
+                         states),
+            jax.random.randint(k_actions, (self.sets, self.states_per_set), 0,
+                               env.num_actions),
+            lookahead._boxes(k_box, 1),
+        )
+        self.fn = lookahead.raw_in_scan(lookahead.raw_steps(env, params))
+        jax.block_until_ready(self.fn(*self.args))  # compile and warm up
+
+    def __call__(self) -> float:
+        return _timed(self.fn, *self.args) / self.sets
+
+
 def bench_throughput(preset: str, n_seeds: int, steps: int, depths, repeats: int) -> list[dict]:
     """Decisions per second of the unshielded run and of each shielded depth, the tree
     carried from one decision to the next (the default) and grown whole every decision.
@@ -98,7 +132,8 @@ def bench_throughput(preset: str, n_seeds: int, steps: int, depths, repeats: int
     of the unshielded runs around it (:func:`jaxshield.bench.bracketed`),
     ``ratio_quartiles`` its spread; ``ratio_vs_rebuild`` (carried rows): the same
     median of the carried run's bracketed ratio over the whole-tree run's at the same
-    depth.
+    depth; ``whole_tree_raw_us`` (shielded rows): the median over the same repeats of
+    one decision's whole tree of raw steps for all the seeds (:class:`_WholeTreeRaw`).
     """
     base_cfg = Config(preset=preset, shield="none", invalid_regions=1, total_steps=steps)
     variants = [("backtrack", d, reuse) for d in depths for reuse in (True, False)]
@@ -106,7 +141,8 @@ def bench_throughput(preset: str, n_seeds: int, steps: int, depths, repeats: int
     built = [(name, d, reuse, _Chunk(base_cfg.replace(shield=name, depth=d), n_seeds, steps,
                                      reuse_tree=reuse))
              for name, d, reuse in variants]
-    times, baseline = [[] for _ in built], []
+    raws = {d: _WholeTreeRaw(n_seeds, d) for d in depths}
+    times, baseline, raw_times = [[] for _ in built], [], {d: [] for d in depths}
     for _ in range(repeats):  # unshielded, variant 1, unshielded, …, variant k, unshielded
         runs = []
         for i, (_, _, _, chunk) in enumerate(built):
@@ -114,6 +150,8 @@ def bench_throughput(preset: str, n_seeds: int, steps: int, depths, repeats: int
             times[i].append(_timed(chunk))
         runs.append(_timed(unshielded))  # the same work as its trials; it advances
         baseline.append(runs)
+        for d in depths:  # the whole trees' raw steps, in the same repeat
+            raw_times[d].append(raws[d]())
     ratios = bracketed(times, baseline)
     all_baseline = [t for runs in baseline for t in runs]
     rows = [{
@@ -139,6 +177,7 @@ def bench_throughput(preset: str, n_seeds: int, steps: int, depths, repeats: int
                 else None),
             "compile_s": chunk.compile_s,
             "times_s": times[i],
+            "whole_tree_raw_us": 1e6 * statistics.median(raw_times[d]),
         })
     return rows
 
@@ -261,11 +300,11 @@ def compile_markdown(rows: list[dict], depths) -> str:
     return "\n".join(lines)
 
 
-def reuse_markdown(rows: list[dict], raw_steps_per_s: dict[int, float]) -> str:
+def reuse_markdown(rows: list[dict]) -> str:
     """The carried tree against the whole tree inside training, with the look-ahead's
     share of a carried decision (its time less the unshielded one's) against the raw
-    cost of the whole tree's model steps (``raw_steps_per_s``: fused steps per second
-    on distinct states, from the look-ahead bench, by root count 1 or 32)."""
+    cost of the whole tree's model steps for those seeds (``whole_tree_raw_us``, timed
+    in the same repeats)."""
     lines = ["| preset | seeds | depth | carried steps/s | whole tree steps/s | carried / whole "
              "time | look-ahead share µs | whole tree raw µs | share / raw |",
              "|---|---:|---:|---:|---:|---:|---:|---:|---:|"]
@@ -277,8 +316,7 @@ def reuse_markdown(rows: list[dict], raw_steps_per_s: dict[int, float]) -> str:
         none = next(w for w in rows if w["preset"] == r["preset"] and w["seeds"] == r["seeds"]
                     and not w["depth"])
         share = (r["us_per_decision"] - none["us_per_decision"]) * r["seeds"]
-        rate = raw_steps_per_s.get(1 if r["seeds"] == 1 else 32)
-        raw = r["tree_steps"] * r["seeds"] / rate * 1e6 if rate else float("nan")
+        raw = r["whole_tree_raw_us"]
         lines.append(f"| {r['preset']} | {r['seeds']} | {r['depth']} | "
                      f"{r['steps_per_second']:,.0f} | {whole['steps_per_second']:,.0f} | "
                      f"{r['ratio_vs_rebuild']:.2f} | {share:,.0f} | {raw:,.0f} | "
