@@ -45,7 +45,7 @@ import numpy as np
 import optax
 
 from jaxshield import Config, ring
-from jaxshield.bench import bracketed, quartiles
+from jaxshield.bench import bracketed, lookahead, quartiles
 from jaxshield.dqn import fit_sequence
 from jaxshield.envs import make_env, spec
 from jaxshield.files import write_json
@@ -100,14 +100,11 @@ class _WholeTreeRaw:
     set per decision in a ``lax.scan`` (:func:`jaxshield.bench.lookahead.raw_in_scan`), as
     training makes its decisions: no call's dispatch. A call returns seconds per set."""
 
-    def __init__(self, n_seeds: int, depth: int, key: jax.Array | None = None):
-        from jaxshield.bench import lookahead
-
+    def __init__(self, n_seeds: int, depth: int):
         env, params = make_env(lookahead.ENV_ID)
         self.states_per_set = n_seeds * tree_steps(env.num_actions, depth)
         self.sets = max(RAW_STATES // self.states_per_set, 8)
-        k_states, k_actions, k_box = jax.random.split(
-            jax.random.key(0) if key is None else key, 3)
+        k_states, k_actions, k_box = jax.random.split(jax.random.key(0), 3)
         n = self.sets * self.states_per_set
         states = lookahead._random_states(env, params, k_states, n)
         self.args = (
