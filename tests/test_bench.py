@@ -76,7 +76,7 @@ def test_the_throughput_bench_brackets_every_shielded_run_at_the_same_point(monk
     monkeypatch.setattr(training, "_WholeTreeRaw", FakeRaw)
     monkeypatch.setattr(training, "_timed", lambda chunk: chunk())
     rows = training.bench_throughput("tuned", 2, 10, depths=(4,), repeats=3)
-    assert log == [(*run, ) for clock in (0, 10, 20) for run in (
+    assert log == [run for clock in (0, 10, 20) for run in (
         ("none trial", clock), ("backtrack4", clock), ("none trial", clock),
         ("backtrack4w", clock), ("none", clock), ("raw4", None))]
     by = {(r["depth"], r["reuse_tree"]): r for r in rows}

@@ -44,7 +44,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from jaxshield import Config, ring
+from jaxshield import Config, random_boxes, ring
 from jaxshield.bench import bracketed, lookahead, quartiles
 from jaxshield.dqn import fit_sequence
 from jaxshield.envs import make_env, spec
@@ -102,17 +102,18 @@ class _WholeTreeRaw:
 
     def __init__(self, n_seeds: int, depth: int):
         env, params = make_env(lookahead.ENV_ID)
+        env_spec = spec(lookahead.ENV_ID)
         self.states_per_set = n_seeds * tree_steps(env.num_actions, depth)
         self.sets = max(RAW_STATES // self.states_per_set, 8)
         k_states, k_actions, k_box = jax.random.split(jax.random.key(0), 3)
         n = self.sets * self.states_per_set
-        states = lookahead._random_states(env, params, k_states, n)
+        states = env_spec.sample_states(env, params, k_states, n)
         self.args = (
             jax.tree.map(lambda x: x.reshape(self.sets, self.states_per_set, *x.shape[1:]),
                          states),
             jax.random.randint(k_actions, (self.sets, self.states_per_set), 0,
                                env.num_actions),
-            lookahead._boxes(k_box, 1),
+            random_boxes(k_box, 1, *env_spec.regions.arrays()),
         )
         self.fn = lookahead.raw_in_scan(lookahead.raw_steps(env, params))
         jax.block_until_ready(self.fn(*self.args))  # compile and warm up
