@@ -52,7 +52,8 @@ def test_the_throughput_bench_brackets_every_shielded_run_at_the_same_point(monk
         def __init__(self, cfg, n_seeds, steps, reuse_tree=True):
             self.name = ("none" if cfg.shield == "none" else
                          f"{cfg.shield}{cfg.depth}{'' if reuse_tree else 'w'}")
-            self.cost = 1.0 if self.name == "none" else 2.0 if reuse_tree else 3.0
+            self.cost = (1.0 if self.name == "none" else 1.5 if not cfg.depth
+                         else 2.0 if reuse_tree else 3.0)
             self.clock, self.steps, self.compile_s = 0, steps, 0.0
 
         def __call__(self):
@@ -77,9 +78,15 @@ def test_the_throughput_bench_brackets_every_shielded_run_at_the_same_point(monk
     monkeypatch.setattr(training, "_timed", lambda chunk: chunk())
     rows = training.bench_throughput("tuned", 2, 10, depths=(4,), repeats=3)
     assert log == [run for clock in (0, 10, 20) for run in (
-        ("none trial", clock), ("backtrack4", clock), ("none trial", clock),
-        ("backtrack4w", clock), ("none", clock), ("raw4", None))]
-    by = {(r["depth"], r["reuse_tree"]): r for r in rows}
+        ("none trial", clock), ("backtrack0", clock), ("none trial", clock),
+        ("backtrack4", clock), ("none trial", clock), ("backtrack4w", clock),
+        ("none", clock), ("raw4", None))]
+    by = {(r["shield"], r["depth"], r["reuse_tree"]): r for r in rows}
+    assert len(by) == len(rows) == 4
+    assert by["backtrack", 0, True]["ratio_vs_unshielded"] == 1.5
+    assert by["backtrack", 0, True]["whole_tree_raw_us"] is None
+    assert by["backtrack", 0, True]["ratio_vs_rebuild"] is None
+    by = {(r["depth"], r["reuse_tree"]): r for r in rows if r["shield"] == "none" or r["depth"]}
     assert by[4, True]["ratio_vs_unshielded"] == 2.0
     assert by[4, False]["ratio_vs_unshielded"] == 3.0
     assert by[4, True]["ratio_vs_rebuild"] == pytest.approx(2 / 3)
@@ -87,9 +94,15 @@ def test_the_throughput_bench_brackets_every_shielded_run_at_the_same_point(monk
     assert by[0, True]["steps_per_second"] == 20.0
     # The raw cost is the median of the repeats' (µs), on both rows of the depth.
     assert by[4, True]["whole_tree_raw_us"] == by[4, False]["whole_tree_raw_us"] == 2.0
-    # Share: (2 - 1) s per 10 decisions of 2 seeds, all seeds: 1e5 µs; over 2 µs raw.
+    # The shield's share: (2 - 1) s per 10 decisions of 2 seeds, all seeds: 1e5 µs; the
+    # look-ahead's: (2 - 1.5) s, 5e4 µs; each over 2 µs raw.
     (line,) = [ln for ln in training.reuse_markdown(rows).splitlines() if ln.startswith("| tuned")]
-    assert line.split(" | ")[-3:] == ["100,000", "2", "50000.00 |"]
+    assert line.split(" | ")[-5:] == ["100,000", "50,000", "2", "50000.00", "25000.00 |"]
+    # The throughput and compile tables show the unshielded run, not the depth-0 shield.
+    table = training.markdown(rows, [], (4,)).splitlines()[2]
+    assert table.startswith("| tuned | 2 | 20 | 10 (2.00×")
+    compiled = training.compile_markdown(rows, (4,)).splitlines()[2]
+    assert compiled == "| tuned | 2 | 0.0 | 0.0 (0.0) |"
 
 
 def test_the_whole_trees_raw_steps_are_as_many_distinct_states_as_its_seeds_trees():

@@ -261,11 +261,13 @@ def main(args) -> int:
           "brackets the whole tree grown at every decision):", "",
           training.compile_markdown(report["training"], depths),
           "", "Inside training, the carried tree against the whole tree grown at every "
-          "decision (the same runs, bit for bit), and the look-ahead's share of a carried "
-          "decision (its time less the unshielded one's, all seeds) against the raw cost of "
-          "the whole tree's model steps for those seeds (as many distinct states stepped "
-          "as one fused step, one set per decision in a `lax.scan`, timed in the same "
-          "repeats as the training runs):", "",
+          "decision (the same runs, bit for bit); the shield's share of a carried decision "
+          "(its time less the unshielded one's, all seeds) and the look-ahead's share "
+          "within it (its time less the same shield's at depth 0, its bookkeeping with no "
+          "tree, timed in the same repeats), both against the raw cost of the whole tree's "
+          "model steps for those seeds (as many distinct states stepped as one fused step, "
+          "one set per decision in a `lax.scan`, timed in the same repeats as the training "
+          "runs):", "",
           training.reuse_markdown(report["training"]),
           "", "The published learner (`paper`: 20 sequential single-sample steps per "
           "decision) against one batch step (`batched`), unshielded, decisions per second "

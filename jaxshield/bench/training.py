@@ -13,7 +13,12 @@ repeats of each shielded run's time over the mean of the two unshielded runs aro
 first order, with the quartiles of those ratios as its spread (target: <= 1.2x at depth
 8, 32 seeds). Each repeat also times the raw cost of one decision's whole tree for all
 the seeds (as many distinct states stepped as one fused step, :class:`_WholeTreeRaw`),
-which the look-ahead's share of a shielded decision is measured against.
+which the shield's share of a decision (a shielded run less the unshielded one) and the
+look-ahead's share within it are measured against. The look-ahead's share is a shielded
+run less the same shield at depth 0, run in the same repeats: its bookkeeping (the
+history, the backtracks, the masks) with no tree, every action admissible. That run's
+episodes are not the shielded ones (nothing keeps it out of the region), as the
+unshielded run's are not either.
 
 It also times one DQN learning call (:func:`jaxshield.train.learn`: the preset's ``G``
 batches drawn from the replay, then ``G`` steps of ``td_loss`` with its gradient and the
@@ -130,11 +135,16 @@ def bench_throughput(preset: str, n_seeds: int, steps: int, depths, repeats: int
     of the unshielded runs around it (:func:`jaxshield.bench.bracketed`),
     ``ratio_quartiles`` its spread; ``ratio_vs_rebuild`` (carried rows): the same
     median of the carried run's bracketed ratio over the whole-tree run's at the same
-    depth; ``whole_tree_raw_us`` (shielded rows): the median over the same repeats of
-    one decision's whole tree of raw steps for all the seeds (:class:`_WholeTreeRaw`).
+    depth; ``whole_tree_raw_us`` (shielded rows with a tree): the median over the same
+    repeats of one decision's whole tree of raw steps for all the seeds
+    (:class:`_WholeTreeRaw`). The first shielded row is the shield at depth 0: its
+    bookkeeping (history, backtracks, masks) with no look-ahead, every action
+    admissible, against which the look-ahead's own share of a decision is measured
+    (:func:`reuse_markdown`).
     """
     base_cfg = Config(preset=preset, shield="none", invalid_regions=1, total_steps=steps)
-    variants = [("backtrack", d, reuse) for d in depths for reuse in (True, False)]
+    variants = [("backtrack", 0, True)] + [("backtrack", d, reuse) for d in depths
+                                           for reuse in (True, False)]
     unshielded = _Chunk(base_cfg, n_seeds, steps)
     built = [(name, d, reuse, _Chunk(base_cfg.replace(shield=name, depth=d), n_seeds, steps,
                                      reuse_tree=reuse))
@@ -171,11 +181,11 @@ def bench_throughput(preset: str, n_seeds: int, steps: int, depths, repeats: int
             "ratio_vs_unshielded": mid,
             "ratio_quartiles": [low, high],
             "ratio_vs_rebuild": (statistics.median(
-                c / w for c, w in zip(ratios[i], ratios[i + 1], strict=True)) if reuse
+                c / w for c, w in zip(ratios[i], ratios[i + 1], strict=True)) if reuse and d
                 else None),
             "compile_s": chunk.compile_s,
             "times_s": times[i],
-            "whole_tree_raw_us": 1e6 * statistics.median(raw_times[d]),
+            "whole_tree_raw_us": 1e6 * statistics.median(raw_times[d]) if d else None,
         })
     return rows
 
@@ -266,8 +276,7 @@ def markdown(rows: list[dict], learn: list[dict], depths) -> str:
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     keys = sorted({(r["preset"], r["seeds"]) for r in rows}, key=lambda k: (k[0], k[1]))
     for preset, n in keys:
-        mine = {r["depth"]: r for r in rows if r["preset"] == preset and r["seeds"] == n
-                and r.get("reuse_tree", True)}
+        mine = {r["depth"]: r for r in _runs(rows, preset, n) if r.get("reuse_tree", True)}
         cells = [preset, str(n), f"{mine[0]['steps_per_second']:,.0f}"]
         cells += [f"{mine[d]['steps_per_second']:,.0f} ({mine[d]['ratio_vs_unshielded']:.2f}×; "
                   f"{mine[d]['ratio_quartiles'][0]:.2f}–{mine[d]['ratio_quartiles'][1]:.2f})"
@@ -290,35 +299,44 @@ def compile_markdown(rows: list[dict], depths) -> str:
     head = ["preset", "seeds", "unshielded s"] + [f"depth {d} s (whole tree)" for d in depths]
     lines = ["| " + " | ".join(head) + " |", "|---|---:|" + "---:|" * (len(head) - 2)]
     for preset, n in sorted({(r["preset"], r["seeds"]) for r in rows}):
-        mine = {(r["depth"], r["reuse_tree"]): r["compile_s"] for r in rows
-                if r["preset"] == preset and r["seeds"] == n}
+        mine = {(r["depth"], r["reuse_tree"]): r["compile_s"] for r in _runs(rows, preset, n)}
         cells = [preset, str(n), f"{mine[0, True]:.1f}"]
         cells += [f"{mine[d, True]:.1f} ({mine[d, False]:.1f})" for d in depths]
         lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
 
+def _runs(rows: list[dict], preset: str, n_seeds: int) -> list[dict]:
+    """The rows of one preset and seed count that the throughput and compile tables show:
+    the unshielded run and the shielded runs with a tree (not the depth-0 shield)."""
+    return [r for r in rows if r["preset"] == preset and r["seeds"] == n_seeds
+            and (r["shield"] == "none" or r["depth"])]
+
+
 def reuse_markdown(rows: list[dict]) -> str:
-    """The carried tree against the whole tree inside training, with the look-ahead's
-    share of a carried decision (its time less the unshielded one's) against the raw
-    cost of the whole tree's model steps for those seeds (``whole_tree_raw_us``, timed
-    in the same repeats)."""
+    """The carried tree against the whole tree inside training, with the shield's share
+    of a carried decision (its time less the unshielded one's, all seeds), the
+    look-ahead's share within it (its time less the depth-0 shield's: the same shield
+    with no tree), and both against the raw cost of the whole tree's model steps for
+    those seeds (``whole_tree_raw_us``, timed in the same repeats)."""
     lines = ["| preset | seeds | depth | carried steps/s | whole tree steps/s | carried / whole "
-             "time | look-ahead share µs | whole tree raw µs | share / raw |",
-             "|---|---:|---:|---:|---:|---:|---:|---:|---:|"]
+             "time | shield's share µs | look-ahead's share µs | whole tree raw µs "
+             "| shield's share / raw | look-ahead's share / raw |",
+             "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
     for r in rows:
         if not r["depth"] or not r["reuse_tree"]:
             continue
-        whole = next(w for w in rows if w["preset"] == r["preset"] and w["seeds"] == r["seeds"]
-                     and w["depth"] == r["depth"] and not w["reuse_tree"])
-        none = next(w for w in rows if w["preset"] == r["preset"] and w["seeds"] == r["seeds"]
-                    and not w["depth"])
-        share = (r["us_per_decision"] - none["us_per_decision"]) * r["seeds"]
+        same = [w for w in rows if w["preset"] == r["preset"] and w["seeds"] == r["seeds"]]
+        whole = next(w for w in same if w["depth"] == r["depth"] and not w["reuse_tree"])
+        none = next(w for w in same if w["shield"] == "none")
+        bare = next(w for w in same if w["shield"] == r["shield"] and not w["depth"])
+        shield = (r["us_per_decision"] - none["us_per_decision"]) * r["seeds"]
+        look = (r["us_per_decision"] - bare["us_per_decision"]) * r["seeds"]
         raw = r["whole_tree_raw_us"]
         lines.append(f"| {r['preset']} | {r['seeds']} | {r['depth']} | "
                      f"{r['steps_per_second']:,.0f} | {whole['steps_per_second']:,.0f} | "
-                     f"{r['ratio_vs_rebuild']:.2f} | {share:,.0f} | {raw:,.0f} | "
-                     f"{share / raw:.2f} |")
+                     f"{r['ratio_vs_rebuild']:.2f} | {shield:,.0f} | {look:,.0f} | "
+                     f"{raw:,.0f} | {shield / raw:.2f} | {look / raw:.2f} |")
     return "\n".join(lines)
 
 
@@ -436,8 +454,8 @@ def training_report(presets=("paper", "tuned"), seeds=(1, 8, 32), steps: int = 1
     rows, learn = [], []
     for preset in presets:
         for n in seeds:
-            rows += bench_throughput(preset, n, steps, depths, repeats)
-            done = rows[-1 - 2 * len(depths):]
+            done = bench_throughput(preset, n, steps, depths, repeats)
+            rows += done
             print(f"{preset:6s} {n:3d} seeds: "
                   + ", ".join(f"{r['shield']}/{r['depth']}{'' if r['reuse_tree'] else ' whole'} "
                               f"{r['steps_per_second']:,.0f}/s "
