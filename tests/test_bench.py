@@ -56,14 +56,15 @@ def test_the_throughput_bench_brackets_every_shielded_run_at_the_same_point(monk
                          else 2.0 if reuse_tree else 3.0)
             self.clock, self.steps, self.compile_s = 0, steps, 0.0
 
+        # The machine slows down from repeat to repeat (1, 2, 3× at clocks 0, 10, 20).
         def __call__(self):
             log.append((self.name, self.clock))
             self.clock += self.steps
-            return self.cost
+            return self.cost * self.clock / self.steps
 
         def trial(self):
             log.append((self.name + " trial", self.clock))
-            return self.cost
+            return self.cost * (self.clock / self.steps + 1)
 
     class FakeRaw:
         def __init__(self, n_seeds, depth):
@@ -86,21 +87,28 @@ def test_the_throughput_bench_brackets_every_shielded_run_at_the_same_point(monk
     assert by["backtrack", 0, True]["ratio_vs_unshielded"] == 1.5
     assert by["backtrack", 0, True]["whole_tree_raw_us"] is None
     assert by["backtrack", 0, True]["ratio_vs_rebuild"] is None
+    # The depth-0 shield adds (1.5 - 1)·f s per 10 decisions: 5e4·f µs, its median 1e5.
+    assert by["backtrack", 0, True]["shield_share_us"] == pytest.approx(1e5)
     by = {(r["depth"], r["reuse_tree"]): r for r in rows if r["shield"] == "none" or r["depth"]}
     assert by[4, True]["ratio_vs_unshielded"] == 2.0
     assert by[4, False]["ratio_vs_unshielded"] == 3.0
     assert by[4, True]["ratio_vs_rebuild"] == pytest.approx(2 / 3)
     assert by[4, True]["ratio_quartiles"] == [2.0, 2.0]
-    assert by[0, True]["steps_per_second"] == 20.0
+    assert by[0, True]["steps_per_second"] == 10.0  # 20 decisions over the median 2 s
     # The raw cost is the median of the repeats' (µs), on both rows of the depth.
     assert by[4, True]["whole_tree_raw_us"] == by[4, False]["whole_tree_raw_us"] == 2.0
-    # The shield's share: (2 - 1) s per 10 decisions of 2 seeds, all seeds: 1e5 µs; the
-    # look-ahead's: (2 - 1.5) s, 5e4 µs; each over 2 µs raw.
+    # The shield's share in repeat r (slowed f = 1, 2, 3): (2 - 1)·f s per 10 decisions,
+    # 1e5·f µs, its median 2e5; over that repeat's raw 4, 1, 2 µs: 25,000, 200,000,
+    # 150,000. The look-ahead's: (2 - 1.5)·f s, 5e4·f µs; over raw 12,500, 100,000,
+    # 75,000. (Medians of the shares over the median raw would give 1e5 and 5e4.)
+    assert by[4, True]["shield_share_over_raw"] == [87500.0, 150000.0, 175000.0]
+    assert by[4, True]["lookahead_share_over_raw"] == [43750.0, 75000.0, 87500.0]
     (line,) = [ln for ln in training.reuse_markdown(rows).splitlines() if ln.startswith("| tuned")]
-    assert line.split(" | ")[-5:] == ["100,000", "50,000", "2", "50000.00", "25000.00 |"]
+    assert line.split(" | ")[-5:] == ["200,000", "100,000", "2", "150000.00 (87500.00–175000.00)",
+                                      "75000.00 (43750.00–87500.00) |"]
     # The throughput and compile tables show the unshielded run, not the depth-0 shield.
     table = training.markdown(rows, [], (4,)).splitlines()[2]
-    assert table.startswith("| tuned | 2 | 20 | 10 (2.00×")
+    assert table.startswith("| tuned | 2 | 10 | 5 (2.00×")
     compiled = training.compile_markdown(rows, (4,)).splitlines()[2]
     assert compiled == "| tuned | 2 | 0.0 | 0.0 (0.0) |"
 

@@ -53,6 +53,18 @@ def bracketed(variants: list[list[float]], baseline: list[list[float]]) -> list[
             for i, times in enumerate(variants)]
 
 
+def bracketed_excess(variants: list[list[float]],
+                     baseline: list[list[float]]) -> list[list[float]]:
+    """Each variant run's time less the mean of the two baseline runs around it: the
+    time the variant adds, paired as in :func:`bracketed`.
+
+    >>> bracketed_excess([[2.0, 3.0], [4.0, 9.0]], [[1.0, 1.0, 3.0], [3.0, 1.0, 3.0]])
+    [[1.0, 1.0], [2.0, 7.0]]
+    """
+    return [[t - (runs[i] + runs[i + 1]) / 2 for t, runs in zip(times, baseline, strict=True)]
+            for i, times in enumerate(variants)]
+
+
 def quartiles(xs: list[float]) -> tuple[float, float, float]:
     """``(lower quartile, median, upper quartile)`` of ``xs`` (all three ``xs[0]`` for one
     value).
@@ -262,12 +274,12 @@ def main(args) -> int:
           training.compile_markdown(report["training"], depths),
           "", "Inside training, the carried tree against the whole tree grown at every "
           "decision (the same runs, bit for bit); the shield's share of a carried decision "
-          "(its time less the unshielded one's, all seeds) and the look-ahead's share "
-          "within it (its time less the same shield's at depth 0, its bookkeeping with no "
-          "tree, timed in the same repeats), both against the raw cost of the whole tree's "
-          "model steps for those seeds (as many distinct states stepped as one fused step, "
-          "one set per decision in a `lax.scan`, timed in the same repeats as the training "
-          "runs):", "",
+          "(the time it adds to the unshielded runs around it, all seeds) and the "
+          "look-ahead's share within it (that less the same shield's at depth 0, its "
+          "bookkeeping with no tree), both against the raw cost of the whole tree's model "
+          "steps for those seeds (as many distinct states stepped as one fused step, one "
+          "set per decision in a `lax.scan`), each paired repeat by repeat: medians over "
+          "the repeats, the ratios with their quartiles:", "",
           training.reuse_markdown(report["training"]),
           "", "The published learner (`paper`: 20 sequential single-sample steps per "
           "decision) against one batch step (`batched`), unshielded, decisions per second "

@@ -13,12 +13,13 @@ repeats of each shielded run's time over the mean of the two unshielded runs aro
 first order, with the quartiles of those ratios as its spread (target: <= 1.2x at depth
 8, 32 seeds). Each repeat also times the raw cost of one decision's whole tree for all
 the seeds (as many distinct states stepped as one fused step, :class:`_WholeTreeRaw`),
-which the shield's share of a decision (a shielded run less the unshielded one) and the
-look-ahead's share within it are measured against. The look-ahead's share is a shielded
-run less the same shield at depth 0, run in the same repeats: its bookkeeping (the
-history, the backtracks, the masks) with no tree, every action admissible. That run's
-episodes are not the shielded ones (nothing keeps it out of the region), as the
-unshielded run's are not either.
+which the shield's share of a decision and the look-ahead's share within it are
+measured against, repeat by repeat. The shield's share is a shielded run's time less the
+mean of the unshielded runs around it (:func:`jaxshield.bench.bracketed_excess`); the
+look-ahead's share is that less the same excess of the shield at depth 0, run in the
+same repeats: its bookkeeping (the history, the backtracks, the masks) with no tree,
+every action admissible. That run acts as the unshielded one does (nothing keeps it out
+of the region), not as the shielded ones.
 
 It also times one DQN learning call (:func:`jaxshield.train.learn`: the preset's ``G``
 batches drawn from the replay, then ``G`` steps of ``td_loss`` with its gradient and the
@@ -50,7 +51,7 @@ import numpy as np
 import optax
 
 from jaxshield import Config, random_boxes, ring
-from jaxshield.bench import bracketed, lookahead, quartiles
+from jaxshield.bench import bracketed, bracketed_excess, lookahead, quartiles
 from jaxshield.dqn import fit_sequence
 from jaxshield.envs import make_env, spec
 from jaxshield.files import write_json
@@ -139,8 +140,14 @@ def bench_throughput(preset: str, n_seeds: int, steps: int, depths, repeats: int
     repeats of one decision's whole tree of raw steps for all the seeds
     (:class:`_WholeTreeRaw`). The first shielded row is the shield at depth 0: its
     bookkeeping (history, backtracks, masks) with no look-ahead, every action
-    admissible, against which the look-ahead's own share of a decision is measured
-    (:func:`reuse_markdown`).
+    admissible.
+
+    ``shield_share_us`` (shielded rows): the median over repeats of the time a run adds
+    to the unshielded runs around it, µs per decision of all the seeds
+    (:func:`jaxshield.bench.bracketed_excess`); ``lookahead_share_us`` (rows with a
+    tree): the median of that less the depth-0 shield's in the same repeat. Each
+    ``…_over_raw`` is the median and quartiles, over repeats, of that share over the
+    same repeat's raw cost of the whole tree (:func:`reuse_markdown`).
     """
     base_cfg = Config(preset=preset, shield="none", invalid_regions=1, total_steps=steps)
     variants = [("backtrack", 0, True)] + [("backtrack", d, reuse) for d in depths
@@ -161,6 +168,8 @@ def bench_throughput(preset: str, n_seeds: int, steps: int, depths, repeats: int
         for d in depths:  # the whole trees' raw steps, in the same repeat
             raw_times[d].append(raws[d]())
     ratios = bracketed(times, baseline)
+    added = [[1e6 * e / steps for e in run] for run in bracketed_excess(times, baseline)]
+    raw_us = {d: [1e6 * t for t in raw_times[d]] for d in depths}
     all_baseline = [t for runs in baseline for t in runs]
     rows = [{
         "preset": preset, "seeds": n_seeds, "shield": "none", "depth": 0, "reuse_tree": True,
@@ -185,9 +194,23 @@ def bench_throughput(preset: str, n_seeds: int, steps: int, depths, repeats: int
                 else None),
             "compile_s": chunk.compile_s,
             "times_s": times[i],
-            "whole_tree_raw_us": 1e6 * statistics.median(raw_times[d]) if d else None,
+            "whole_tree_raw_us": statistics.median(raw_us[d]) if d else None,
+            "shield_share_us": statistics.median(added[i]),
+            **(_shares(added[i], added[0], raw_us[d]) if d else {}),
         })
     return rows
+
+
+def _shares(shielded: list[float], bare: list[float], raw: list[float]) -> dict:
+    """A shielded row's shares of a decision (µs, all seeds, one value per repeat): the
+    look-ahead's (the run's excess less the depth-0 shield's) and both over the raw cost
+    of the whole tree in the same repeat; medians, with quartiles for the ratios."""
+    look = [s - b for s, b in zip(shielded, bare, strict=True)]
+    low, mid, high = quartiles([s / r for s, r in zip(shielded, raw, strict=True)])
+    look_low, look_mid, look_high = quartiles([x / r for x, r in zip(look, raw, strict=True)])
+    return {"lookahead_share_us": statistics.median(look),
+            "shield_share_over_raw": [low, mid, high],
+            "lookahead_share_over_raw": [look_low, look_mid, look_high]}
 
 
 # Long because the three timed scans (the loop's learning call, the same without the
@@ -315,10 +338,11 @@ def _runs(rows: list[dict], preset: str, n_seeds: int) -> list[dict]:
 
 def reuse_markdown(rows: list[dict]) -> str:
     """The carried tree against the whole tree inside training, with the shield's share
-    of a carried decision (its time less the unshielded one's, all seeds), the
-    look-ahead's share within it (its time less the depth-0 shield's: the same shield
+    of a carried decision (the time it adds to the unshielded runs around it, all seeds),
+    the look-ahead's share within it (that less the depth-0 shield's: the same shield
     with no tree), and both against the raw cost of the whole tree's model steps for
-    those seeds (``whole_tree_raw_us``, timed in the same repeats)."""
+    those seeds (``whole_tree_raw_us``), each paired repeat by repeat: medians, the
+    ratios with their quartiles (:func:`bench_throughput`)."""
     lines = ["| preset | seeds | depth | carried steps/s | whole tree steps/s | carried / whole "
              "time | shield's share µs | look-ahead's share µs | whole tree raw µs "
              "| shield's share / raw | look-ahead's share / raw |",
@@ -326,17 +350,15 @@ def reuse_markdown(rows: list[dict]) -> str:
     for r in rows:
         if not r["depth"] or not r["reuse_tree"]:
             continue
-        same = [w for w in rows if w["preset"] == r["preset"] and w["seeds"] == r["seeds"]]
-        whole = next(w for w in same if w["depth"] == r["depth"] and not w["reuse_tree"])
-        none = next(w for w in same if w["shield"] == "none")
-        bare = next(w for w in same if w["shield"] == r["shield"] and not w["depth"])
-        shield = (r["us_per_decision"] - none["us_per_decision"]) * r["seeds"]
-        look = (r["us_per_decision"] - bare["us_per_decision"]) * r["seeds"]
-        raw = r["whole_tree_raw_us"]
+        whole = next(w for w in rows if w["preset"] == r["preset"] and w["seeds"] == r["seeds"]
+                     and w["depth"] == r["depth"] and not w["reuse_tree"])
+        shield, look = (f"{mid:.2f} ({low:.2f}–{high:.2f})" for low, mid, high in
+                        (r["shield_share_over_raw"], r["lookahead_share_over_raw"]))
         lines.append(f"| {r['preset']} | {r['seeds']} | {r['depth']} | "
                      f"{r['steps_per_second']:,.0f} | {whole['steps_per_second']:,.0f} | "
-                     f"{r['ratio_vs_rebuild']:.2f} | {shield:,.0f} | {look:,.0f} | "
-                     f"{raw:,.0f} | {shield / raw:.2f} | {look / raw:.2f} |")
+                     f"{r['ratio_vs_rebuild']:.2f} | {r['shield_share_us']:,.0f} | "
+                     f"{r['lookahead_share_us']:,.0f} | {r['whole_tree_raw_us']:,.0f} | "
+                     f"{shield} | {look} |")
     return "\n".join(lines)
 
 
