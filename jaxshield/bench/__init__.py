@@ -7,8 +7,9 @@
 - the carried tree's decision (one new level) against the raw cost of its steps,
 - one root's decisions of both inside a ``lax.scan``, as training makes them (no call's
   dispatch),
-- shielded against unshielded training per decision, and the carried tree against the
-  whole tree inside training,
+- shielded against unshielded training per decision, the carried tree against the
+  whole tree inside training, and the shield's and the look-ahead's shares of a
+  decision against the whole tree's raw steps,
 - seeds per minute of a sweep for 1, 8, 32 and 128 seeds,
 - scaling of one sweep over 1, 2 and 4 (forced host) devices,
 - the deep look-ahead with XLA's CPU threads within one program on and off.
