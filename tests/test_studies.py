@@ -117,7 +117,9 @@ def test_sweep_depth(tmp_path_factory):
         mine = select(rows, part="depth", depth=int(r["depth n"]))
         assert number(r["violations (total)"]) == column(mine, "violations").sum()
         us = column(mine, "us_per_decision")[0]
-        assert float(r["µs / decision"]) == pytest.approx(us, abs=0.05)
+        # Printed to one decimal: within half a unit of it (and the float error of that
+        # difference: 194.75 prints as 194.8, 0.05000000000001 away).
+        assert float(r["µs / decision"]) == pytest.approx(us, abs=0.05 + 1e-9)
     for r in grid:
         mine = select(rows, part="memory", memory=int(r["memory m"]),
                               thresh=int(r["thresh"]))
