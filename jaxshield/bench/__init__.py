@@ -50,8 +50,8 @@ def bracketed(variants: list[list[float]], baseline: list[list[float]]) -> list[
     >>> bracketed([[2.0, 3.0], [4.0, 9.0]], [[1.0, 1.0, 3.0], [3.0, 1.0, 3.0]])
     [[2.0, 1.5], [2.0, 4.5]]
     """
-    return [[t / ((runs[i] + runs[i + 1]) / 2) for t, runs in zip(times, baseline, strict=True)]
-            for i, times in enumerate(variants)]
+    return [[t / m for t, m in zip(times, means, strict=True)]
+            for times, means in zip(variants, _bracket_means(variants, baseline), strict=True)]
 
 
 def bracketed_excess(variants: list[list[float]],
@@ -62,7 +62,15 @@ def bracketed_excess(variants: list[list[float]],
     >>> bracketed_excess([[2.0, 3.0], [4.0, 9.0]], [[1.0, 1.0, 3.0], [3.0, 1.0, 3.0]])
     [[1.0, 1.0], [2.0, 7.0]]
     """
-    return [[t - (runs[i] + runs[i + 1]) / 2 for t, runs in zip(times, baseline, strict=True)]
+    return [[t - m for t, m in zip(times, means, strict=True)]
+            for times, means in zip(variants, _bracket_means(variants, baseline), strict=True)]
+
+
+def _bracket_means(variants: list[list[float]],
+                   baseline: list[list[float]]) -> list[list[float]]:
+    """``[i][r]``: the mean of the two baseline runs around variant ``i`` in repeat ``r``
+    (:func:`bracketed`'s order)."""
+    return [[(runs[i] + runs[i + 1]) / 2 for _, runs in zip(times, baseline, strict=True)]
             for i, times in enumerate(variants)]
 
 

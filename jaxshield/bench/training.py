@@ -206,11 +206,13 @@ def _shares(shielded: list[float], bare: list[float], raw: list[float]) -> dict:
     look-ahead's (the run's excess less the depth-0 shield's) and both over the raw cost
     of the whole tree in the same repeat; medians, with quartiles for the ratios."""
     look = [s - b for s, b in zip(shielded, bare, strict=True)]
-    low, mid, high = quartiles([s / r for s, r in zip(shielded, raw, strict=True)])
-    look_low, look_mid, look_high = quartiles([x / r for x, r in zip(look, raw, strict=True)])
+
+    def over_raw(share):
+        return list(quartiles([x / r for x, r in zip(share, raw, strict=True)]))
+
     return {"lookahead_share_us": statistics.median(look),
-            "shield_share_over_raw": [low, mid, high],
-            "lookahead_share_over_raw": [look_low, look_mid, look_high]}
+            "shield_share_over_raw": over_raw(shielded),
+            "lookahead_share_over_raw": over_raw(look)}
 
 
 # Long because the three timed scans (the loop's learning call, the same without the
