@@ -6,6 +6,12 @@ batch. The published learner is the case ``batch_size=1, gradient_steps=20,
 sample_distinct=True`` with Keras's pieces: ``kernel_init="glorot_uniform"``,
 ``loss="mse_outputs"``, ``optimizer="keras_adam"``, ``adam_eps=1e-7``.
 
+Every sum over a batch is taken in one fixed order (:func:`ordered_sum`): the TD loss's
+mean and, through :class:`Dense`, the biases' gradients. XLA's own reductions sum in an
+order that depends on the shapes around them, so under ``vmap`` over seeds a seed's
+gradient would round differently beside 2 or 8 other seeds (seen on AMD EPYC CPUs);
+adds in a fixed order round alike wherever they run.
+
 Targets never see a NaN: a terminal transition's target is its reward, chosen with
 ``jnp.where`` (``0 · NaN`` would still be NaN), and observations are finite by the time
 they reach the replay.
@@ -19,7 +25,9 @@ they reach the replay.
 
 from __future__ import annotations
 
+import functools
 import math
+from collections.abc import Callable
 from typing import NamedTuple
 
 import flax.linen as nn
@@ -37,8 +45,66 @@ KERNEL_INITIALIZERS = {
 }
 
 
+def ordered_sum(x: jax.Array) -> jax.Array:
+    """The sum of ``x`` ``[N, ...]`` over its leading axis, in one order fixed by ``N``.
+
+    Pairwise halving: the first half of the rows plus the second (an odd row left over
+    joins the next round), until one row is left. Elementwise adds only, so a row sums
+    alike whatever is batched around it.
+
+    >>> ordered_sum(jnp.arange(5.0))
+    Array(10., dtype=float32)
+    """
+    while x.shape[0] > 1:
+        half = x.shape[0] // 2
+        pairs = x[:half] + x[half:2 * half]
+        x = jnp.concatenate([pairs, x[2 * half:]]) if x.shape[0] % 2 else pairs
+    return x[0]
+
+
+def ordered_mean(x: jax.Array) -> jax.Array:
+    """The mean of ``x`` ``[N, ...]`` over its leading axis: :func:`ordered_sum` ``/ N``."""
+    return ordered_sum(x) / x.shape[0]
+
+
+@functools.partial(jax.custom_vjp, nondiff_argnums=(1,))
+def spread(bias: jax.Array, lead: tuple[int, ...]) -> jax.Array:
+    """``bias`` ``[F]`` broadcast to ``[*lead, F]``; its gradient is :func:`ordered_sum`
+    over the ``lead`` axes (where ``jnp.broadcast_to``'s would be XLA's reduction)."""
+    return jnp.broadcast_to(bias, (*lead, bias.shape[-1]))
+
+
+def _spread_fwd(bias, lead):
+    return spread(bias, lead), None
+
+
+def _spread_bwd(lead, _, g):
+    return (ordered_sum(g.reshape(-1, g.shape[-1])),)
+
+
+spread.defvjp(_spread_fwd, _spread_bwd)
+
+
+class Dense(nn.Module):
+    """``flax.linen.Dense``'s parameters (``kernel`` ``[in, F]``, ``bias`` ``[F]``, float32)
+    and forward pass ``x @ kernel + bias``, with the bias's gradient summed over the
+    batch by :func:`ordered_sum` (:func:`spread`)."""
+
+    features: int
+    kernel_init: Callable = nn.initializers.lecun_normal()
+
+    @nn.compact
+    def __call__(self, x: jax.Array) -> jax.Array:
+        kernel = self.param("kernel", self.kernel_init, (jnp.shape(x)[-1], self.features),
+                            jnp.float32)
+        bias = self.param("bias", nn.initializers.zeros_init(), (self.features,), jnp.float32)
+        y = jax.lax.dot_general(x, kernel, (((x.ndim - 1,), (0,)), ((), ())))
+        return y + spread(bias, y.shape[:-1])
+
+
 class QNetwork(nn.Module):
-    """MLP ``obs [..., obs_dim] -> Q [..., num_actions]``: ReLU layers, linear head.
+    """MLP ``obs [..., obs_dim] -> Q [..., num_actions]``: ReLU layers, linear head
+    (:class:`Dense` layers, named as ``flax.linen.Dense``'s would be: ``Dense_0``, …).
 
     Kernels drawn by ``kernel_init`` (a key of :data:`KERNEL_INITIALIZERS`), biases zero.
     ``"glorot_uniform"`` is Keras's ``Dense`` default: ``U(-l, l)``, ``l = √(6 / (fan_in +
@@ -57,8 +123,8 @@ class QNetwork(nn.Module):
         init = KERNEL_INITIALIZERS[self.kernel_init]
         x = obs
         for width in self.hidden:
-            x = nn.relu(nn.Dense(width, kernel_init=init)(x))
-        return nn.Dense(self.num_actions, kernel_init=init)(x)
+            x = nn.relu(Dense(width, kernel_init=init)(x))
+        return Dense(self.num_actions, kernel_init=init)(x)
 
 
 class KerasAdamState(NamedTuple):
@@ -135,7 +201,7 @@ def epsilon(h: Hyper, step: jax.Array, updates: jax.Array) -> jax.Array:
 
 
 def td_loss(apply_fn, h: Hyper, params, target_params, batch: Transition) -> jax.Array:
-    """Mean TD loss over a batch (optional Double DQN).
+    """Mean TD loss over a batch (optional Double DQN), the mean by :func:`ordered_mean`.
 
     ``h.loss``: ``"mse"`` / ``"huber"`` on the taken action's TD error; ``"mse_outputs"``
     is Keras's MSE over all ``A`` outputs with the untaken ones fitted to their own
@@ -153,10 +219,10 @@ def td_loss(apply_fn, h: Hyper, params, target_params, batch: Transition) -> jax
     target = jax.lax.stop_gradient(target)
     err = q_taken - target
     if h.loss == "huber":
-        return jnp.mean(optax.huber_loss(q_taken, target))
+        return ordered_mean(optax.huber_loss(q_taken, target))
     if h.loss == "mse_outputs":
-        return jnp.mean(jnp.square(err)) / q.shape[-1]
-    return jnp.mean(jnp.square(err))
+        return ordered_mean(jnp.square(err)) / q.shape[-1]
+    return ordered_mean(jnp.square(err))
 
 
 def sample_batches(h: Hyper, replay: ring.Ring, key: jax.Array) -> Transition:
@@ -199,4 +265,4 @@ def fit_sequence(
         (params, opt_state), loss = step((params, opt_state), jax.tree.map(lambda x: x[0], batches))
         return params, opt_state, loss
     (params, opt_state), losses = jax.lax.scan(step, (params, opt_state), batches)
-    return params, opt_state, jnp.mean(losses)
+    return params, opt_state, ordered_mean(losses)

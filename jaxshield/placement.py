@@ -10,7 +10,9 @@ keeps, for example, a division by a broadcast scalar that the one-device module 
 into a multiplication by its reciprocal), and those last-bit differences in the Adam
 update grow, over thousands of decisions, into different actions. A seed's row of a
 single-device ``vmap`` does not depend on the batch around it (on the CPU, where this is
-tested), so blocks of 8 on four devices give the bits of one batch of 32 on one.
+tested: :mod:`jaxshield.rounding`, the DQN's ordered sums and
+:func:`jaxshield.seedwise.in_rows`), so blocks of 8 on four devices give the bits of one
+batch of 32 on one.
 
 Blocks run concurrently from a thread pool (XLA releases the GIL), each on its own
 device with its own executable: the executions of one CPU device run one after the

@@ -10,6 +10,11 @@ a ``jax.custom_batching.custom_vmap``: alone it is a ``lax.cond``; batched it is
 seeds and keeps it where the predicate holds. The values are exactly the select's; the
 rare branch is skipped on the decisions where no seed takes it.
 
+:func:`in_rows` makes a function round alike alone and beside other seeds: XLA drops a
+batch axis of size 1, so a lone row is computed by another program than a batch of
+rows (a transposed ``dot`` instead of a batched one), which rounds differently on some
+CPUs; :func:`in_rows` computes a lone row as one of two.
+
 :func:`with_rows` and :func:`rows_where` are the two steps every such rule takes: give
 every argument the seed axis, and pick rows between two results. :func:`zeros_of` is the
 ``otherwise`` of a branch whose result is only read where it was computed.
@@ -70,6 +75,37 @@ def where_some(then: Callable[..., Any], otherwise: Callable[..., Any]) -> Calla
         return out, jax.tree.map(lambda _: True, out)
 
     return f
+
+
+def in_rows(f: Callable[..., Any]) -> Callable[..., Any]:
+    """``f``, computed as a row of a ``vmap`` over at least two rows.
+
+    Alone, and under ``vmap`` over one seed, the row is duplicated and ``f`` ``vmap``-ped
+    over the two; over ``S ≥ 2`` seeds it is ``jax.vmap(f)``. Either way a seed's result is
+    the one it gets beside other seeds, bit for bit (module doc). ``f`` takes and returns
+    pytrees of arrays; only the leading (seed) axis is special.
+
+    >>> jax.vmap(in_rows(lambda x: x @ x))(jnp.ones((1, 3)))
+    Array([3.], dtype=float32)
+    """
+    def twice(args):
+        return jax.tree.map(lambda x: jnp.concatenate([x, x]), args)
+
+    def first(out, rows):
+        return jax.tree.map(lambda y: y[0] if rows is None else y[:rows], out)
+
+    @jax.custom_batching.custom_vmap
+    def g(*args):
+        return first(jax.vmap(f)(*twice(jax.tree.map(lambda x: jnp.asarray(x)[None], args))),
+                     None)
+
+    @g.def_vmap
+    def _batched(seeds, in_batched, *args):
+        args = with_rows(seeds, args, in_batched)
+        out = first(jax.vmap(f)(*twice(args)), 1) if seeds == 1 else jax.vmap(f)(*args)
+        return out, jax.tree.map(lambda _: True, out)
+
+    return g
 
 
 def zeros_of(f: Callable[..., Any]) -> Callable[..., Any]:

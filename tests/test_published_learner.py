@@ -22,11 +22,14 @@ from scipy import stats
 from jaxshield import ring
 from jaxshield.config import PRESET_HYPER
 from jaxshield.dqn import (
+    Dense,
     KerasAdamState,
     QNetwork,
     fit_sequence,
     keras_adam,
     make_optimizer,
+    ordered_mean,
+    ordered_sum,
     sample_batches,
     td_loss,
 )
@@ -486,3 +489,42 @@ def test_fit_sequence_under_vmap_matches_per_seed(transitions):
         single = jax.jit(one)(keys[i])
         for x, y in zip(jax.tree.leaves(batched), jax.tree.leaves(single), strict=True):
             np.testing.assert_allclose(x[i], y, rtol=1e-6, atol=1e-8)
+
+
+def test_ordered_sum_halves_pairwise_in_its_fixed_order():
+    # [1e8, 1, -1e8, 1, 1]: rows 0+2 and 1+3 first (0 and 2), the odd row 4 carried on,
+    # then 0+2 and 1, then 2+1 = 3; summed left to right, 1e8 + 1 rounds the 1 away: 2.
+    x = jnp.array([1e8, 1.0, -1e8, 1.0, 1.0], jnp.float32)
+    assert float(ordered_sum(x)) == 3.0
+    assert float(np.cumsum(np.asarray(x))[-1]) == 2.0
+    assert float(ordered_mean(x)) == np.float32(3.0) / 5
+    np.testing.assert_array_equal(ordered_sum(jnp.ones((1, 3))), jnp.ones(3))  # one row: itself
+
+
+def test_a_row_sums_alike_whatever_is_batched_around_it():
+    rows = jax.random.normal(jax.random.key(0), (32, 128, 36))
+    sums = jax.jit(jax.vmap(ordered_sum))
+    alone = np.asarray(sums(rows[:2]))[0]
+    for n in (3, 8, 32):
+        np.testing.assert_array_equal(np.asarray(sums(rows[:n]))[0], alone)
+
+
+def test_dense_is_flax_dense_but_for_the_order_of_the_bias_gradient():
+    x = jax.random.normal(jax.random.key(1), (33, 5))
+    ct = jax.random.normal(jax.random.key(2), (33, 7))
+    ours, theirs = Dense(7), nn.Dense(7)
+    params = ours.init(jax.random.key(3), x)
+    for a, b in zip(jax.tree.leaves(params), jax.tree.leaves(theirs.init(jax.random.key(3), x)),
+                    strict=True):
+        np.testing.assert_array_equal(a, b)
+
+    def grads(net):
+        return jax.jit(jax.grad(lambda p: jnp.sum(net.apply(p, x) * ct)))(params)["params"]
+
+    np.testing.assert_array_equal(ours.apply(params, x), theirs.apply(params, x))
+    g, ref = grads(ours), grads(theirs)
+    np.testing.assert_array_equal(g["kernel"], ref["kernel"])
+    np.testing.assert_array_equal(g["bias"], ordered_sum(ct))  # the cotangent's ordered sum
+    np.testing.assert_allclose(g["bias"], ref["bias"], rtol=1e-5, atol=1e-6)
+    assert QNetwork(hidden=(4,), num_actions=2).init(jax.random.key(0), jnp.zeros(4))[
+        "params"].keys() == {"Dense_0", "Dense_1"}

@@ -9,7 +9,7 @@ import pytest
 
 from jaxshield import Config
 from jaxshield.runner import init_runner, make_loop
-from jaxshield.seedwise import rows_where, where_some, with_rows, zeros_of
+from jaxshield.seedwise import in_rows, rows_where, where_some, with_rows, zeros_of
 from jaxshield.train import decision
 
 
@@ -105,3 +105,33 @@ def test_the_backtrack_and_the_reset_draw_only_when_some_seed_needs_them():
     unshielded, shielded = counted("none"), counted("backtrack")
     assert shielded == unshielded
     assert unshielded >= 3  # the test sees draws at all: the keys' and the action's
+
+
+def _fit(params, batch, scale):
+    """A gradient step of a small MLP: the dots and sums a learning call rounds."""
+    def loss(p):
+        h = jax.nn.relu(batch @ p["w1"] + p["b1"])
+        return jnp.mean((h @ p["w2"]) ** 2) * scale
+    value, grads = jax.value_and_grad(loss)(params)
+    return value, jax.tree.map(lambda p, g: p - 0.1 * g, params, grads), None
+
+
+def test_in_rows_gives_a_lone_seed_the_bits_it_gets_beside_others():
+    keys = jax.random.split(jax.random.key(0), 4)
+    params = {"w1": jax.random.normal(keys[0], (2, 4, 36)), "b1": jnp.zeros((2, 36)),
+              "w2": jax.random.normal(keys[1], (2, 36, 2))}
+    batch = jax.random.normal(keys[2], (2, 32, 4))
+    scale = jnp.float32(0.5)  # unbatched: with_rows gives it the seed axis
+    fit = in_rows(_fit)
+    first = lambda tree: jax.tree.map(lambda x: x[:1], tree)
+    beside = jax.jit(jax.vmap(fit, in_axes=(0, 0, None)))(params, batch, scale)
+    lone = jax.jit(jax.vmap(fit, in_axes=(0, 0, None)))(first(params), first(batch), scale)
+    alone = jax.jit(fit)(*jax.tree.map(lambda x: x[0], (params, batch)), scale)  # no vmap
+    for x, y, z in zip(jax.tree.leaves(lone), jax.tree.leaves(beside), jax.tree.leaves(alone),
+                       strict=True):
+        assert x.shape[0] == 1 and y.shape[0] == 2 and z.shape == y.shape[1:]
+        np.testing.assert_array_equal(x[0], y[0])
+        np.testing.assert_array_equal(z, y[0])
+    plain = jax.jit(jax.vmap(_fit, in_axes=(0, 0, None)))(params, batch, scale)
+    for x, y in zip(jax.tree.leaves(beside), jax.tree.leaves(plain), strict=True):
+        np.testing.assert_array_equal(x, y)  # two rows or more: jax.vmap(f) itself
