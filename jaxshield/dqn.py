@@ -91,7 +91,7 @@ class Dense(nn.Module):
     batch by :func:`ordered_sum` (:func:`spread`)."""
 
     features: int
-    kernel_init: Callable = nn.initializers.lecun_normal()
+    kernel_init: Callable = KERNEL_INITIALIZERS["lecun_normal"]
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:

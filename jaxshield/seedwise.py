@@ -88,21 +88,21 @@ def in_rows(f: Callable[..., Any]) -> Callable[..., Any]:
     >>> jax.vmap(in_rows(lambda x: x @ x))(jnp.ones((1, 3)))
     Array([3.], dtype=float32)
     """
-    def twice(args):
+    def twice(args):  # leading axis 1 -> 2: the row and its copy
         return jax.tree.map(lambda x: jnp.concatenate([x, x]), args)
-
-    def first(out, rows):
-        return jax.tree.map(lambda y: y[0] if rows is None else y[:rows], out)
 
     @jax.custom_batching.custom_vmap
     def g(*args):
-        return first(jax.vmap(f)(*twice(jax.tree.map(lambda x: jnp.asarray(x)[None], args))),
-                     None)
+        row = jax.tree.map(lambda x: jnp.asarray(x)[None], args)
+        return jax.tree.map(lambda y: y[0], jax.vmap(f)(*twice(row)))
 
     @g.def_vmap
     def _batched(seeds, in_batched, *args):
         args = with_rows(seeds, args, in_batched)
-        out = first(jax.vmap(f)(*twice(args)), 1) if seeds == 1 else jax.vmap(f)(*args)
+        if seeds == 1:
+            out = jax.tree.map(lambda y: y[:1], jax.vmap(f)(*twice(args)))
+        else:
+            out = jax.vmap(f)(*args)
         return out, jax.tree.map(lambda _: True, out)
 
     return g
