@@ -10,7 +10,8 @@ Every sum over a batch is taken in one fixed order (:func:`ordered_sum`): the TD
 mean and, through :class:`Dense`, the biases' gradients. XLA's own reductions sum in an
 order that depends on the shapes around them, so under ``vmap`` over seeds a seed's
 gradient would round differently beside 2 or 8 other seeds (seen on AMD EPYC CPUs);
-adds in a fixed order round alike wherever they run.
+adds in a fixed order round alike wherever they run. For the same reason a lone seed's
+learning call is computed as it is alone, never as a batch of one (:func:`fit_sequence`).
 
 Targets never see a NaN: a terminal transition's target is its reward, chosen with
 ``jnp.where`` (``0 · NaN`` would still be NaN), and observations are finite by the time
@@ -38,6 +39,7 @@ import optax
 from jaxshield import ring
 from jaxshield.config import Hyper
 from jaxshield.memory import Transition
+from jaxshield.seedwise import as_alone, in_rows
 
 KERNEL_INITIALIZERS = {
     "lecun_normal": nn.initializers.lecun_normal(),  # Flax's default
@@ -253,13 +255,26 @@ def fit_sequence(
     parameters; then one ``tx`` update. ``loss`` is the mean of the ``G`` losses, each
     taken before its step. With ``G = 1`` it is exactly one ``value_and_grad(td_loss)``,
     ``tx.update``, ``optax.apply_updates``.
+
+    Under ``vmap`` over seeds a seed's result is the one it gets alone, bit for bit: over
+    one seed the gradient is computed unbatched (:func:`jaxshield.seedwise.as_alone`) and
+    the update as one of two rows (:func:`jaxshield.seedwise.in_rows`), so that XLA never
+    compiles the learning call for a batch of one.
     """
+    @as_alone
+    def gradient(p, target, batch):
+        target = jax.lax.stop_gradient(p) if target is None else target
+        return jax.value_and_grad(lambda q: td_loss(apply_fn, h, q, target, batch))(p)
+
+    @in_rows
+    def update(grads, s, p):
+        updates, s = tx.update(grads, s, p)
+        return optax.apply_updates(p, updates), s
+
     def step(carry, batch):
         p, s = carry
-        target = jax.lax.stop_gradient(p) if target_params is None else target_params
-        loss, grads = jax.value_and_grad(lambda q: td_loss(apply_fn, h, q, target, batch))(p)
-        updates, s = tx.update(grads, s, p)
-        return (optax.apply_updates(p, updates), s), loss
+        loss, grads = gradient(p, target_params, batch)
+        return update(grads, s, p), loss
 
     if jax.tree.leaves(batches)[0].shape[0] == 1:
         (params, opt_state), loss = step((params, opt_state), jax.tree.map(lambda x: x[0], batches))

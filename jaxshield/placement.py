@@ -11,7 +11,7 @@ into a multiplication by its reciprocal), and those last-bit differences in the 
 update grow, over thousands of decisions, into different actions. A seed's row of a
 single-device ``vmap`` does not depend on the batch around it (on the CPU, where this is
 tested: :mod:`jaxshield.rounding`, the DQN's ordered sums and
-:func:`jaxshield.seedwise.in_rows`), so blocks of 8 on four devices give the bits of one
+:func:`jaxshield.dqn.fit_sequence`), so blocks of 8 on four devices give the bits of one
 batch of 32 on one.
 
 Blocks run concurrently from a thread pool (XLA releases the GIL), each on its own

@@ -1,4 +1,4 @@
-"""Per-seed choices under ``vmap`` over seeds: compute a branch only when some seed takes it.
+r"""Per-seed choices under ``vmap`` over seeds: compute a branch only when some seed takes it.
 
 Inside a function ``vmap``-ped over seeds, ``lax.cond`` on a per-seed predicate becomes
 a select: both branches are computed for every seed on every decision. For work that
@@ -10,10 +10,15 @@ a ``jax.custom_batching.custom_vmap``: alone it is a ``lax.cond``; batched it is
 seeds and keeps it where the predicate holds. The values are exactly the select's; the
 rare branch is skipped on the decisions where no seed takes it.
 
-:func:`in_rows` makes a function round alike alone and beside other seeds: XLA drops a
-batch axis of size 1, so a lone row is computed by another program than a batch of
-rows (a transposed ``dot`` instead of a batched one), which rounds differently on some
-CPUs; :func:`in_rows` computes a lone row as one of two.
+Two rules make a function round alike alone and beside other seeds. Under ``vmap`` over
+one seed XLA drops the batch axis of size 1 and compiles what is left as a program of
+its own, which may round otherwise than both the lone program and the batched one (on
+CPU a ``dot`` whose operand it first transposes and hands to another library).
+:func:`as_alone` computes that seed's row unbatched, the lone program, which is right
+for work whose batched program computes row after row as the lone one does (XLA's CPU
+``dot``\ s). :func:`in_rows` computes a lone row, batched or not, as one of two rows, the
+batched program itself, which is right for anything but costs the work twice (for
+cheap work whose lone program rounds otherwise: ``optax.adam``'s update, on this CPU).
 
 :func:`with_rows` and :func:`rows_where` are the two steps every such rule takes: give
 every argument the seed axis, and pick rows between two results. :func:`zeros_of` is the
@@ -75,6 +80,34 @@ def where_some(then: Callable[..., Any], otherwise: Callable[..., Any]) -> Calla
         return out, jax.tree.map(lambda _: True, out)
 
     return f
+
+
+def as_alone(f: Callable[..., Any]) -> Callable[..., Any]:
+    """``f``, computed under ``vmap`` over one seed as it is alone (module doc).
+
+    Over ``S ≥ 2`` seeds it is ``jax.vmap(f)``; over one seed it is ``f`` on that seed's
+    row, the seed axis put back on its result, so XLA never sees a batch axis of size 1.
+    Alone it is ``f``. ``f`` takes and returns pytrees of arrays; only the leading (seed)
+    axis is special.
+
+    >>> jax.vmap(as_alone(lambda x: x @ x))(jnp.ones((1, 3)))
+    Array([3.], dtype=float32)
+    """
+    @jax.custom_batching.custom_vmap
+    def g(*args):
+        return f(*args)
+
+    @g.def_vmap
+    def _batched(seeds, in_batched, *args):
+        args = with_rows(seeds, args, in_batched)
+        if seeds == 1:
+            row = jax.tree.map(lambda x: x[0], args)
+            out = jax.tree.map(lambda y: jnp.asarray(y)[None], f(*row))
+        else:
+            out = jax.vmap(f)(*args)
+        return out, jax.tree.map(lambda _: True, out)
+
+    return g
 
 
 def in_rows(f: Callable[..., Any]) -> Callable[..., Any]:

@@ -25,7 +25,6 @@ cut into chunks (:func:`make_parts`) draws exactly the numbers of one long scan.
 
 from __future__ import annotations
 
-import functools
 from collections.abc import Callable
 from typing import Any, NamedTuple
 
@@ -48,7 +47,7 @@ from jaxshield.lookahead import admissible, check_fits
 from jaxshield.memory import Transition, Visit, backtrack
 from jaxshield.runner import Loop, Runner, StepMetrics, init_runner, make_loop
 from jaxshield.safety import is_unsafe
-from jaxshield.seedwise import in_rows, where_some, zeros_of
+from jaxshield.seedwise import where_some, zeros_of
 from jaxshield.shield import Decision, decide
 
 # ------------------------------------------------------------------------------- act
@@ -245,14 +244,13 @@ def remember(loop: Loop, runner: Runner, step: Step, stepped: jax.Array, backed:
 def learn(loop: Loop, runner: Runner, key: jax.Array) -> tuple[Any, Any, jax.Array]:
     """One learning call, ``-> (params, opt_state, loss)``: the preset's
     ``gradient_steps`` batches drawn from the replay (:func:`jaxshield.dqn.sample_batches`)
-    and fitted one after the other (:func:`jaxshield.dqn.fit_sequence`), as a row of at
-    least two (:func:`jaxshield.seedwise.in_rows`: one seed learns as it would beside
-    others)."""
+    and fitted one after the other (:func:`jaxshield.dqn.fit_sequence`; a seed learns
+    alike alone and beside others)."""
     h = loop.h
     batches = sample_batches(h, runner.replay, key)
     target = runner.target_params if loop.has_target else None
-    fit = in_rows(functools.partial(fit_sequence, loop.net.apply, h, loop.tx))
-    return fit(runner.params, runner.opt_state, target, batches)
+    return fit_sequence(loop.net.apply, h, loop.tx, runner.params, runner.opt_state, target,
+                        batches)
 
 
 def _unchanged(runner: Runner) -> tuple[Any, Any, jax.Array]:

@@ -472,23 +472,29 @@ def test_sample_batches_shapes_and_distinctness(transitions):
     )
 
 
-def test_fit_sequence_under_vmap_matches_per_seed(transitions):
-    h = PUBLISHED
-    net = _net(h)
+@pytest.mark.parametrize("preset", ["paper", "batched"])
+def test_fit_sequence_gives_a_seed_its_bits_alone_beside_others_and_over_one(preset,
+                                                                            transitions):
+    h = PRESET_HYPER[preset]
+    net = QNetwork(hidden=h.hidden, num_actions=2, kernel_init=h.kernel_init)
     tx = make_optimizer(h, 10)
     replay = _filled_replay(transitions, 1024)
     keys = jax.random.split(jax.random.key(9), 3)
 
     def one(key):
         params = net.init(key, jnp.zeros(4))
-        return fit_sequence(net.apply, h, tx, params, tx.init(params), None,
+        target = jax.tree.map(lambda x: x * 0.5, params) if h.target_every > 0 else None
+        return fit_sequence(net.apply, h, tx, params, tx.init(params), target,
                             sample_batches(h, replay, key))
 
     batched = jax.jit(jax.vmap(one))(keys)
     for i in range(3):
         single = jax.jit(one)(keys[i])
-        for x, y in zip(jax.tree.leaves(batched), jax.tree.leaves(single), strict=True):
-            np.testing.assert_allclose(x[i], y, rtol=1e-6, atol=1e-8)
+        over_one = jax.jit(jax.vmap(one))(keys[i:i + 1])
+        for x, y, z in zip(jax.tree.leaves(batched), jax.tree.leaves(single),
+                           jax.tree.leaves(over_one), strict=True):
+            np.testing.assert_array_equal(x[i], y)
+            np.testing.assert_array_equal(z[0], y)
 
 
 def test_ordered_sum_halves_pairwise_in_its_fixed_order():

@@ -5,11 +5,12 @@ import jax
 import jax.extend
 import jax.numpy as jnp
 import numpy as np
+import optax
 import pytest
 
 from jaxshield import Config
 from jaxshield.runner import init_runner, make_loop
-from jaxshield.seedwise import in_rows, rows_where, where_some, with_rows, zeros_of
+from jaxshield.seedwise import as_alone, in_rows, rows_where, where_some, with_rows, zeros_of
 from jaxshield.train import decision
 
 
@@ -90,6 +91,14 @@ def _draws_outside_conditionals(jaxpr) -> int:
     return n
 
 
+def _equations(jaxpr):
+    """Every equation of a jaxpr and of the jaxprs inside it."""
+    for eqn in jaxpr.eqns:
+        yield eqn
+        for sub in jax.extend.core.jaxprs_in_params(eqn.params):
+            yield from _equations(sub)
+
+
 def test_the_backtrack_and_the_reset_draw_only_when_some_seed_needs_them():
     # The shielded decision, vmapped over seeds, draws no more numbers on every decision
     # than the unshielded one: its backtrack's age, like every seed's reset state, is
@@ -107,31 +116,78 @@ def test_the_backtrack_and_the_reset_draw_only_when_some_seed_needs_them():
     assert unshielded >= 3  # the test sees draws at all: the keys' and the action's
 
 
-def _fit(params, batch, scale):
-    """A gradient step of a small MLP: the dots and sums a learning call rounds."""
+def _gradient(params, batch, scale):
+    """A small MLP's loss and gradient: the dots and sums a learning call rounds."""
     def loss(p):
         h = jax.nn.relu(batch @ p["w1"] + p["b1"])
         return jnp.mean((h @ p["w2"]) ** 2) * scale
-    value, grads = jax.value_and_grad(loss)(params)
-    return value, jax.tree.map(lambda p, g: p - 0.1 * g, params, grads), None
+    return jax.value_and_grad(loss)(params)
 
 
-def test_in_rows_gives_a_lone_seed_the_bits_it_gets_beside_others():
-    keys = jax.random.split(jax.random.key(0), 4)
-    params = {"w1": jax.random.normal(keys[0], (2, 4, 36)), "b1": jnp.zeros((2, 36)),
-              "w2": jax.random.normal(keys[1], (2, 36, 2))}
-    batch = jax.random.normal(keys[2], (2, 32, 4))
-    scale = jnp.float32(0.5)  # unbatched: with_rows gives it the seed axis
-    fit = in_rows(_fit)
+def _adam(grads, state, params):
+    """An ``optax.adam`` update: cheap elementwise work whose lone program rounds otherwise
+    (on this CPU)."""
+    updates, state = optax.adam(1e-3).update(grads, state, params)
+    return optax.apply_updates(params, updates), state
+
+
+def _lone_beside_alone(f, args, in_axes):
+    """``f``'s results for row 0 of ``args``: under ``vmap`` over one row, over two, alone."""
     first = lambda tree: jax.tree.map(lambda x: x[:1], tree)
-    beside = jax.jit(jax.vmap(fit, in_axes=(0, 0, None)))(params, batch, scale)
-    lone = jax.jit(jax.vmap(fit, in_axes=(0, 0, None)))(first(params), first(batch), scale)
-    alone = jax.jit(fit)(*jax.tree.map(lambda x: x[0], (params, batch)), scale)  # no vmap
+    row = lambda tree: jax.tree.map(lambda x: x[0], tree)
+    batched = jax.jit(jax.vmap(f, in_axes=in_axes))
+    lone_args = tuple(a if ax is None else first(a) for a, ax in zip(args, in_axes, strict=True))
+    alone_args = tuple(a if ax is None else row(a) for a, ax in zip(args, in_axes, strict=True))
+    return batched(*lone_args), batched(*args), jax.jit(f)(*alone_args)
+
+
+def _assert_a_row_rounds_alike(lone, beside, alone):
     for x, y, z in zip(jax.tree.leaves(lone), jax.tree.leaves(beside), jax.tree.leaves(alone),
                        strict=True):
         assert x.shape[0] == 1 and y.shape[0] == 2 and z.shape == y.shape[1:]
         np.testing.assert_array_equal(x[0], y[0])
         np.testing.assert_array_equal(z, y[0])
-    plain = jax.jit(jax.vmap(_fit, in_axes=(0, 0, None)))(params, batch, scale)
+
+
+def _mlp(keys):
+    return {"w1": jax.random.normal(keys[0], (2, 4, 36)), "b1": jnp.zeros((2, 36)),
+            "w2": jax.random.normal(keys[1], (2, 36, 2))}
+
+
+def test_as_alone_gives_a_lone_seed_the_bits_it_gets_beside_others():
+    keys = jax.random.split(jax.random.key(0), 4)
+    params, batch = _mlp(keys), jax.random.normal(keys[2], (2, 32, 4))
+    scale = jnp.float32(0.5)  # unbatched: with_rows gives it the seed axis
+    fit = as_alone(_gradient)
+    _assert_a_row_rounds_alike(*_lone_beside_alone(fit, (params, batch, scale), (0, 0, None)))
+    plain = jax.jit(jax.vmap(_gradient, in_axes=(0, 0, None)))(params, batch, scale)
+    beside = jax.jit(jax.vmap(fit, in_axes=(0, 0, None)))(params, batch, scale)
+    for x, y in zip(jax.tree.leaves(beside), jax.tree.leaves(plain), strict=True):
+        np.testing.assert_array_equal(x, y)  # two rows or more: jax.vmap(f) itself
+
+
+def test_as_alone_computes_a_lone_row_once_and_unbatched():
+    keys = jax.random.split(jax.random.key(0), 4)
+    params = jax.tree.map(lambda x: x[:1], _mlp(keys))
+    batch = jax.random.normal(keys[2], (1, 32, 4))
+    jaxpr = jax.make_jaxpr(jax.vmap(as_alone(_gradient), in_axes=(0, 0, None)))(
+        params, batch, jnp.float32(0.5))
+    dots = [e for e in _equations(jaxpr.jaxpr) if e.primitive.name == "dot_general"]
+    assert len(dots) == 5  # two forward, three backward (no input gradient for the batch)
+    for e in dots:
+        (_, _), (lhs_batch, rhs_batch) = e.params["dimension_numbers"]
+        assert lhs_batch == rhs_batch == ()  # no seed axis, not even one of size 1
+        assert all(v.aval.shape[0] != 2 for v in e.invars)  # not a row of two
+
+
+def test_in_rows_gives_a_lone_seed_the_bits_it_gets_beside_others():
+    keys = jax.random.split(jax.random.key(1), 4)
+    params = _mlp(keys)
+    grads = jax.tree.map(lambda x: 0.01 * jax.random.normal(keys[3], x.shape), params)
+    state = jax.vmap(optax.adam(1e-3).init)(params)
+    update = in_rows(_adam)
+    _assert_a_row_rounds_alike(*_lone_beside_alone(update, (grads, state, params), (0, 0, 0)))
+    plain = jax.jit(jax.vmap(_adam))(grads, state, params)
+    beside = jax.jit(jax.vmap(update))(grads, state, params)
     for x, y in zip(jax.tree.leaves(beside), jax.tree.leaves(plain), strict=True):
         np.testing.assert_array_equal(x, y)  # two rows or more: jax.vmap(f) itself
