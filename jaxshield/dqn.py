@@ -254,7 +254,7 @@ def fit_sequence(
     ``target_params`` or, when that is ``None`` (no target network), from those same
     parameters; then one ``tx`` update. ``loss`` is the mean of the ``G`` losses, each
     taken before its step. With ``G = 1`` it is exactly one ``value_and_grad(td_loss)``,
-    ``tx.update``, ``optax.apply_updates``.
+    ``tx.update``, ``optax.apply_updates``, rounded as for a row of a batch of seeds.
 
     Under ``vmap`` over seeds a seed's result is the one it gets alone, bit for bit: over
     one seed the gradient is computed unbatched (:func:`jaxshield.seedwise.as_alone`) and

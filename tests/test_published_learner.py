@@ -394,7 +394,8 @@ def _filled_replay(trs, capacity):
 
 @pytest.mark.parametrize("preset", ["batched", "tuned"])
 def test_one_gradient_step_is_todays_step_bit_for_bit(preset, transitions):
-    """Per seed and under ``vmap`` over seeds (as training runs), six chained calls."""
+    """Per seed and under ``vmap`` over seeds (as training runs), six chained calls. Alone,
+    the step is today's as a row of a batch (its Adam update rounds so, ``in_rows``)."""
     h = PRESET_HYPER[preset]
     assert h.gradient_steps == 1 and not h.sample_distinct and h.optimizer == "adam"
     has_target = h.target_every > 0
@@ -414,6 +415,12 @@ def test_one_gradient_step_is_todays_step_bit_for_bit(preset, transitions):
         return fit_sequence(net.apply, h, new_tx, params, opt_state,
                             target if has_target else None, batches)
 
+    def as_row(f):  # f as row 0 of a vmap over two copies of its arguments
+        def row(*args):
+            two = jax.tree.map(lambda x: jnp.stack([x, x]), args)
+            return jax.tree.map(lambda y: y[0], jax.vmap(f)(*two))
+        return row
+
     init = lambda k: net.init(k, jnp.zeros(4))
     for batched in (False, True):
         wrap = (lambda f: jax.jit(jax.vmap(f))) if batched else jax.jit
@@ -421,7 +428,7 @@ def test_one_gradient_step_is_todays_step_bit_for_bit(preset, transitions):
         params = jax.vmap(init)(seeds) if batched else init(seeds[0])
         target = jax.tree.map(lambda x: x * 0.5, params)
         opt_state = (jax.vmap(old_tx.init) if batched else old_tx.init)(params)
-        f_today, f_new = wrap(today), wrap(new)
+        f_today, f_new = wrap(today if batched else as_row(today)), wrap(new)
         a = b = (params, opt_state)
         for i in range(6):
             key = jax.random.key(100 + i)
