@@ -82,6 +82,23 @@ def where_some(then: Callable[..., Any], otherwise: Callable[..., Any]) -> Calla
     return f
 
 
+def _vmap_unless_one(f: Callable[..., Any], one: Callable[..., Any]) -> Callable[..., Any]:
+    """``jax.vmap(f)`` over ``S ≥ 2`` seeds; over one seed ``one(*rows)``, its arguments
+    and result with a leading axis of 1; alone ``one`` on the arguments given that axis."""
+    @jax.custom_batching.custom_vmap
+    def g(*args):
+        rows = jax.tree.map(lambda x: jnp.asarray(x)[None], args)
+        return jax.tree.map(lambda y: y[0], one(*rows))
+
+    @g.def_vmap
+    def _batched(seeds, in_batched, *args):
+        args = with_rows(seeds, args, in_batched)
+        out = one(*args) if seeds == 1 else jax.vmap(f)(*args)
+        return out, jax.tree.map(lambda _: True, out)
+
+    return g
+
+
 def as_alone(f: Callable[..., Any]) -> Callable[..., Any]:
     """``f``, computed under ``vmap`` over one seed as it is alone (module doc).
 
@@ -93,21 +110,11 @@ def as_alone(f: Callable[..., Any]) -> Callable[..., Any]:
     >>> jax.vmap(as_alone(lambda x: x @ x))(jnp.ones((1, 3)))
     Array([3.], dtype=float32)
     """
-    @jax.custom_batching.custom_vmap
-    def g(*args):
-        return f(*args)
+    def unbatched(*rows):
+        out = f(*jax.tree.map(lambda x: x[0], rows))
+        return jax.tree.map(lambda y: jnp.asarray(y)[None], out)
 
-    @g.def_vmap
-    def _batched(seeds, in_batched, *args):
-        args = with_rows(seeds, args, in_batched)
-        if seeds == 1:
-            row = jax.tree.map(lambda x: x[0], args)
-            out = jax.tree.map(lambda y: jnp.asarray(y)[None], f(*row))
-        else:
-            out = jax.vmap(f)(*args)
-        return out, jax.tree.map(lambda _: True, out)
-
-    return g
+    return _vmap_unless_one(f, unbatched)
 
 
 def in_rows(f: Callable[..., Any]) -> Callable[..., Any]:
@@ -121,24 +128,11 @@ def in_rows(f: Callable[..., Any]) -> Callable[..., Any]:
     >>> jax.vmap(in_rows(lambda x: x @ x))(jnp.ones((1, 3)))
     Array([3.], dtype=float32)
     """
-    def twice(args):  # leading axis 1 -> 2: the row and its copy
-        return jax.tree.map(lambda x: jnp.concatenate([x, x]), args)
+    def first_of_two(*rows):  # leading axis 1 -> 2 (the row and its copy) -> 1
+        twice = jax.tree.map(lambda x: jnp.concatenate([x, x]), rows)
+        return jax.tree.map(lambda y: y[:1], jax.vmap(f)(*twice))
 
-    @jax.custom_batching.custom_vmap
-    def g(*args):
-        row = jax.tree.map(lambda x: jnp.asarray(x)[None], args)
-        return jax.tree.map(lambda y: y[0], jax.vmap(f)(*twice(row)))
-
-    @g.def_vmap
-    def _batched(seeds, in_batched, *args):
-        args = with_rows(seeds, args, in_batched)
-        if seeds == 1:
-            out = jax.tree.map(lambda y: y[:1], jax.vmap(f)(*twice(args)))
-        else:
-            out = jax.vmap(f)(*args)
-        return out, jax.tree.map(lambda _: True, out)
-
-    return g
+    return _vmap_unless_one(f, first_of_two)
 
 
 def zeros_of(f: Callable[..., Any]) -> Callable[..., Any]:
