@@ -32,7 +32,9 @@ Under ``vmap`` over seeds, :func:`renew` (a ``custom_vmap``) sees the seed axis:
 seeds that follow their action share one grown level; the seeds that need a new tree (a
 reset, a backtrack, an episode's end) are gathered, up to a few rows at a time, and
 replanted only when some seed needs it, so one seed's reset does not make every seed
-rebuild on every decision.
+rebuild on every decision. When the trees of all the seeds together are small
+(:data:`REPLANT_ALL_LEAVES`), every row is replanted at once instead, on the decisions
+where some seed needs it: cheaper than gathering and scattering the rows.
 
 >>> import jax, jax.numpy as jnp
 >>> from jaxshield import make_env, Boxes, admissible
@@ -73,6 +75,11 @@ MAX_DEPTH = 32
 # stores each level's bits (:func:`stored`); in a smaller one the levels' kernels cost
 # more than the ancestry its leaves test again.
 STORED_LEAVES = 256
+
+# Under ``vmap``, a replant of at most this many leaves for all the seeds together (each
+# seed's tree of ``depth - 1`` levels) replants every row at once, cheaper than gathering
+# the few rows that need it (:func:`renew`).
+REPLANT_ALL_LEAVES = 256
 
 # ``renew``'s ways forward for one seed.
 KEEP, FOLLOW, REPLANT = 0, 1, 2
@@ -259,7 +266,8 @@ def canopy_bytes(num_actions: int, obs_dim: int, depth: int) -> int:
 
 def rows_at_once(seeds: int) -> int:
     """How many seeds :func:`renew` replants at a time: an eighth of them (at least
-    one), in as many such groups as the seeds that need a new tree fill."""
+    one), in as many such groups as the seeds that need a new tree fill (unless it
+    replants every row at once, :data:`REPLANT_ALL_LEAVES`)."""
     return max(1, seeds // 8)
 
 
@@ -326,25 +334,38 @@ def _renewal(env, params, depth: int, keeps: bool):
             seeds, (unsafe, canopy, root, action, how), in_batched)
         replant = how == REPLANT
         followed = jax.vmap(lambda c, a: follow(c, a, n_act))(canopy, action)
-        few = rows_at_once(seeds)
-        groups = -(-seeds // few)
-        # The rows to replant first, then ``seeds`` (no row) up to whole groups.
-        rows = jnp.nonzero(replant, size=groups * few, fill_value=seeds)[0]
 
-        def replant_group(g, base):
-            at = jax.lax.dynamic_slice_in_dim(rows, g * few, few)
-            take = lambda x: x[jnp.minimum(at, seeds - 1)]
-            fresh = jax.vmap(lambda s, u: shorter(s, u, few))(jax.tree.map(take, root),
-                                                              jax.tree.map(take, unsafe))
-            return jax.tree.map(lambda old, new: old.at[at].set(new, mode="drop"), base, fresh)
+        def replant_groups():
+            """As many groups of ``few`` rows as some seed needs, gathered, replanted and
+            scattered back."""
+            few = rows_at_once(seeds)
+            groups = -(-seeds // few)
+            # The rows to replant first, then ``seeds`` (no row) up to whole groups.
+            rows = jnp.nonzero(replant, size=groups * few, fill_value=seeds)[0]
 
-        # As many groups of ``few`` rows as some seed needs, behind a conditional: with
-        # one seed the loop's row is a constant, and XLA moved its whole body (a tree)
+            def replant_group(g, base):
+                at = jax.lax.dynamic_slice_in_dim(rows, g * few, few)
+                take = lambda x: x[jnp.minimum(at, seeds - 1)]  # noqa: E731
+                fresh = jax.vmap(lambda s, u: shorter(s, u, few))(jax.tree.map(take, root),
+                                                                  jax.tree.map(take, unsafe))
+                return jax.tree.map(lambda old, new: old.at[at].set(new, mode="drop"), base,
+                                    fresh)
+
+            return jax.lax.fori_loop(0, -(-jnp.sum(replant) // few), replant_group, followed)
+
+        def replant_all():
+            """Every row replanted, kept where it needs it: small trees."""
+            fresh = jax.vmap(lambda s, u: shorter(s, u, seeds))(root, unsafe)
+            return rows_where(replant, fresh, followed)
+
+        replanted = (replant_all if seeds * n_act**(depth - 1) <= REPLANT_ALL_LEAVES
+                     else replant_groups)
+        # Only on decisions where some seed replants, behind a conditional: with one
+        # seed the groups' loop row is a constant, and XLA moved its whole body (a tree)
         # out of the loop, to run at every decision (tuned, depth 12: 3x the time).
         base, ahead = jax.lax.cond(
             jnp.any(replant),
-            lambda: jax.vmap(with_ahead)(jax.lax.fori_loop(
-                0, -(-jnp.sum(replant) // few), replant_group, followed)),
+            lambda: jax.vmap(with_ahead)(replanted()),
             lambda: jax.vmap(with_ahead)(followed))
         # Written out only when small: a large level written out is fused into what
         # reads it (the KEEP select, the masks), each kernel stepping the leaves again.

@@ -50,6 +50,7 @@ def test_the_throughput_bench_brackets_every_shielded_run_at_the_same_point(monk
 
     class FakeChunk:
         def __init__(self, cfg, n_seeds, steps, reuse_tree=True):
+            self.cfg, self.runner = cfg, None
             self.name = ("none" if cfg.shield == "none" else
                          f"{cfg.shield}{cfg.depth}{'' if reuse_tree else 'w'}")
             self.cost = (1.0 if self.name == "none" else 1.5 if not cfg.depth
@@ -66,22 +67,39 @@ def test_the_throughput_bench_brackets_every_shielded_run_at_the_same_point(monk
             log.append((self.name + " trial", self.clock))
             return self.cost * (self.clock / self.steps + 1)
 
+        def moves(self):
+            log.append((self.name + " moves", self.clock))
+            return self.name
+
     class FakeRaw:
         def __init__(self, n_seeds, depth):
-            self.depth, self.times = depth, iter([4e-6, 1e-6, 2e-6])
+            # Before and after the look-ahead alone in each repeat.
+            self.depth, self.times = depth, iter([4e-6, 4e-6, 1e-6, 3e-6, 2e-6, 2e-6])
 
         def __call__(self):
             log.append((f"raw{self.depth}", None))
             return next(self.times)
 
+    class FakeLook:
+        replanting, replants = 0.25, 0.5
+
+        def __init__(self, cfg, runner, moves):
+            assert (cfg.depth, moves) == (4, "backtrack4")  # the carried run's own moves
+            self.times = iter([2e-6, 1e-6, 3e-6])
+
+        def __call__(self):
+            log.append(("look4", None))
+            return next(self.times)
+
     monkeypatch.setattr(training, "_Chunk", FakeChunk)
     monkeypatch.setattr(training, "_WholeTreeRaw", FakeRaw)
+    monkeypatch.setattr(training, "_CarriedDecisions", FakeLook)
     monkeypatch.setattr(training, "_timed", lambda chunk: chunk())
     rows = training.bench_throughput("tuned", 2, 10, depths=(4,), repeats=3)
-    assert log == [run for clock in (0, 10, 20) for run in (
+    assert log == [("backtrack4 moves", 0)] + [run for clock in (0, 10, 20) for run in (
         ("none trial", clock), ("backtrack0", clock), ("none trial", clock),
         ("backtrack4", clock), ("none trial", clock), ("backtrack4w", clock),
-        ("none", clock), ("raw4", None))]
+        ("none", clock), ("raw4", None), ("look4", None), ("raw4", None))]
     by = {(r["shield"], r["depth"], r["reuse_tree"]): r for r in rows}
     assert len(by) == len(rows) == 4
     assert by["backtrack", 0, True]["ratio_vs_unshielded"] == 1.5
@@ -103,6 +121,14 @@ def test_the_throughput_bench_brackets_every_shielded_run_at_the_same_point(monk
     # 75,000. (Medians of the shares over the median raw would give 1e5 and 5e4.)
     assert by[4, True]["shield_share_over_raw"] == [87500.0, 150000.0, 175000.0]
     assert by[4, True]["lookahead_share_over_raw"] == [43750.0, 75000.0, 87500.0]
+    # The look-ahead alone (2, 1, 3 µs) over the raw runs around it (4, 2, 2 µs).
+    assert by[4, True]["lookahead_alone_over_raw"] == [0.5, 0.5, 1.0]
+    assert by[4, True]["lookahead_alone_us"] == pytest.approx(2.0)
+    assert by[4, True]["lookahead_alone_raw_us"] == pytest.approx(2.0)
+    assert by[4, True]["replanting_decisions"] == 0.25
+    assert "lookahead_alone_us" not in by[4, False]
+    (line,) = training.alone_markdown(rows).splitlines()[2:]
+    assert line == "| tuned | 2 | 4 | 0.25 | 0.50 | 2.0 | 2.0 | 0.50 (0.50–1.00) |"
     (line,) = [ln for ln in training.reuse_markdown(rows).splitlines() if ln.startswith("| tuned")]
     assert line.split(" | ")[-5:] == ["200,000", "100,000", "2", "150000.00 (87500.00–175000.00)",
                                       "75000.00 (43750.00–87500.00) |"]
@@ -140,6 +166,45 @@ def test_a_trial_repeats_the_next_chunk_without_advancing_it():
     assert all(np.array_equal(a, b) for a, b in zip(before, after, strict=True))
     chunk()  # the runner was not donated by the trial
     assert chunk.clock == clock + 20
+
+
+def test_the_look_ahead_alone_renews_each_tree_with_its_runs_moves():
+    """:class:`_CarriedDecisions` replays a chunk's moves (:meth:`_Chunk.moves`, which
+    does not advance the chunk): its masks are the whole tree's at the states gymnax's
+    own step reaches from each seed's start along the actions taken, and at the start
+    state again after each replant (its stand-in root)."""
+    from jaxshield import admissible, make_env
+
+    cfg = Config(preset="tuned", shield="backtrack", depth=2, invalid_regions=1,
+                 total_steps=200)
+    chunk = training._Chunk(cfg, 2, 60)
+    start, clock = jax.tree.map(jnp.copy, chunk.runner), chunk.clock
+    action, done, halted = moves = chunk.moves()
+    assert chunk.clock == clock and action.shape == done.shape == halted.shape == (2, 60)
+    _, metrics = chunk()  # the chunk the moves describe
+    assert np.array_equal(action, host_array(metrics.action))
+    assert np.array_equal(done, host_array(metrics.done))
+
+    look = training._CarriedDecisions(cfg, start, moves)
+    masks = host_array(look.fn(*look.args))  # [decisions, seeds, A]
+    followed = (action >= 0) & ~done
+    assert followed.any() and (~followed).any()  # both follows and replants happen
+    assert look.decisions == 60
+    assert look.replanting == pytest.approx((~followed).any(axis=0).mean())
+    assert look.replants == pytest.approx((~followed).sum(axis=0).mean())
+    env, params = make_env(cfg.env_id)
+    for seed in range(2):
+        first = jax.tree.map(lambda x: x[seed], start.env_state)  # noqa: B023
+        unsafe = jax.tree.map(lambda x: x[seed], start.unsafe)  # noqa: B023
+        state = first
+        for k in range(60):
+            if followed[seed, k]:
+                _, state, _, _, _ = env.step_env(jax.random.key(0), state,
+                                                 int(action[seed, k]), params)
+            else:
+                state = first
+            want = admissible(env, params, state, unsafe, cfg.depth)
+            assert np.array_equal(masks[k, seed], host_array(want)), (seed, k)
 
 
 def test_the_thread_tables_rows_skip_the_carried_tree(monkeypatch):

@@ -9,7 +9,8 @@
   dispatch),
 - shielded against unshielded training per decision, the carried tree against the
   whole tree inside training, and the shield's and the look-ahead's shares of a
-  decision against the whole tree's raw steps,
+  decision against the whole tree's raw steps, the look-ahead also timed alone with
+  the moves of those runs,
 - seeds per minute of a sweep for 1, 8, 32 and 128 seeds,
 - scaling of one sweep over 1, 2 and 4 (forced host) devices,
 - the deep look-ahead with XLA's CPU threads within one program on and off.
@@ -290,6 +291,14 @@ def main(args) -> int:
           "set per decision in a `lax.scan`), each paired repeat by repeat: medians over "
           "the repeats, the ratios with their quartiles:", "",
           training.reuse_markdown(report["training"]),
+          "", "The look-ahead of those carried runs timed alone: every seed's tree renewed "
+          "with the moves of the first chunk its run timed (a seed that stepped and goes on "
+          "follows its action; one that reset, backtracked or ended its episode replants) "
+          "and its mask taken, in one `lax.scan` of the chunk's decisions, each run between "
+          "two runs of the whole tree's raw steps for those seeds; how often a decision "
+          "replants some seed's tree, and µs per decision of all the seeds (medians over "
+          "the repeats, the ratio with its quartiles):", "",
+          training.alone_markdown(report["training"]),
           "", "The published learner (`paper`: 20 sequential single-sample steps per "
           "decision) against one batch step (`batched`), unshielded, decisions per second "
           "over all seeds:", "",

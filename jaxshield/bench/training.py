@@ -19,7 +19,10 @@ mean of the unshielded runs around it (:func:`jaxshield.bench.bracketed_excess`)
 look-ahead's share is that less the same excess of the shield at depth 0, run in the
 same repeats: its bookkeeping (the history, the backtracks, the masks) with no tree,
 every action admissible. That run acts as the unshielded one does (nothing keeps it out
-of the region), not as the shielded ones.
+of the region), not as the shielded ones. Being differences of whole runs' times, these
+shares are noisy; so the look-ahead of each carried run is also timed alone, in a scan
+of that run's own decisions (its follows and replants), between two runs of the raw
+steps (:class:`_CarriedDecisions`).
 
 It also times one DQN learning call (:func:`jaxshield.train.learn`: the preset's ``G``
 batches drawn from the replay, then ``G`` steps of ``td_loss`` with its gradient and the
@@ -52,6 +55,7 @@ import optax
 
 from jaxshield import Config, random_boxes, ring
 from jaxshield.bench import bracketed, bracketed_excess, lookahead, quartiles
+from jaxshield.canopy import FOLLOW, KEEP, REPLANT, canopy_admissible, renew
 from jaxshield.dqn import fit_sequence
 from jaxshield.envs import make_env, spec
 from jaxshield.files import write_json
@@ -59,7 +63,7 @@ from jaxshield.lookahead import tree_steps
 from jaxshield.memory import Transition
 from jaxshield.results import seed_keys
 from jaxshield.runner import init_runner, make_loop
-from jaxshield.train import learn, make_parts
+from jaxshield.train import can_halt, learn, make_parts
 
 LEARN_STEPS = 2000  # learning steps per timed scan
 RAW_STATES = 1 << 16  # states per timed scan of the whole tree's raw steps (at least 8 sets)
@@ -70,6 +74,7 @@ class _Chunk:
     from the runner the last call returned (donated, so no call copies the replay)."""
 
     def __init__(self, cfg: Config, n_seeds: int, steps: int, reuse_tree: bool = True):
+        self.cfg = cfg
         init, run = make_parts(cfg, reuse_tree=reuse_tree)
         self.runner = jax.jit(jax.vmap(init))(seed_keys(np.arange(n_seeds)))
         self.steps, self.clock = steps, 0  # the clock: decisions so far, as `run` takes it
@@ -91,6 +96,14 @@ class _Chunk:
         work."""
         runner = jax.block_until_ready(jax.tree.map(jnp.copy, self.runner))
         return _timed(self.fn, runner, np.int32(self.clock))
+
+    def moves(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The moves of the chunk the next call will run, from a copy of the runner (the
+        chunk does not advance): ``(action, done, halted)``, each ``[seeds, steps]``, the
+        action ``-1`` where no real step was taken."""
+        runner = jax.tree.map(jnp.copy, self.runner)
+        _, metrics = self.fn(runner, np.int32(self.clock))
+        return tuple(np.asarray(x) for x in (metrics.action, metrics.done, metrics.halted))
 
 
 def _timed(fn, *args) -> float:
@@ -128,6 +141,58 @@ class _WholeTreeRaw:
         return _timed(self.fn, *self.args) / self.sets
 
 
+class _CarriedDecisions:
+    """The look-ahead's own part of one chunk of carried decisions: every seed's tree
+    renewed with the chunk's moves and its mask taken, one decision after the other in
+    a ``lax.scan``, nothing else of the loop. A call returns seconds per decision (all
+    the seeds).
+
+    ``moves`` are a chunk's (:meth:`_Chunk.moves`), ``runner`` the runner it starts
+    from: its seeds' carried trees and unsafe sets. A decision renews the trees as the
+    training loop does (:func:`jaxshield.canopy.renew` under ``vmap`` over the seeds,
+    with the loop's environment and ``keeps`` rule): a seed that took a real step and
+    goes on follows its action, one that reset, backtracked or ended its episode
+    replants, a halted one keeps its tree. A replant grows the tree of the seed's state
+    at the chunk's start (where the loop grows it at the state it moved to: the same
+    steps, and a tree's cost does not depend on its root).
+    """
+
+    def __init__(self, cfg: Config, runner, moves):
+        loop = make_loop(cfg)
+        env, params, depth, keeps = loop.env, loop.env_params, cfg.depth, can_halt(cfg)
+        action, done, halted = moves
+        followed = (action >= 0) & ~done
+        how = np.where(followed, FOLLOW, REPLANT)
+        if keeps:  # a seed halted before the decision keeps its tree
+            before = np.concatenate([np.asarray(runner.halted)[:, None], halted[:, :-1]], 1)
+            how = np.where(before, KEEP, how)
+        self.decisions = action.shape[1]
+        replanting = how == REPLANT
+        self.replanting = float(replanting.any(axis=0).mean())  # decisions with a replant
+        self.replants = float(replanting.sum(axis=0).mean())  # seeds replanted a decision
+
+        def decisions(canopy, unsafe, roots, moves):
+            def decide(canopy, move):
+                act, how = move
+                grown = jax.vmap(lambda c, u, s, a, h: renew(env, params, c, u, s, a, h,
+                                                              depth, keeps=keeps))(
+                    canopy, unsafe, roots, act, how)
+                return grown, jax.vmap(lambda c: canopy_admissible(c, loop.num_actions))(grown)
+
+            return jax.lax.scan(decide, canopy, moves)[1]
+
+        moves_by_decision = (jnp.asarray(np.maximum(action, 0).T, jnp.int32),
+                             jnp.asarray(how.T, jnp.int32))  # [steps, seeds]
+        self.fn = jax.jit(decisions)
+        # Copies: the chunk donates its runner when it advances.
+        self.args = (*jax.tree.map(jnp.copy, (runner.canopy, runner.unsafe, runner.env_state)),
+                     moves_by_decision)
+        jax.block_until_ready(self.fn(*self.args))  # compile and warm up
+
+    def __call__(self) -> float:
+        return _timed(self.fn, *self.args) / self.decisions
+
+
 def bench_throughput(preset: str, n_seeds: int, steps: int, depths, repeats: int) -> list[dict]:
     """Decisions per second of the unshielded run and of each shielded depth, the tree
     carried from one decision to the next (the default) and grown whole every decision.
@@ -148,6 +213,12 @@ def bench_throughput(preset: str, n_seeds: int, steps: int, depths, repeats: int
     tree): the median of that less the depth-0 shield's in the same repeat. Each
     ``…_over_raw`` is the median and quartiles, over repeats, of that share over the
     same repeat's raw cost of the whole tree (:func:`reuse_markdown`).
+
+    Those shares are differences of whole runs' times, a few hundred µs in decisions
+    of several ms: noisy. So each carried row also times the look-ahead alone
+    (:class:`_CarriedDecisions`, with the moves of the first chunk the row times),
+    between two runs of the whole tree's raw steps in each repeat: the ``lookahead_alone_…``
+    keys and the replant counts (:func:`_alone`, :func:`alone_markdown`).
     """
     base_cfg = Config(preset=preset, shield="none", invalid_regions=1, total_steps=steps)
     variants = [("backtrack", 0, True)] + [("backtrack", d, reuse) for d in depths
@@ -157,7 +228,11 @@ def bench_throughput(preset: str, n_seeds: int, steps: int, depths, repeats: int
                                      reuse_tree=reuse))
              for name, d, reuse in variants]
     raws = {d: _WholeTreeRaw(n_seeds, d) for d in depths}
-    times, baseline, raw_times = [[] for _ in built], [], {d: [] for d in depths}
+    # The look-ahead alone, with the moves of the first chunk the carried runs will time.
+    looks = {d: _CarriedDecisions(chunk.cfg, chunk.runner, chunk.moves())
+             for _, d, reuse, chunk in built if d and reuse}
+    times, baseline = [[] for _ in built], []
+    raw_times, look_times, raw_after = ({d: [] for d in depths} for _ in range(3))
     for _ in range(repeats):  # unshielded, variant 1, unshielded, …, variant k, unshielded
         runs = []
         for i, (_, _, _, chunk) in enumerate(built):
@@ -165,8 +240,10 @@ def bench_throughput(preset: str, n_seeds: int, steps: int, depths, repeats: int
             times[i].append(_timed(chunk))
         runs.append(_timed(unshielded))  # the same work as its trials; it advances
         baseline.append(runs)
-        for d in depths:  # the whole trees' raw steps, in the same repeat
+        for d in depths:  # the whole trees' raw steps around the look-ahead alone
             raw_times[d].append(raws[d]())
+            look_times[d].append(looks[d]())
+            raw_after[d].append(raws[d]())
     ratios = bracketed(times, baseline)
     added = [[1e6 * e / steps for e in run] for run in bracketed_excess(times, baseline)]
     raw_us = {d: [1e6 * t for t in raw_times[d]] for d in depths}
@@ -197,8 +274,25 @@ def bench_throughput(preset: str, n_seeds: int, steps: int, depths, repeats: int
             "whole_tree_raw_us": statistics.median(raw_us[d]) if d else None,
             "shield_share_us": statistics.median(added[i]),
             **(_shares(added[i], added[0], raw_us[d]) if d else {}),
+            **(_alone(looks[d], look_times[d], raw_times[d], raw_after[d])
+               if d and reuse else {}),
         })
     return rows
+
+
+def _alone(look: _CarriedDecisions, times: list[float], before: list[float],
+           after: list[float]) -> dict:
+    """A carried row's look-ahead timed alone (:class:`_CarriedDecisions`; seconds per
+    decision, one per repeat) against the whole tree's raw steps timed just before and
+    after it in the same repeat: how often its decisions replant, its µs per decision and
+    the raw runs' around it (medians), and its bracketed ratio to the raw cost (median
+    and quartiles)."""
+    (ratios,) = bracketed([times], [[b, a] for b, a in zip(before, after, strict=True)])
+    around = [(b + a) / 2 for b, a in zip(before, after, strict=True)]
+    return {"replanting_decisions": look.replanting, "replants_per_decision": look.replants,
+            "lookahead_alone_us": 1e6 * statistics.median(times),
+            "lookahead_alone_raw_us": 1e6 * statistics.median(around),
+            "lookahead_alone_over_raw": list(quartiles(ratios))}
 
 
 def _shares(shielded: list[float], bare: list[float], raw: list[float]) -> dict:
@@ -361,6 +455,24 @@ def reuse_markdown(rows: list[dict]) -> str:
                      f"{r['ratio_vs_rebuild']:.2f} | {r['shield_share_us']:,.0f} | "
                      f"{r['lookahead_share_us']:,.0f} | {r['whole_tree_raw_us']:,.0f} | "
                      f"{shield} | {look} |")
+    return "\n".join(lines)
+
+
+def alone_markdown(rows: list[dict]) -> str:
+    """The look-ahead of the carried rows timed alone (:func:`_alone`): how often a
+    decision replants some seed's tree, the seeds replanted per decision, its µs per
+    decision of all the seeds against the whole tree's raw steps, and the ratio."""
+    lines = ["| preset | seeds | depth | decisions replanting | seeds replanted per decision "
+             "| look-ahead µs | whole tree raw µs | look-ahead / raw |",
+             "|---|---:|---:|---:|---:|---:|---:|---:|"]
+    for r in rows:
+        if "lookahead_alone_us" not in r:
+            continue
+        low, mid, high = r["lookahead_alone_over_raw"]
+        lines.append(f"| {r['preset']} | {r['seeds']} | {r['depth']} | "
+                     f"{r['replanting_decisions']:.2f} | {r['replants_per_decision']:.2f} | "
+                     f"{r['lookahead_alone_us']:,.1f} | {r['lookahead_alone_raw_us']:,.1f} | "
+                     f"{mid:.2f} ({low:.2f}–{high:.2f}) |")
     return "\n".join(lines)
 
 
