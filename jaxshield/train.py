@@ -305,6 +305,17 @@ def can_halt(cfg: Config) -> bool:
     return cfg.on_violation == "halt"
 
 
+def way_forward(cfg: Config, followed: jax.Array, active: jax.Array) -> jax.Array:
+    """How each carried tree moves on (:func:`jaxshield.canopy.renew`'s ``how``):
+    :data:`~jaxshield.canopy.FOLLOW` where the real step was taken and the episode goes
+    on (``followed``), :data:`~jaxshield.canopy.REPLANT` elsewhere, and, in a run that
+    can halt, :data:`~jaxshield.canopy.KEEP` where the run was halted (``~active``)."""
+    how = jnp.where(followed, FOLLOW, REPLANT)
+    if can_halt(cfg):
+        how = jnp.where(active, how, KEEP)
+    return how
+
+
 def look_ahead(loop: Loop, runner: Runner, moved: Runner, d: Decision, followed: jax.Array,
                active: jax.Array) -> Any:
     """The carried look-ahead of the next decision's state (``moved.env_state``).
@@ -316,11 +327,9 @@ def look_ahead(loop: Loop, runner: Runner, moved: Runner, d: Decision, followed:
     """
     if not loop.carries_tree:
         return runner.canopy
-    how = jnp.where(followed, FOLLOW, REPLANT)
-    if can_halt(loop.cfg):
-        how = jnp.where(active, how, KEEP)
     return renew(loop.env, loop.env_params, runner.canopy, runner.unsafe, moved.env_state,
-                 d.action, how, loop.cfg.depth, keeps=can_halt(loop.cfg))
+                 d.action, way_forward(loop.cfg, followed, active), loop.cfg.depth,
+                 keeps=can_halt(loop.cfg))
 
 
 # -------------------------------------------------------------------------- decision

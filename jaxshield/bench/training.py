@@ -54,8 +54,8 @@ import numpy as np
 import optax
 
 from jaxshield import Config, random_boxes, ring
-from jaxshield.bench import bracketed, bracketed_excess, lookahead, quartiles
-from jaxshield.canopy import FOLLOW, KEEP, REPLANT, canopy_admissible, renew
+from jaxshield.bench import _bracket_means, bracketed, bracketed_excess, lookahead, quartiles
+from jaxshield.canopy import REPLANT, canopy_admissible, renew
 from jaxshield.dqn import fit_sequence
 from jaxshield.envs import make_env, spec
 from jaxshield.files import write_json
@@ -63,7 +63,7 @@ from jaxshield.lookahead import tree_steps
 from jaxshield.memory import Transition
 from jaxshield.results import seed_keys
 from jaxshield.runner import init_runner, make_loop
-from jaxshield.train import can_halt, learn, make_parts
+from jaxshield.train import can_halt, learn, make_parts, way_forward
 
 LEARN_STEPS = 2000  # learning steps per timed scan
 RAW_STATES = 1 << 16  # states per timed scan of the whole tree's raw steps (at least 8 sets)
@@ -161,11 +161,9 @@ class _CarriedDecisions:
         loop = make_loop(cfg)
         env, params, depth, keeps = loop.env, loop.env_params, cfg.depth, can_halt(cfg)
         action, done, halted = moves
-        followed = (action >= 0) & ~done
-        how = np.where(followed, FOLLOW, REPLANT)
-        if keeps:  # a seed halted before the decision keeps its tree
-            before = np.concatenate([np.asarray(runner.halted)[:, None], halted[:, :-1]], 1)
-            how = np.where(before, KEEP, how)
+        # Halted before the decision: the runner's flag, then each decision's own.
+        before = np.concatenate([np.asarray(runner.halted)[:, None], halted[:, :-1]], 1)
+        how = np.asarray(way_forward(cfg, (action >= 0) & ~done, ~before))
         self.decisions = action.shape[1]
         replanting = how == REPLANT
         self.replanting = float(replanting.any(axis=0).mean())  # decisions with a replant
@@ -287,8 +285,8 @@ def _alone(look: _CarriedDecisions, times: list[float], before: list[float],
     after it in the same repeat: how often its decisions replant, its µs per decision and
     the raw runs' around it (medians), and its bracketed ratio to the raw cost (median
     and quartiles)."""
-    (ratios,) = bracketed([times], [[b, a] for b, a in zip(before, after, strict=True)])
-    around = [(b + a) / 2 for b, a in zip(before, after, strict=True)]
+    pairs = [[b, a] for b, a in zip(before, after, strict=True)]
+    (ratios,), (around,) = bracketed([times], pairs), _bracket_means([times], pairs)
     return {"replanting_decisions": look.replanting, "replants_per_decision": look.replants,
             "lookahead_alone_us": 1e6 * statistics.median(times),
             "lookahead_alone_raw_us": 1e6 * statistics.median(around),
