@@ -224,12 +224,70 @@ def test_the_thread_tables_rows_skip_the_carried_tree(monkeypatch):
     for key in ("us_per_decision", "raw_us", "ratio", "batch_us", "batch_raw_us",
                 "batch_ratio"):
         assert whole[key] > 0
+    # The raw steps evaluate a sine and a cosine per step at least, in a few kernels; the
+    # tree (its levels' kernels) runs more of them.
+    assert whole["raw_trig"] >= 2 * whole["steps"] and whole["trig"] > 0
+    assert whole["kernels"] > whole["raw_kernels"] >= 1
+    assert whole["batch_raw_trig"] >= 2 * whole["steps"] * lookahead.BATCH
+    assert "| 2 | 6 |" in lookahead.counts_markdown([whole])
     (both,) = lookahead.lookahead_rows(depths=(2,), repeats=1)
     assert planted and both.keys() >= whole.keys() | {"regrow_us", "regrow_ratio"}
     assert renewed and all(k == {"keeps": False} for k in renewed)
     for key in ("scan_us", "scan_raw_us", "regrow_scan_us", "regrow_scan_raw_us"):
         assert both[key] > 0
     assert "| 2 |" in lookahead.scan_markdown([both])
+
+
+def test_launches_counts_kernels_loops_and_the_costlier_branch():
+    """Hand-written HLO: two kernels at the top, a loop of 3 trips whose body runs one
+    kernel and calls a computation of one more, a conditional whose branches run 1 and 2:
+    2 + 3 · 2 + 2 = 10. Parameters, tuples and the loop's condition run none."""
+    from jaxshield.bench.compiled import launches
+
+    hlo = """HloModule m, entry_computation_layout={(f32[4]{0})->f32[4]{0}}
+
+%inner (p: f32[4]) -> f32[4] {
+  %p = f32[4]{0} parameter(0)
+  ROOT %s = f32[4]{0} sort(%p), dimensions={0}
+}
+
+%bd (b: (s32[], f32[4])) -> (s32[], f32[4]) {
+  %b = (s32[], f32[4]{0}) parameter(0)
+  %i = s32[] get-tuple-element(%b), index=0
+  %x = f32[4]{0} get-tuple-element(%b), index=1
+  %f = f32[4]{0} fusion(%x), kind=kLoop, calls=%fused
+  %c = f32[4]{0} call(%f), to_apply=%inner
+  ROOT %t = (s32[], f32[4]{0}) tuple(%i, %c)
+}
+
+%cd (c: (s32[], f32[4])) -> pred[] {
+  %c = (s32[], f32[4]{0}) parameter(0)
+  ROOT %lt = pred[] fusion(%c), kind=kLoop, calls=%fused_lt
+}
+
+%one (o: f32[4]) -> f32[4] {
+  %o = f32[4]{0} parameter(0)
+  ROOT %n = f32[4]{0} negate(%o)
+}
+
+%two (w: f32[4]) -> f32[4] {
+  %w = f32[4]{0} parameter(0)
+  %e = f32[4]{0} exponential(%w)
+  ROOT %l = f32[4]{0} log(%e)
+}
+
+ENTRY %main (x: f32[4]) -> f32[4] {
+  %x = f32[4]{0} parameter(0)
+  %k = s32[] constant(0)
+  %a = f32[4]{0} fusion(%x), kind=kLoop, calls=%fused_a
+  %q = pred[] fusion(%a), kind=kLoop, calls=%fused_q
+  %i = (s32[], f32[4]{0}) tuple(%k, %a)
+  %w = (s32[], f32[4]) while(%i), condition=%cd, body=%bd, backend_config={"known_trip_count":{"n":"3"}}
+  %r = f32[4]{0} get-tuple-element(%w), index=1
+  ROOT %out = f32[4]{0} conditional(%q, %r, %r), branch_computations={%one, %two}
+}
+"""  # noqa: E501 (one instruction per line, as XLA prints it)
+    assert launches(hlo) == 10
 
 
 def test_the_decisions_in_a_scan_are_the_whole_trees_at_the_states_reached():

@@ -223,7 +223,7 @@ def test_renew_computes_a_familys_angle_once(depth, monkeypatch):
     """The followed or replanted leaves are ``A`` blocks of siblings, which share ``cos θ``
     and ``sin θ``: the compiled renewal evaluates them for the first block, at least the
     other blocks' worth less than with the sharing turned off, and gives the same bits."""
-    from compiled import evaluated
+    from jaxshield.bench.compiled import evaluated
 
     seeds = 8
     compiled, args = _one_replant(seeds, depth, row=2, seed=3)
@@ -357,7 +357,7 @@ def test_a_replanted_trees_leaves_do_not_test_their_ancestry_again(monkeypatch):
     stepped and tested its ancestry again (and computed its ancestors' sines). Same
     bits; at depth 9 (one row of 256 leaves) at least one comparison per leaf and level
     fewer, and a sine per leaf every other level."""
-    from compiled import evaluated
+    from jaxshield.bench.compiled import evaluated
 
     depth = 9
     compiled, args = _one_replant(8, depth, row=5, seed=5)

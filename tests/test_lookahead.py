@@ -16,10 +16,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from compiled import evaluated
 
 import jaxshield
 from jaxshield import Boxes, admissible, expand, leaf_actions, tree_steps
+from jaxshield.bench.compiled import evaluated
 from jaxshield.envs import model_step, observe
 
 ENV, PARAMS = jaxshield.make_env("CartPole-v1")

@@ -264,6 +264,11 @@ def main(args) -> int:
           "quartiles; the other ratios pair runs that alternate.", "",
           "Look-ahead decision (µs) against the raw cost of its 2^(n+1) − 2 model steps:", "",
           lookahead.markdown(report["lookahead"]),
+          "", "What those compiled decisions run, whatever the machine's speed: the "
+          "kernels one call launches (each fusion or unfused operation, a loop's body "
+          "once per trip) and the sines and cosines it evaluates, the whole tree's against "
+          "its raw steps':", "",
+          lookahead.counts_markdown(report["lookahead"]),
           "", "The carried tree's decision as the training loop makes it (its renewal: "
           "follow the action taken, grow the new deepest level of A^n states; then the "
           "mask) against the raw cost of its A^n model steps, and the whole tree's "

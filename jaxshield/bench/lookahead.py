@@ -17,6 +17,10 @@ from one decision to the next), against a scan over as many sets of distinct sta
     python experiments/bench_lookahead.py [--depths 4 6 8 10 12 14] [--repeats 30]
                                           [--out results/bench_lookahead.json]
 
+Beside the timings, what the compiled programs run, whatever the machine's speed: the
+kernels one call launches and the sines and cosines it evaluates, the tree's against its
+raw steps' (:mod:`jaxshield.bench.compiled`; the ``kernels`` and ``trig`` keys).
+
 ``jaxshield bench`` includes these rows (:func:`lookahead_rows`).
 """
 
@@ -34,6 +38,7 @@ import jax.numpy as jnp
 
 import jaxshield
 from jaxshield.bench import bracketed, machine, quartiles
+from jaxshield.bench.compiled import evaluated, launches
 from jaxshield.canopy import FOLLOW, canopy_admissible, plant, renew
 from jaxshield.envs import DEFAULT_ENV, model_step, observe, spec
 from jaxshield.safety import is_unsafe
@@ -156,13 +161,16 @@ def bench_depth(env, params, depth: int, repeats: int, key, carried: bool = True
     raw = raw_steps(env, params)
     raw_scanned = raw_in_scan(raw)
     raw = jax.jit(raw)
-    compile_s = _compile_seconds(decide1, root, boxes)
-    compile_batch_s = _compile_seconds(decideb, roots, boxes)
+    compile_s, hlo1 = _compiled(decide1, root, boxes)
+    compile_batch_s, hlob = _compiled(decideb, roots, boxes)
     steps = jaxshield.tree_steps(env.num_actions, depth)
     states1 = _random_states(env, params, k_raw, steps)
     statesb = _random_states(env, params, k_rawb, steps * BATCH)
     acts1 = jax.random.randint(k_act, (steps,), 0, env.num_actions)
     actsb = jax.random.randint(k_act, (steps * BATCH,), 0, env.num_actions)
+    counted = {**_counts("", hlo1), **_counts("raw_", _compiled(raw, states1, acts1, boxes)[1]),
+               **_counts("batch_", hlob),
+               **_counts("batch_raw_", _compiled(raw, statesb, actsb, boxes)[1])}
 
     t1, r1, q1 = _time_pair(decide1, (root, boxes), raw, (states1, acts1, boxes), repeats)
     tb, rb, qb = _time_pair(decideb, (roots, boxes), raw, (statesb, actsb, boxes), repeats)
@@ -183,6 +191,7 @@ def bench_depth(env, params, depth: int, repeats: int, key, carried: bool = True
         "batch_raw_steps_per_s": steps * BATCH / rb,
         "compile_s": compile_s,
         "compile_batch_s": compile_batch_s,
+        **counted,
     }
     # BATCH sets of ``steps`` distinct states: the batch's, one set per decision.
     per_decision = lambda tree, n: jax.tree.map(  # noqa: E731
@@ -246,11 +255,20 @@ def _per_decision_keys(prefix: str, timed) -> dict:
             f"{prefix}_ratio": ratio, f"{prefix}_ratio_quartiles": [low, high]}
 
 
-def _compile_seconds(fn, *args) -> float:
-    """Seconds to trace and compile ``fn`` for ``args`` (each depth is a new program)."""
+def _compiled(fn, *args) -> tuple[float, str]:
+    """Seconds to trace and compile ``fn`` for ``args`` (each depth is a new program), and
+    the compiled program's HLO text."""
     t0 = time.perf_counter()
-    fn.lower(*args).compile()
-    return time.perf_counter() - t0
+    program = fn.lower(*args).compile()
+    return time.perf_counter() - t0, program.as_text()
+
+
+def _counts(prefix: str, hlo: str) -> dict:
+    """What a compiled decision runs, whatever the machine's speed: its kernels per call
+    and the sines and cosines it evaluates (:mod:`jaxshield.bench.compiled`), as the row
+    keys ``{prefix}kernels`` and ``{prefix}trig``."""
+    return {f"{prefix}kernels": launches(hlo),
+            f"{prefix}trig": evaluated(hlo, "sine") + evaluated(hlo, "cosine")}
 
 
 def _targets(rows) -> dict:
@@ -298,6 +316,21 @@ def markdown(rows: list[dict]) -> str:
             f"| {_spread(r, 'ratio')} | {r['batch_us']:.1f} | {r['batch_us_per_root']:.2f} "
             f"| {r['batch_raw_us']:.1f} | {_spread(r, 'batch_ratio')} "
             f"| {r['compile_s']:.2f} / {r['compile_batch_s']:.2f} |"
+        )
+    return "\n".join(lines)
+
+
+def counts_markdown(rows: list[dict]) -> str:
+    """The kernels one call of a decision runs and the sines and cosines it evaluates,
+    the whole tree's against its raw steps', for one root and for the batch."""
+    lines = ["| depth | steps | kernels | raw kernels | sin + cos | raw sin + cos "
+             f"| {BATCH} roots: kernels | raw kernels | sin + cos | raw sin + cos |",
+             "|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
+    for r in rows:
+        lines.append(
+            f"| {r['depth']} | {r['steps']} | {r['kernels']} | {r['raw_kernels']} "
+            f"| {r['trig']:,} | {r['raw_trig']:,} | {r['batch_kernels']} "
+            f"| {r['batch_raw_kernels']} | {r['batch_trig']:,} | {r['batch_raw_trig']:,} |"
         )
     return "\n".join(lines)
 
@@ -362,6 +395,8 @@ def main(argv=None) -> dict:
           "repeat's time over the mean of the raw repeats around it")
     print()
     print(markdown(rows))
+    print()
+    print(counts_markdown(rows))
     print()
     print(regrow_markdown(rows))
     print()
