@@ -33,7 +33,7 @@ from jaxshield.args import (
     wait_for_port,
     writable_folder,
 )
-from jaxshield.bench import DEFAULT_OUT
+from jaxshield.bench import DEFAULT_OUT, QUICK_OUT
 from jaxshield.config import PRESETS, VIOLATION_MODES, Config
 from jaxshield.envs import SUPPORTED_ENVS
 from jaxshield.files import UnreadableFile, csv_text, write_atomic
@@ -319,6 +319,8 @@ def _bench_report(path: str) -> bool:
 
 def cmd_bench(args) -> int:
     report = "a benchmark report of jaxshield"
+    if args.out is None:
+        args.out = QUICK_OUT if args.quick else DEFAULT_OUT
     out = check_output_file(args.out, args.force, ours=_bench_report, what=report)
     md = os.path.splitext(out)[0] + ".md"
     if md == out:
@@ -357,7 +359,8 @@ def parser() -> argparse.ArgumentParser:
     sub.add_parser("reproduce", help="reproduce the paper's figures (see --help)",
                    add_help=False)
     b = sub.add_parser("bench", help="benchmarks: look-ahead cost, training speed, scaling")
-    b.add_argument("--out", default=DEFAULT_OUT, help="results JSON (Markdown beside it)")
+    b.add_argument("--out", help="results JSON, Markdown beside it (default: "
+                   f"{DEFAULT_OUT}; with --quick {QUICK_OUT}, never the committed record)")
     b.add_argument("--quick", action="store_true", help="fewer depths, seeds and repeats")
     b.add_argument("--force", action="store_true",
                    help="replace --out even if it is not a benchmark report")

@@ -131,3 +131,18 @@ def test_the_papers_all_valid_cases_have_nothing_unsafe():
             assert cfg.invalid_regions == 0 and cfg.unsafe is None, (
                 f"{name!r} has {cfg.invalid_regions} random region(s): "
                 "jaxshield/studies/paper.py cases() must pass invalid_regions=0")
+
+
+def test_a_quick_bench_never_writes_the_committed_record(tmp_path, monkeypatch):
+    """``bench --quick`` writes ``results/quick/bench.json`` (a record of its own), the
+    full bench ``results/bench.json``, and ``--out`` wins over both; the path is decided
+    before any benchmark runs."""
+    import jaxshield.bench
+
+    monkeypatch.chdir(tmp_path)
+    written = []
+    monkeypatch.setattr(jaxshield.bench, "main", lambda args: written.append(args.out) or 0)
+    assert main(["bench", "--quick"]) == 0
+    assert main(["bench"]) == 0
+    assert main(["bench", "--quick", "--out", "mine.json"]) == 0
+    assert written == ["results/quick/bench.json", "results/bench.json", "mine.json"]

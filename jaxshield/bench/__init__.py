@@ -1,6 +1,8 @@
 """Benchmarks, measured as ratios inside one process, never as timed tests.
 
-``jaxshield bench`` writes ``results/bench.json`` and ``results/bench.md`` with:
+``jaxshield bench`` writes ``results/bench.json`` and ``results/bench.md`` (the committed
+record; ``--quick`` writes ``results/quick/bench.json`` and its Markdown instead, unless
+``--out`` names a file) with:
 
 - the look-ahead decision against the raw cost of its ``2**(n+1) - 2`` model steps, and
   its compile time per depth,
@@ -38,6 +40,8 @@ from jaxshield.files import write_atomic, write_json
 from jaxshield.results import run
 
 DEFAULT_OUT = "results/bench.json"
+# Where ``--quick`` writes unless ``--out`` says: never over the committed record.
+QUICK_OUT = "results/quick/bench.json"
 
 
 def bracketed(variants: list[list[float]], baseline: list[list[float]]) -> list[list[float]]:
