@@ -9,4 +9,4 @@ The implementation is jaxshield.bench.lookahead (shared with ``jaxshield bench``
 from jaxshield.bench.lookahead import main
 
 if __name__ == "__main__":
-    main()
+    raise SystemExit(main())

@@ -13,7 +13,6 @@ traceback.
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import sys
 
@@ -33,7 +32,7 @@ from jaxshield.args import (
     wait_for_port,
     writable_folder,
 )
-from jaxshield.bench import DEFAULT_OUT, QUICK_OUT
+from jaxshield.bench import DEFAULT_OUT, QUICK_OUT, is_report
 from jaxshield.config import PRESETS, VIOLATION_MODES, Config
 from jaxshield.envs import SUPPORTED_ENVS
 from jaxshield.files import UnreadableFile, csv_text, write_atomic
@@ -304,30 +303,17 @@ def cmd_reproduce(rest: list[str]) -> int:
     return study_main("paper", rest, prog="jaxshield reproduce")
 
 
-def _bench_report(path: str) -> bool:
-    """Whether ``path`` is a benchmark report (JSON with a ``machine`` entry) or its
-    Markdown twin beside one."""
-    stem, ext = os.path.splitext(path)
-    if ext == ".md":
-        path = stem + ".json"
-    try:
-        with open(path, encoding="utf-8") as f:
-            return "machine" in json.load(f)
-    except (OSError, ValueError, TypeError, AttributeError):
-        return False
-
-
 def cmd_bench(args) -> int:
     report = "a benchmark report of jaxshield"
     if args.out is None:
         args.out = QUICK_OUT if args.quick else DEFAULT_OUT
-    out = check_output_file(args.out, args.force, ours=_bench_report, what=report)
+    out = check_output_file(args.out, args.force, ours=is_report, what=report)
     md = os.path.splitext(out)[0] + ".md"
     if md == out:
         raise UsageError(f"jaxshield: error: --out {out!r}: the report is JSON and a "
                          "Markdown copy goes beside it; give a .json path")
     check_output_file(md, args.force, flag="the Markdown report beside --out",
-                      ours=_bench_report, what=report)
+                      ours=is_report, what=report)
     from jaxshield.bench import main as bench_main
 
     return bench_main(args)

@@ -317,3 +317,28 @@ def test_the_decisions_in_a_scan_are_the_whole_trees_at_the_states_reached():
     roots = jax.tree.map(lambda *xs: jnp.stack(xs), *reached)
     whole = lookahead.whole_in_scan(env, params, depth)(roots, unsafe)
     assert np.array_equal(np.asarray(whole), np.stack(want))
+
+
+@pytest.mark.parametrize("script", ["lookahead", "training"])
+def test_a_standalone_bench_refuses_a_users_file_before_any_work(script, tmp_path,
+                                                                  monkeypatch, capsys):
+    """``experiments/bench_lookahead.py`` and ``bench_train.py`` check ``--out`` first: a
+    file that is not their report stays as it was, with one line and exit status 2 and
+    no benchmark run; their own earlier report is replaced; ``--force`` replaces any."""
+    import importlib
+
+    module = importlib.import_module(f"jaxshield.bench.{script}")
+    ran = []
+    monkeypatch.setattr(module, "_run", lambda args: ran.append(args.out))
+    notes = tmp_path / "notes.json"
+    notes.write_text('{"mine": 1}')
+    assert module.main(["--out", str(notes)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "exists and is not a" in err[0] and "--force" in err[0]
+    assert notes.read_text() == '{"mine": 1}' and not ran
+    assert module.main(["--out", str(notes), "--force"]) == 0 and len(ran) == 1
+    key = {"lookahead": "depths", "training": "throughput"}[script]
+    report = tmp_path / "report.json"
+    report.write_text(f'{{"{key}": []}}')
+    assert module.main(["--out", str(report)]) == 0 and len(ran) == 2
+    assert module.main(["--bogus"]) == 2 and len(ran) == 2

@@ -44,6 +44,38 @@ DEFAULT_OUT = "results/bench.json"
 QUICK_OUT = "results/quick/bench.json"
 
 
+def is_report(path: str, key: str = "machine") -> bool:
+    """Whether ``path`` is a JSON report of these benchmarks (an object with ``key``:
+    ``machine`` for ``jaxshield bench``'s), or the Markdown twin beside one."""
+    stem, ext = os.path.splitext(path)
+    if ext == ".md":
+        path = stem + ".json"
+    try:
+        with open(path, encoding="utf-8") as f:
+            return key in json.load(f)
+    except (OSError, ValueError, TypeError, AttributeError):
+        return False
+
+
+def script_main(parse, work, key: str, what: str, argv=None) -> int:
+    """A standalone benchmark script's ``main``: ``parse(argv)`` its arguments (a
+    :class:`jaxshield.args.Parser`, with ``--out`` and ``--force``), refuse before any
+    work an ``--out`` that is not ``what`` (a report with ``key``; unless ``--force``),
+    then ``work(args)``. A usage error is one line on stderr and exit status 2."""
+    from jaxshield.args import UsageError
+    from jaxshield.outputs import check_output_file
+
+    try:
+        args = parse(argv)
+        check_output_file(str(args.out), args.force, ours=lambda p: is_report(p, key),
+                          what=what)
+    except UsageError as e:
+        sys.stderr.write(f"{e}\n")
+        return 2
+    work(args)
+    return 0
+
+
 def bracketed(variants: list[list[float]], baseline: list[list[float]]) -> list[list[float]]:
     """Each variant run's time over the mean of the two baseline runs around it.
 

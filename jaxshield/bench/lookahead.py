@@ -26,8 +26,6 @@ raw steps' (:mod:`jaxshield.bench.compiled`; the ``kernels`` and ``trig`` keys).
 
 from __future__ import annotations
 
-import argparse
-import json
 import os
 import statistics
 import time
@@ -37,10 +35,12 @@ import jax
 import jax.numpy as jnp
 
 import jaxshield
-from jaxshield.bench import bracketed, machine, quartiles
+from jaxshield.args import Parser
+from jaxshield.bench import bracketed, machine, quartiles, script_main
 from jaxshield.bench.compiled import evaluated, launches
 from jaxshield.canopy import FOLLOW, canopy_admissible, plant, renew
 from jaxshield.envs import DEFAULT_ENV, model_step, observe, spec
+from jaxshield.files import write_json
 from jaxshield.safety import is_unsafe
 
 ENV_ID = DEFAULT_ENV
@@ -369,13 +369,17 @@ def scan_markdown(rows: list[dict]) -> str:
     return "\n".join(lines)
 
 
-def main(argv=None) -> dict:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+def _parse(argv):
+    ap = Parser(prog="bench_lookahead", description=__doc__.split("\n\n")[0])
     ap.add_argument("--depths", type=int, nargs="+", default=[4, 6, 8, 10, 12, 14])
     ap.add_argument("--repeats", type=int, default=30)
     ap.add_argument("--out", type=Path, default=Path("results/bench_lookahead.json"))
-    args = ap.parse_args(argv)
+    ap.add_argument("--force", action="store_true",
+                    help="replace --out even if it is not a look-ahead benchmark")
+    return ap.parse_args(argv)
 
+
+def _run(args) -> None:
     rows = lookahead_rows(args.depths, args.repeats)
     result = {
         "env": ENV_ID,
@@ -385,8 +389,7 @@ def main(argv=None) -> dict:
         "depths": {str(r["depth"]): r for r in rows},
         "targets": _targets(rows),
     }
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps(result, indent=2) + "\n")
+    write_json(str(args.out), result, indent=2)
 
     m = result["machine"]
     print(f"look-ahead benchmark, {ENV_ID}, jax {m['jax']}, {m['device']}, "
@@ -404,8 +407,13 @@ def main(argv=None) -> dict:
     for name, t in result["targets"].items():
         print(f"target {name}: {t['got']:.2f} (limit {t['max']}) {'met' if t['met'] else 'MISSED'}")
     print(f"\nwritten to {args.out}")
-    return result
+
+
+def main(argv=None) -> int:
+    """The standalone script (``experiments/bench_lookahead.py``): its ``--out`` is
+    checked before any work (:func:`jaxshield.bench.script_main`)."""
+    return script_main(_parse, _run, "depths", "a look-ahead benchmark of jaxshield", argv)
 
 
 if __name__ == "__main__":
-    main()
+    raise SystemExit(main())

@@ -40,13 +40,11 @@ sample). All run as a ``lax.scan`` of many calls so that dispatch is not timed.
 
 from __future__ import annotations
 
-import argparse
 import math
 import os
 import platform
 import statistics
 import time
-from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -54,7 +52,15 @@ import numpy as np
 import optax
 
 from jaxshield import Config, random_boxes, ring
-from jaxshield.bench import _bracket_means, bracketed, bracketed_excess, lookahead, quartiles
+from jaxshield.args import Parser
+from jaxshield.bench import (
+    _bracket_means,
+    bracketed,
+    bracketed_excess,
+    lookahead,
+    quartiles,
+    script_main,
+)
 from jaxshield.canopy import REPLANT, canopy_admissible, renew
 from jaxshield.dqn import fit_sequence
 from jaxshield.envs import make_env, spec
@@ -598,16 +604,20 @@ def training_report(presets=("paper", "tuned"), seeds=(1, 8, 32), steps: int = 1
     return rows, learn
 
 
-def main(argv=None) -> int:
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+def _parse(argv):
+    p = Parser(prog="bench_train", description=__doc__.split("\n\n")[0])
     p.add_argument("--seeds", type=int, nargs="+", default=[1, 8, 32])
     p.add_argument("--steps", type=int, default=1000, help="decisions per timed chunk")
     p.add_argument("--depths", type=int, nargs="+", default=[4, 8, 10])
     p.add_argument("--presets", nargs="+", default=["paper", "tuned"])
     p.add_argument("--repeats", type=int, default=3)
     p.add_argument("--out", default="results/bench_train.json")
-    args = p.parse_args(argv)
+    p.add_argument("--force", action="store_true",
+                   help="replace --out even if it is not a training benchmark")
+    return p.parse_args(argv)
 
+
+def _run(args) -> None:
     start = time.perf_counter()
     rows, learn = training_report(args.presets, args.seeds, args.steps, args.depths,
                                   args.repeats)
@@ -630,11 +640,15 @@ def main(argv=None) -> int:
         "learn": learn,
         "markdown": table,
     }
-    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     write_json(args.out, out, indent=2, allow_nan=False)
     print(table)
     print(f"\nwrote {args.out} in {time.perf_counter() - start:.0f} s")
-    return 0
+
+
+def main(argv=None) -> int:
+    """The standalone script (``experiments/bench_train.py``): its ``--out`` is checked
+    before any work (:func:`jaxshield.bench.script_main`)."""
+    return script_main(_parse, _run, "throughput", "a training benchmark of jaxshield", argv)
 
 
 if __name__ == "__main__":
