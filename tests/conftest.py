@@ -1,9 +1,12 @@
-"""Shared test setup: one on-disk XLA compilation cache for the whole session.
+"""Shared test setup: one on-disk XLA compilation cache for each test process.
 
 Many tests build configs that differ only in fields the compiled program does not see
 (e.g. ``shield`` for ``init``), so identical programs recur under new Python closures;
-the persistent cache compiles each distinct program once per session. It lives in a
-temporary folder removed at exit and changes no result.
+the persistent cache compiles each distinct program once per process. It lives in a
+temporary folder removed at exit and changes no result. Under ``pytest-xdist`` (``bash
+run.sh test`` runs a worker per core, each taking whole test files) every worker has a
+cache of its own: JAX writes a cache entry in place, so a worker could read another's
+half-written one.
 
 The backend starts here, with one CPU device, after ``jaxshield`` is imported (which
 must come first: it keeps the CPU from fusing multiplies and adds, see
