@@ -22,8 +22,8 @@ shift || true
 case "$cmd" in
   reproduce) exec .venv/bin/python experiments/reproduce_paper.py "$@" ;;
   test)
-    workers=$(nproc 2>/dev/null || echo 1)
-    if [ "$workers" -gt 4 ]; then workers=4; fi
+    workers=$(.venv/bin/python -c "import os; print(min(4, len(os.sched_getaffinity(0))
+      if hasattr(os, 'sched_getaffinity') else os.cpu_count() or 1))")
     exec .venv/bin/python -m pytest -n "$workers" --dist loadfile "$@" ;;
   bench) exec .venv/bin/python -m jaxshield.cli bench "$@" ;;
   readme) exec .venv/bin/python experiments/update_readme.py "$@" ;;
