@@ -35,8 +35,10 @@ import time
 import jax
 
 from jaxshield import rounding
+from jaxshield.args import UsageError
 from jaxshield.config import Config
 from jaxshield.files import write_atomic, write_json
+from jaxshield.outputs import check_output_file
 from jaxshield.results import run
 
 DEFAULT_OUT = "results/bench.json"
@@ -62,9 +64,6 @@ def script_main(parse, work, key: str, what: str, argv=None) -> int:
     :class:`jaxshield.args.Parser`, with ``--out`` and ``--force``), refuse before any
     work an ``--out`` that is not ``what`` (a report with ``key``; unless ``--force``),
     then ``work(args)``. A usage error is one line on stderr and exit status 2."""
-    from jaxshield.args import UsageError
-    from jaxshield.outputs import check_output_file
-
     try:
         args = parse(argv)
         check_output_file(str(args.out), args.force, ours=lambda p: is_report(p, key),
