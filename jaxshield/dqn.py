@@ -194,6 +194,25 @@ def make_optimizer(h: Hyper, total_updates: int) -> optax.GradientTransformation
     return optax.chain(optax.clip_by_global_norm(h.max_grad_norm), adam)
 
 
+def update_rounds_alike(h: Hyper) -> bool:
+    """Whether :func:`make_optimizer`'s update for ``h`` rounds alike alone and as a row
+    of a batch of seeds, so that a lone seed may compute it unbatched.
+
+    True for :func:`keras_adam` without clipping: elementwise over the parameters, its
+    one per-seed scalar (the step size ``lr_t``) only multiplies. ``optax.adam`` divides
+    the moments by a per-seed scalar (its bias corrections), and the global-norm clip
+    divides the gradients by their norm: alone XLA compiles such a division element by
+    element, in a batch as a multiplication by the scalar's reciprocal, and the last bits
+    differ; those updates are computed as one of two rows
+    (:func:`jaxshield.seedwise.in_rows`), twice the work.
+
+    >>> from jaxshield.config import PRESET_HYPER
+    >>> update_rounds_alike(PRESET_HYPER["paper"]), update_rounds_alike(PRESET_HYPER["tuned"])
+    (True, False)
+    """
+    return h.optimizer == "keras_adam" and math.isinf(h.max_grad_norm)
+
+
 def epsilon(h: Hyper, step: jax.Array, updates: jax.Array) -> jax.Array:
     """Exploration rate after ``step`` decisions and ``updates`` learning steps."""
     if h.eps_schedule == "exp":
@@ -257,16 +276,18 @@ def fit_sequence(
     ``tx.update``, ``optax.apply_updates``, rounded as for a row of a batch of seeds.
 
     Under ``vmap`` over seeds a seed's result is the one it gets alone, bit for bit: over
-    one seed the gradient is computed unbatched (:func:`jaxshield.seedwise.as_alone`) and
-    the update as one of two rows (:func:`jaxshield.seedwise.in_rows`), so that XLA never
-    compiles the learning call for a batch of one.
+    one seed the gradient is computed unbatched (:func:`jaxshield.seedwise.as_alone`), and
+    so is the update where it rounds alike alone and in a batch
+    (:func:`update_rounds_alike`), else as one of two rows
+    (:func:`jaxshield.seedwise.in_rows`), so that XLA never compiles the learning call
+    for a batch of one.
     """
     @as_alone
     def gradient(p, target, batch):
         target = jax.lax.stop_gradient(p) if target is None else target
         return jax.value_and_grad(lambda q: td_loss(apply_fn, h, q, target, batch))(p)
 
-    @in_rows
+    @(as_alone if update_rounds_alike(h) else in_rows)
     def update(grads, s, p):
         updates, s = tx.update(grads, s, p)
         return optax.apply_updates(p, updates), s

@@ -10,6 +10,7 @@ backward passes and Keras's Adam; the JAX building blocks must follow it.
 
 import collections
 import dataclasses
+import re
 
 import flax.linen as nn
 import jax
@@ -32,6 +33,7 @@ from jaxshield.dqn import (
     ordered_sum,
     sample_batches,
     td_loss,
+    update_rounds_alike,
 )
 from jaxshield.envs import make_env, model_step, observe
 from jaxshield.memory import Transition
@@ -502,6 +504,69 @@ def test_fit_sequence_gives_a_seed_its_bits_alone_beside_others_and_over_one(pre
                            jax.tree.leaves(over_one), strict=True):
             np.testing.assert_array_equal(x[i], y)
             np.testing.assert_array_equal(z[0], y)
+
+
+@pytest.mark.parametrize("lr_end", [1e-3, 1e-4])  # the paper's constant rate; a decay
+def test_the_published_adam_update_rounds_alike_alone_and_in_a_batch(lr_end):
+    """What lets a lone seed compute the published learner's update unbatched
+    (:func:`update_rounds_alike`): alone it gives each seed's row of a batch of four, bit
+    for bit, at step counts from the first to ``2**30`` (the bias terms' powers) with
+    random moments."""
+    h = dataclasses.replace(PRESET_HYPER["paper"], lr_end=lr_end)
+    assert update_rounds_alike(h) and h.optimizer == "keras_adam"
+    assert not update_rounds_alike(dataclasses.replace(h, max_grad_norm=1.0))
+    assert not update_rounds_alike(PRESET_HYPER["tuned"])  # optax.adam
+    tx = make_optimizer(h, 10**6)
+    net = QNetwork(hidden=h.hidden, num_actions=2, kernel_init=h.kernel_init)
+    seeds = 4
+    params = jax.vmap(lambda k: net.init(k, jnp.zeros(4)))(
+        jax.random.split(jax.random.key(0), seeds))
+
+    def update(grads, state, p):
+        updates, state = tx.update(grads, state, p)
+        return optax.apply_updates(p, updates), state
+
+    def noise(key, scale):
+        return jax.tree.map(lambda x: scale * jax.random.normal(key, x.shape), params)
+
+    def row(tree, r):
+        return jax.tree.map(lambda x: x[r], tree)
+
+    lone, batched = jax.jit(update), jax.jit(jax.vmap(update))
+    for i, count in enumerate([0, 1, 2, 9, 99, 1_000, 20_000, 123_457, 10**6, 2**24, 2**30]):
+        kg, km, kv = jax.random.split(jax.random.key(100 + i), 3)
+        state = KerasAdamState(count=jnp.full((seeds,), count, jnp.int32),
+                               mu=noise(km, 0.01), nu=jax.tree.map(jnp.abs, noise(kv, 0.01)))
+        grads = noise(kg, 0.05)
+        rows = batched(grads, state, params)
+        for r in range(seeds):
+            alone = lone(row(grads, r), row(state, r), row(params, r))
+            for x, y in zip(jax.tree.leaves(alone), jax.tree.leaves(row(rows, r)), strict=True):
+                np.testing.assert_array_equal(x, y, err_msg=f"count {count}, seed {r}")
+
+
+@pytest.mark.parametrize("preset", ["paper", "tuned"])
+def test_a_lone_seed_computes_its_update_twice_only_where_it_must(preset, transitions):
+    """Under ``vmap`` over one seed, the published learner's update is computed once,
+    unbatched; ``optax.adam``'s (``tuned``) as one of two rows, the row concatenated with
+    its copy (:func:`jaxshield.seedwise.in_rows`)."""
+    h = PRESET_HYPER[preset]
+    net = QNetwork(hidden=h.hidden, num_actions=2, kernel_init=h.kernel_init)
+    tx = make_optimizer(h, 10)
+    batches = sample_batches(h, _filled_replay(transitions, 1024), jax.random.key(1))
+
+    def one(key):
+        params = net.init(key, jnp.zeros(4))
+        target = params if h.target_every > 0 else None
+        return fit_sequence(net.apply, h, tx, params, tx.init(params), target, batches)
+
+    jaxpr = jax.make_jaxpr(jax.vmap(one))(jax.random.split(jax.random.key(0), 1))
+    doubled = len(re.findall(r":\w+\[2\b[^\]]*\] = concatenate\[", str(jaxpr)))  # scans too
+    leaves = len(jax.tree.leaves(jax.eval_shape(net.init, jax.random.key(0), jnp.zeros(4))))
+    if preset == "paper":
+        assert doubled == 0
+    else:  # each parameter, each moment of each and each gradient
+        assert doubled >= 4 * leaves
 
 
 def test_ordered_sum_halves_pairwise_in_its_fixed_order():

@@ -453,6 +453,20 @@ def test_published_epsilon_decays_once_per_learning_call(published_run):
     assert (m.epsilon[:20] == 1.0).all()  # nothing decays before 20 transitions
 
 
+def test_a_lone_seed_of_the_published_learner_trains_as_it_does_beside_others():
+    """One seed alone in its batch (its Adam update then computed once, unbatched:
+    ``jaxshield.dqn.update_rounds_alike``) gives its row of a batch of three, every
+    output bit for bit, the TD loss and the parameters included."""
+    cfg = Config(preset="paper", shield="backtrack", depth=2, invalid_regions=1,
+                 total_steps=300)
+    keys = jax.random.split(jax.random.key(5), 3)
+    train = jax.jit(jax.vmap(make_train(cfg)))
+    first = lambda tree: jax.tree.map(lambda x: x[:1], tree)  # noqa: E731
+    lone, beside = _host(train(keys[:1])), first(_host(train(keys)))
+    assert (lone[1].loss > 0).sum() > 200  # it learned on most decisions
+    assert _tree_equal(lone, beside)
+
+
 @pytest.mark.parametrize("reward", ["step", "cumulative"])
 def test_the_stored_reward(reward):
     """``step``: +1, and -1 on the terminal step; ``cumulative``: the episode's return so
