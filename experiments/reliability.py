@@ -8,7 +8,9 @@ seeds, kill-and-resume at random points, checkpoint corruption.
 
 Each check is also a function that ``tests/test_reliability.py`` calls at a small size
 (and at full size under ``-m slow``). The run writes ``summary.md`` (what the README's
-"Reliability" section quotes) and ``reliability.json`` to ``--out``.
+"Reliability" section quotes) and ``reliability.json`` to ``--out``, after each check;
+a run with other settings than the defaults writes ``results/quick/reliability/``
+instead of the committed record.
 """
 
 from __future__ import annotations
@@ -31,12 +33,13 @@ import numpy as np
 
 import jaxshield as js
 from jaxshield import checkpoint as ckpt
-from jaxshield.args import Parser, positive_int
+from jaxshield.args import Parser, UsageError, positive_int, writable_folder
 from jaxshield.bench import processor_name
 from jaxshield.checkpoint import read_saved
 from jaxshield.files import read_npz, write_atomic, write_json
 from jaxshield.results import seed_keys
 from jaxshield.runner import STEP_FIELDS
+from jaxshield.studies.cases import output_folder
 from jaxshield.train import make_parts
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -286,29 +289,80 @@ def _markdown(report: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
+DEFAULT = {"quick": False, "seeds": 1000, "steps": 2000, "kill_runs": 5}
+
+
 def main(argv: list[str] | None = None) -> int:
+    """The checks the command line asks for; exit status 0, 2 (a mistake, before
+    anything runs), 1 (a check failed) or 130 (interrupted), each error in one line.
+
+    The report is written after each check, so a later failure loses none. A run with
+    other settings than :data:`DEFAULT` asked to write the committed record writes
+    ``results/quick/reliability/`` instead; ``--only`` adds its check to a report of the
+    same settings and refuses one of others (a report without settings has the defaults).
+    """
     p = Parser(prog="reliability", description=__doc__.split("\n\n")[0])
-    p.add_argument("--seeds", type=positive_int, default=1000,
+    p.add_argument("--seeds", type=positive_int, default=DEFAULT["seeds"],
                    help="seeds of the zero-violation runs")
-    p.add_argument("--steps", type=positive_int, default=2000,
+    p.add_argument("--steps", type=positive_int, default=DEFAULT["steps"],
                    help="decisions per seed of the zero-violation runs")
-    p.add_argument("--kill-runs", type=positive_int, default=5,
+    p.add_argument("--kill-runs", type=positive_int, default=DEFAULT["kill_runs"],
                    help="kill-and-resume runs (each killed twice)")
     p.add_argument("--out", default="results/reliability", help="output folder")
     p.add_argument("--only", choices=("bad-inputs", "violations", "kills", "corruption"),
                    help="one check only")
     p.add_argument("--quick", action="store_true", help="small versions of every check")
-    args = p.parse_args(argv)
-    quick = args.quick
-    saved = os.path.join(args.out, "reliability.json")
-    report = {}
-    if args.only and os.path.exists(saved):  # one check again: keep the others' figures
+    try:
+        args = p.parse_args(argv)
+        settings = {"quick": args.quick, "seeds": args.seeds, "steps": args.steps,
+                    "kill_runs": args.kill_runs}
+        out = output_folder("reliability", args.out, settings, DEFAULT)
+        writable_folder(out, "reliability")
+        report = _earlier_report(os.path.join(out, "reliability.json"), settings, args.only)
+    except UsageError as e:
+        sys.stderr.write(f"{e}\n")
+        return 2
+    try:
+        _measure(report, args, settings, out)
+    except KeyboardInterrupt:
+        sys.stderr.write(f"reliability: interrupted; the checks done are in {out}/\n")
+        return 130
+    except Exception as e:  # noqa: BLE001 - one line; the checks done are written
+        sys.stderr.write(f"reliability: error: {type(e).__name__}: {e}; the checks done are "
+                         f"in {out}/\n")
+        return 1
+    print(_markdown(report))
+    return 0
+
+
+def _earlier_report(saved: str, settings: dict, only: str | None) -> dict:
+    """The report ``--only`` adds its check to: the one in ``saved`` if its settings are
+    these; nothing without ``--only`` or a saved report."""
+    if not only or not os.path.exists(saved):
+        return {"settings": settings}
+    try:
         with open(saved, encoding="utf-8") as f:
             report = json.load(f)
+        if not isinstance(report, dict):
+            raise ValueError("not a JSON object")
+    except (OSError, ValueError) as e:
+        raise UsageError(f"reliability: error: {saved!r} is not a report this script "
+                         f"wrote ({e}); give another --out") from None
+    theirs = report.get("settings", DEFAULT)
+    if theirs != settings:
+        raise UsageError(f"reliability: error: {saved!r} holds checks made with {theirs}, "
+                         f"not {settings}; give those settings or another --out")
+    return {**report, "settings": settings}
+
+
+def _measure(report: dict, args, settings: dict, out: str) -> None:
+    """Run the checks asked for into ``report``, writing it after each one."""
+    quick = settings["quick"]
     cache = tempfile.mkdtemp(prefix="jaxshield-xla-cache-")  # compile once for all runs
     jax.config.update("jax_compilation_cache_dir", cache)
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
     todo = [args.only] if args.only else ["bad-inputs", "violations", "kills", "corruption"]
+    report["machine"] = f"{os.cpu_count()} CPUs ({processor_name()}), jax {jax.__version__}"
     try:
         for check in todo:
             t0 = time.perf_counter()
@@ -328,14 +382,10 @@ def main(argv: list[str] | None = None) -> int:
                 report["corruption"] = corruption(200 if quick else None)
             report[f"{check}_seconds"] = time.perf_counter() - t0
             print(f"{check}: {report[f'{check}_seconds']:.0f} s", flush=True)
+            write_json(os.path.join(out, "reliability.json"), report, indent=1)
+            write_atomic(os.path.join(out, "summary.md"), _markdown(report))
     finally:
         shutil.rmtree(cache, ignore_errors=True)
-    report["machine"] = f"{os.cpu_count()} CPUs ({processor_name()}), jax {jax.__version__}"
-    os.makedirs(args.out, exist_ok=True)
-    write_json(saved, report, indent=1)
-    write_atomic(os.path.join(args.out, "summary.md"), _markdown(report))
-    print(_markdown(report))
-    return 0
 
 
 if __name__ == "__main__":

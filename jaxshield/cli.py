@@ -230,6 +230,21 @@ def stored_difference(res, cfg: Config, seeds) -> str | None:
     return None
 
 
+# The columns of sweep.csv, one row per point (:func:`_sweep_row`).
+SWEEP_FIELDS = ("name", "shield", "depth", "regions", "seeds", "solved_fraction",
+                "solved_median", "violations", "backtracks", "resets", "halted",
+                "decisions_per_second")
+
+
+def _is_sweep_table(path: str) -> bool:
+    """Whether ``path`` is a ``sweep.csv`` a sweep wrote (its header is ours)."""
+    try:
+        with open(path, encoding="utf-8") as f:
+            return f.readline().rstrip("\r\n") == ",".join(SWEEP_FIELDS)
+    except (OSError, UnicodeDecodeError):
+        return False
+
+
 def _sweep_row(name: str, cfg: Config, res) -> dict:
     solved = ~np.isnan(res.solved_at)
     return {"name": name, "shield": cfg.shield, "depth": cfg.depth,
@@ -243,12 +258,17 @@ def _sweep_row(name: str, cfg: Config, res) -> dict:
 
 
 def cmd_sweep(args) -> int:
+    from jaxshield import placement
     from jaxshield.results import load, resolve_seeds, resumable, run
 
     devices, process = start_jax(args)  # first: a configuration already starts JAX
     configs = _sweep_grid(args)
     out = writable_folder(_per_process(args.out, process, folder=True))
-    seeds = resolve_seeds(args.seeds).tolist() if process is None else None
+    # The seeds a stored point must hold: with several processes, this process's own.
+    seeds = placement.layout(resolve_seeds(args.seeds), devices).local_seeds.tolist()
+    table = check_output_file(os.path.join(out, "sweep.csv"), args.recompute,
+                              flag="the sweep table", ours=_is_sweep_table,
+                              what="a sweep table of jaxshield", force_flag="--recompute")
     stored, notes, costs = {}, {}, {}
     for name, cfg in configs.items():  # every point is checked before any runs
         costs[name] = _cost_line(cfg, args.seeds, devices, name)
@@ -292,8 +312,8 @@ def cmd_sweep(args) -> int:
         rows.append(_sweep_row(name, cfg, res))
     if not rows:
         return 0
-    write_atomic(os.path.join(out, "sweep.csv"), csv_text(rows, list(rows[0])))
-    print(f"wrote {os.path.join(out, 'sweep.csv')}")
+    write_atomic(table, csv_text(rows, SWEEP_FIELDS))
+    print(f"wrote {table}")
     return 0
 
 

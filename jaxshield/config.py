@@ -176,6 +176,8 @@ class Config:
     adam_eps: float | None = None
 
     def __post_init__(self):
+        for f in dataclasses.fields(self):  # NumPy scalars as Python ones (JSON-ready)
+            object.__setattr__(self, f.name, _plain(getattr(self, f.name)))
         _validate(self)
 
     def hyper(self) -> Hyper:
@@ -226,12 +228,19 @@ def _fail(name: str, value, allowed: str):
     raise ValueError(f"Config.{name}={value!r} is invalid: {allowed}")
 
 
-def _int(cfg, name, lo=None, hi=None, allowed=None):
+# The largest count a field may hold: the arrays that count it are int32.
+INT32_MAX = 2**31 - 1
+
+
+def _int(cfg, name, lo=None, hi=INT32_MAX, allowed=None):
     v = getattr(cfg, name)
     if isinstance(v, bool) or not isinstance(v, int):
         _fail(name, v, allowed or "must be an int")
     if (lo is not None and v < lo) or (hi is not None and v > hi):
-        rng = f">= {lo}" if hi is None else f"in [{lo}, {hi}]"
+        if hi == INT32_MAX:  # the bound of every count: named only when it is crossed
+            rng = f">= {lo}" if v < lo else f"<= {INT32_MAX} (an int32)"
+        else:
+            rng = f">= {lo}" if hi is None else f"in [{lo}, {hi}]"
         _fail(name, v, allowed or f"must be {rng}")
 
 
@@ -239,10 +248,27 @@ def _real(cfg, name, lo=-math.inf, hi=math.inf, allow_inf=False):
     v = getattr(cfg, name)
     if isinstance(v, bool) or not isinstance(v, (int, float)):
         _fail(name, v, "must be a number")
-    if math.isnan(v) or (math.isinf(v) and not allow_inf):
+    try:
+        x = float(v)
+    except OverflowError:  # an int beyond any float
         _fail(name, v, "must be finite")
-    if not lo <= v <= hi:
+    if math.isnan(x) or (math.isinf(x) and not allow_inf):
+        _fail(name, v, "must be finite")
+    if not lo <= x <= hi:
         _fail(name, v, f"must be in [{lo}, {hi}]")
+
+
+def _plain(v):
+    """A NumPy scalar as the Python number or bool it holds; anything else as it is."""
+    import numpy as np
+
+    if isinstance(v, np.bool_):
+        return bool(v)
+    if isinstance(v, np.integer):
+        return int(v)
+    if isinstance(v, np.floating):
+        return float(v)
+    return v
 
 
 def _choice(cfg, name, options):
@@ -301,6 +327,7 @@ def _validate(cfg: Config) -> None:
         _int(h, name, lo)
     if h.batch_size > h.buffer_size:
         _fail("batch_size", h.batch_size, f"must be <= buffer_size ({h.buffer_size})")
+    _int(h, "gradient_steps", 1, 1_000)
     if h.sample_distinct and h.batch_size * h.gradient_steps > h.buffer_size:
         _fail("gradient_steps", h.gradient_steps, f"gradient_steps × batch_size distinct "
               f"transitions must fit in buffer_size ({h.buffer_size})")
@@ -310,13 +337,16 @@ def _validate(cfg: Config) -> None:
     _real(h, "lr_end", 0.0)
     _real(h, "gamma", 0.0, 1.0)
     _real(h, "max_grad_norm", 0.0, allow_inf=True)
+    if h.max_grad_norm <= 0:
+        _fail("max_grad_norm", h.max_grad_norm, "must be > 0 (inf: no clipping)")
     for name in ("eps_start", "eps_end", "eps_decay"):
         _real(h, name, 0.0, 1.0)
     _choice(h, "loss", LOSSES)
-    _int(h, "gradient_steps", 1, 1_000)
     _choice(h, "kernel_init", KERNEL_INITS)
     _choice(h, "optimizer", OPTIMIZERS)
     _real(h, "adam_eps", 0.0)
+    if h.adam_eps <= 0:  # 0 divides by zero on a parameter whose gradients are all 0
+        _fail("adam_eps", h.adam_eps, "must be > 0")
     _choice(h, "eps_schedule", ("exp", "linear"))
     for name in ("double", "truncation_is_terminal", "sample_distinct", "learn_on_terminal"):
         if not isinstance(getattr(h, name), bool):
@@ -329,6 +359,10 @@ def _check_unsafe(u, d: int) -> None:
     if u is None or isinstance(u, (NonFinite, Predicate)):
         return
     if isinstance(u, Boxes):
+        if not all(hasattr(x, "shape") and len(x.shape) == 2 for x in (u.low, u.high)):
+            got = " and ".join(str(getattr(x, "shape", type(x).__name__)) for x in (u.low, u.high))
+            _fail("unsafe", f"Boxes of {got}", "a fixed box set is Boxes of two arrays "
+                  "[K, obs_dim] (one set for every seed; random_boxes draws one per seed)")
         if u.obs_dim != d:
             _fail("unsafe", f"Boxes[{u.num_boxes}, {u.obs_dim}]", f"boxes must have width {d}, "
                   "the observation size of the environment")

@@ -69,6 +69,7 @@ import os
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from flax import struct
 
 from jaxshield.canopy import canopy_bytes
@@ -118,7 +119,7 @@ def check_arguments(env, params, state, unsafe: UnsafeSet | None, depth: int) ->
         (:func:`check_fits`), or ``Boxes`` of another width than the observation.
       TypeError: ``unsafe`` not an unsafe set, or ``state`` not a state of ``env``.
     """
-    if isinstance(depth, bool) or not isinstance(depth, int) or depth < 0:
+    if isinstance(depth, bool | np.bool_) or not isinstance(depth, int | np.integer) or depth < 0:
         raise ValueError(f"depth={depth!r} is invalid: must be an int >= 0")
     if unsafe is not None and not isinstance(unsafe, Boxes | NonFinite | Predicate | Union):
         raise TypeError(f"unsafe={unsafe!r} is invalid: must be None, Boxes, NonFinite, "
@@ -128,11 +129,25 @@ def check_arguments(env, params, state, unsafe: UnsafeSet | None, depth: int) ->
         raise TypeError(f"state of type {type(state).__name__} is invalid: must be a "
                         f"{state_type.__module__}.{state_type.__name__} of this environment "
                         "(e.g. from env.reset_env)")
-    for boxes in (unsafe.sets if isinstance(unsafe, Union) else (unsafe,)):
-        if isinstance(boxes, Boxes) and boxes.obs_dim != obs_dim:
+    for boxes in _members(unsafe):
+        if not isinstance(boxes, Boxes):
+            continue
+        if not all(hasattr(x, "shape") and len(x.shape) == 2 for x in (boxes.low, boxes.high)):
+            got = " and ".join(str(getattr(x, "shape", type(x).__name__))
+                               for x in (boxes.low, boxes.high))
+            raise ValueError(f"unsafe=Boxes of {got} is invalid: boxes must be two arrays "
+                             "[K, obs_dim] (under vmap, one such set per root)")
+        if boxes.obs_dim != obs_dim:
             raise ValueError(f"unsafe=Boxes[{boxes.num_boxes}, {boxes.obs_dim}] is invalid: "
                              f"boxes must have width {obs_dim}, the observation size")
     check_fits(num_actions(env), obs_dim, depth)
+
+
+def _members(unsafe: UnsafeSet | None) -> list:
+    """The sets a (possibly nested) union is made of; a set that is no union itself."""
+    if isinstance(unsafe, Union):
+        return [m for s in unsafe.sets for m in _members(s)]
+    return [unsafe]
 
 
 def expand(env, params, state, unsafe: UnsafeSet | None, depth: int) -> Tree:
@@ -153,7 +168,7 @@ def expand(env, params, state, unsafe: UnsafeSet | None, depth: int) -> Tree:
       admissible.
     """
     check_arguments(env, params, state, unsafe, depth)
-    return _expand(env, params, state, unsafe, depth)
+    return _expand(env, params, state, unsafe, int(depth))
 
 
 @functools.partial(jax.jit, static_argnums=(0, 4))
@@ -230,7 +245,7 @@ def admissible(env, params, state, unsafe: UnsafeSet | None, depth: int) -> jax.
     arguments are checked first (:func:`check_arguments`).
     """
     check_arguments(env, params, state, unsafe, depth)
-    return _admissible(env, params, state, unsafe, depth)
+    return _admissible(env, params, state, unsafe, int(depth))
 
 
 @functools.partial(jax.jit, static_argnums=(0, 4))
@@ -365,6 +380,15 @@ def check_fits(num_actions: int, obs_dim: int, depth: int, trees: int = 1,
         per = f" for {trees} seeds" if trees > 1 else " per seed"
         raise ValueError(
             f"depth={depth!r} is invalid: a look-ahead of {num_actions}**{depth} states "
-            f"needs about {need / 2**30:.1f} GiB{per}, more than the {limit / 2**30:.1f} "
+            f"needs {gibibytes(need)}{per}, more than the {limit / 2**30:.1f} "
             "GiB available; lower depth"
         )
+
+
+def gibibytes(n: int) -> str:
+    """``n`` bytes in words, however large: ``"about 1.5 GiB"``.
+
+    >>> gibibytes(3 * 2**29), gibibytes(2**2000)
+    ('about 1.5 GiB', 'more than 2**1000 bytes')
+    """
+    return f"about {n / 2**30:.1f} GiB" if n < 2**1000 else "more than 2**1000 bytes"

@@ -18,12 +18,13 @@ from jaxshield.files import UnreadableFile, read_npz, written_by_us
 
 
 def check_output_file(path: str, force: bool, flag: str = "--out", ours=written_by_us,
-                      what: str = "a results file of jaxshield") -> str:
+                      what: str = "a results file of jaxshield",
+                      force_flag: str = "--force") -> str:
     """Refuse, before any work, an output path that would fail or destroy a user's file.
 
     An empty path, a folder, or an existing file this package did not write (``ours``
-    says; unless ``force``) is a :class:`UsageError`; the folder it goes in must be
-    writable.
+    says; unless ``force``, the command's ``force_flag``) is a :class:`UsageError`; the
+    folder it goes in must be writable.
     """
     if not path.strip():
         raise UsageError(f"jaxshield: error: {flag} is empty; give a file path such as run.npz")
@@ -32,7 +33,7 @@ def check_output_file(path: str, force: bool, flag: str = "--out", ours=written_
                          "path such as run.npz")
     if os.path.exists(path) and not force and not ours(path):
         raise UsageError(f"jaxshield: error: {flag} {path!r} exists and is not {what}; "
-                         "choose another path or pass --force to replace it")
+                         f"choose another path or pass {force_flag} to replace it")
     writable_folder(os.path.dirname(os.path.abspath(path)))
     return path
 

@@ -250,11 +250,20 @@ def seed_keys(seeds: Sequence[int] | np.ndarray) -> jax.Array:
     return jax.vmap(jax.random.key)(np.asarray(seeds, np.uint32))
 
 
+# The most seeds a run takes (each holds a replay and a network: far more than any
+# machine's memory long before this).
+MAX_SEEDS = 2**24
+
+
 def resolve_seeds(seeds: int | Sequence[int]) -> np.ndarray:
-    """``n -> [0 … n-1]``; a sequence is taken as given (distinct, non-negative ints)."""
+    """``n -> [0 … n-1]`` (at most :data:`MAX_SEEDS`); a sequence is taken as given
+    (distinct ints in ``[0, 2**32)``)."""
     if isinstance(seeds, (int, np.integer)) and not isinstance(seeds, bool):
         if seeds < 1:
             raise ValueError(f"seeds={seeds!r} is invalid: need at least one seed")
+        if seeds > MAX_SEEDS:
+            raise ValueError(f"seeds={seeds!r} is invalid: at most {MAX_SEEDS:,} seeds in a "
+                             "run; sweep more as several runs of seed lists")
         return np.arange(int(seeds))
     try:
         arr = np.asarray(list(seeds))

@@ -43,7 +43,7 @@ from jaxshield.progress import (
     progress_bar,
     status,
 )
-from jaxshield.runner import STEP_FIELDS
+from jaxshield.runner import STEP_FIELDS, check_runners_fit
 from jaxshield.train import make_parts
 
 # Events counted per episode (``Results.episode_<name>``) and per seed (``Results.<name>``).
@@ -157,7 +157,8 @@ def estimate(cfg: Config, seeds: int | Sequence[int] = 8,
 
     Nothing is compiled or run; ``done`` decisions already made (a resume) are left out.
     ``check``: first refuse, as ``run`` does, trees that do not fit in memory
-    (:func:`jaxshield.lookahead.check_fits`, a ``ValueError``).
+    (:func:`jaxshield.lookahead.check_fits`, a ``ValueError``), and runners that do not
+    (:func:`jaxshield.runner.check_runners_fit`).
     """
     if not isinstance(cfg, Config):
         raise NotAConfig(f"cfg={cfg!r} is invalid: give a jaxshield.Config "
@@ -173,6 +174,8 @@ def estimate(cfg: Config, seeds: int | Sequence[int] = 8,
     if check and looks:
         check_fits(env.num_actions, env.obs_dim, depth, trees=per_device,
                    carried=depth > 0)
+    if check:
+        check_runners_fit(cfg, per_device)
     once, per_seed = _LEARNER_SECONDS.get(cfg.preset, _LEARNER_SECONDS["paper"])
     return Cost(
         shield=cfg.shield, depth=depth, leaves=leaves, nodes=leaves, tree_nodes=nodes,
@@ -341,6 +344,9 @@ def run(
             raise ValueError(f"{name}={flag!r} is invalid: must be True or False")
     seed_arr = resolve_seeds(seeds)
     total = cfg.total_steps
+    if checkpoint is not None and not isinstance(checkpoint, str | os.PathLike):
+        raise TypeError(f"checkpoint={checkpoint!r} is invalid: give a file path (str or "
+                        "os.PathLike) or None")
     path = None if checkpoint is None else os.fspath(checkpoint)
     if resume and path is None:
         raise ValueError("resume=True is invalid without checkpoint=PATH: there is nothing "
@@ -353,10 +359,12 @@ def run(
                       "before jaxshield was imported, or XLA_FLAGS caps the ISA above AVX): "
                       "a seed's results may depend on the seeds beside it on a device "
                       "(see jaxshield.rounding)", stacklevel=2)
+    per_device = max(b.stop - b.start for _, b in lay.blocks)
     if cfg.shield != "none":  # every seed of a device holds its tree at once
         env = spec(cfg.env_id)
-        check_fits(env.num_actions, env.obs_dim, cfg.depth,
-                   trees=max(b.stop - b.start for _, b in lay.blocks), carried=cfg.depth > 0)
+        check_fits(env.num_actions, env.obs_dim, cfg.depth, trees=per_device,
+                   carried=cfg.depth > 0)
+    check_runners_fit(cfg, per_device)
     n_real = lay.local_seeds.size  # this process's real seeds: the first rows of its blocks
     init, advance = make_parts(cfg)
     init_fn = jax.jit(jax.vmap(init))

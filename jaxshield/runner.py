@@ -166,3 +166,49 @@ def init_runner(loop: Loop, key: jax.Array) -> Runner:
         episode=zero, episode_return=jnp.float32(0), episode_length=zero,
         episode_backtracks=zero, halted=jnp.zeros((), bool), canopy=canopy,
     )
+
+
+def runner_bytes(cfg: Config) -> int:
+    """Rough memory one seed's :class:`Runner` holds besides its look-ahead: the replay
+    (``buffer_size`` transitions), the history (``memory`` visits) and the network's
+    parameters five times over (with the target, the two Adam moments and a gradient).
+
+    >>> runner_bytes(Config(preset="paper")) // 1_000_000  # a replay of 100 000
+    4
+    """
+    return sum(_runner_parts(cfg).values())
+
+
+def _runner_parts(cfg: Config) -> dict[str, int]:
+    """:func:`runner_bytes` by the field that sizes each part."""
+    env, h = spec(cfg.env_id), cfg.hyper()
+    transition = 4 * (2 * env.obs_dim + 2) + 1  # two observations, action, reward, done
+    visit = 4 * (2 * env.obs_dim + 4) + env.num_actions  # a state, its observation, …
+    widths = (env.obs_dim, *h.hidden, env.num_actions)
+    weights = sum(a * b + b for a, b in zip(widths, widths[1:], strict=False))
+    return {"buffer_size": h.buffer_size * transition, "memory": cfg.memory * visit,
+            "hidden": 5 * 4 * weights}
+
+
+def check_runners_fit(cfg: Config, seeds: int) -> None:
+    """Refuse, before anything is traced, ``seeds`` runners on one device that do not
+    fit in memory (:func:`jaxshield.lookahead.memory_limit`).
+
+    Raises:
+      ValueError: naming the field whose part is the largest (``buffer_size``,
+        ``memory`` or ``hidden``), the memory needed and the memory available.
+    """
+    from jaxshield.lookahead import gibibytes, memory_limit
+
+    parts = _runner_parts(cfg)
+    need, limit = seeds * sum(parts.values()), memory_limit()
+    if need <= limit:
+        return
+    name = max(parts, key=parts.get)
+    h = cfg.hyper()
+    value = {"buffer_size": h.buffer_size, "memory": cfg.memory, "hidden": h.hidden}[name]
+    per = f"{seeds} seeds'" if seeds > 1 else "one seed's"
+    raise ValueError(f"{name}={value!r} is invalid: {per} replay, history and network "
+                     f"need {gibibytes(need)}, more than the {limit / 2**30:.1f} GiB "
+                     f"available; lower {name}"
+                     + (" or run fewer seeds on a device" if seeds > 1 else ""))

@@ -171,6 +171,10 @@ class Predicate:
 
     fn: Callable[[jax.Array], jax.Array] = struct.field(pytree_node=False)
 
+    def __post_init__(self):
+        if not callable(self.fn):
+            raise TypeError(f"Predicate: fn must be a function obs -> bool, got {self.fn!r}")
+
     def contains(self, obs: jax.Array) -> jax.Array:
         return jnp.asarray(self.fn(obs), dtype=bool)
 

@@ -83,6 +83,12 @@ KEY = jax.random.key(0)
 ONES2, TRUE2 = jnp.ones(2), jnp.array([True, True])
 
 
+def _root():
+    """A CartPole state (the root of a look-ahead)."""
+    env, params = js.make_env("CartPole-v1")
+    return env.reset_env(KEY, params)[1]
+
+
 def boxes(**kw):
     """``random_boxes`` over two dimensions, with ``kw`` replacing a good argument."""
     args = {"key": KEY, "k": 2, "obs_low": -ONES2, "obs_high": ONES2,
@@ -162,7 +168,20 @@ TABLE: list[Bad] = [
     cli("reproduce: zero steps", ["reproduce", "--steps", "0"], "--steps"),
     cli("reproduce: unknown flag", ["reproduce", "--bogus"], "unrecognized"),
     cli("reproduce: folder is a file", ["reproduce", "--out", "{tmp}/notes.txt"],
-        "cannot write", files={"notes.txt": "notes"}),
+        "it is a file", files={"notes.txt": "notes"}),
+    cli("reproduce: folder holds a user's config.json",
+        ["reproduce", "--quick", "--out", "{tmp}/st"], "no study wrote",
+        files={"st/config.json": "notes"}),
+    cli("reproduce: folder holds a user's file but no config.json",
+        ["reproduce", "--quick", "--out", "{tmp}/st"], "no study wrote",
+        files={"st/notes.txt": "notes"}),
+    cli("reproduce: seeds whose trees cannot fit", ["reproduce", "--seeds", "10000000",
+                                                     "--out", "{tmp}/st"], "GiB"),
+    cli("sweep: its table is a folder", SWEEP, "is a folder", files={"sw/sweep.csv": "folder"}),
+    cli("sweep: its table is a user's file", SWEEP, "not a sweep table",
+        files={"sw/sweep.csv": "notes"}),
+    cli("a depth beyond any memory", ["train", "--depth", "2000"], "2**1000 bytes"),
+    cli("more seeds than a run takes", ["train", "--seeds", "1000000000000"], "at most"),
     # ---------------------------------------------------------- command line: several hosts
     cli("coordinator without a port", ["train", "--coordinator", "nohost"], "HOST:PORT"),
     cli("coordinator on port 0", ["train", "--coordinator", "host:0"], "HOST:PORT"),
@@ -247,6 +266,22 @@ TABLE: list[Bad] = [
     api("unknown field", lambda tmp: js.Config(bogus=1), TypeError, "bogus"),
     api("batch above buffer", lambda tmp: js.Config(batch_size=20, buffer_size=10), ValueError,
         "<= buffer_size"),
+    api("zero Adam epsilon", lambda tmp: js.Config(adam_eps=0.0), ValueError,
+        "Config.adam_eps=0.0"),
+    api("zero clipping norm", lambda tmp: js.Config(max_grad_norm=0.0), ValueError,
+        "Config.max_grad_norm=0.0"),
+    api("a learning rate beyond any float", lambda tmp: js.Config(lr=10**400), ValueError,
+        "finite"),
+    api("gradient steps as text", lambda tmp: js.Config(preset="paper", gradient_steps="3"),
+        ValueError, "Config.gradient_steps='3'"),
+    api("a history beyond int32", lambda tmp: js.Config(memory=3_000_000_000), ValueError,
+        "Config.memory"),
+    api("fixed boxes batched like random ones",
+        lambda tmp: js.Config(unsafe=js.Boxes(low=np.zeros((2, 1, 4)), high=np.ones((2, 1, 4)))),
+        ValueError, "[K, obs_dim]"),
+    api("fixed boxes of no arrays",
+        lambda tmp: js.Config(unsafe=js.Boxes(low=None, high=None)), ValueError,
+        "[K, obs_dim]"),
     # --------------------------------------------------------------------------- run
     api("run: a dict as the configuration", lambda tmp: js.run({"shield": "none"}, 1),
         TypeError, "cfg="),
@@ -271,6 +306,16 @@ TABLE: list[Bad] = [
         "not an .npz", files={"c.npz": "random"}),
     api("run: a tree that cannot fit", lambda tmp: js.run(js.Config(depth=40), 1),
         ValueError, "GiB"),
+    api("run: a replay that cannot fit",
+        lambda tmp: js.run(js.Config(buffer_size=2_000_000_000), 1), ValueError,
+        "buffer_size=2000000000"),
+    api("run: networks that cannot fit for their seeds",
+        lambda tmp: js.run(js.Config(hidden=(100_000, 100_000)), 8), ValueError,
+        "fewer seeds"),
+    api("run: more seeds than a run takes", lambda tmp: js.run(CFG, 10**12), ValueError,
+        "at most"),
+    api("run: a checkpoint that is no path", lambda tmp: js.run(CFG, 1, checkpoint=3),
+        TypeError, "checkpoint=3"),
     api("make_train: a dict", lambda tmp: js.make_train({"shield": "none"}), TypeError,
         "cfg="),
     api("make_train: nothing", lambda tmp: js.make_train(None), TypeError, "cfg="),
@@ -320,6 +365,14 @@ TABLE: list[Bad] = [
     api("Boxes: NaN bound", lambda tmp: js.Boxes(low=[[math.nan]], high=[[1.0]]), ValueError,
         "NaN"),
     api("union: text", lambda tmp: js.union("x"), TypeError, "not an unsafe set"),
+    api("Predicate: not a function", lambda tmp: js.Predicate(fn=3), TypeError, "fn"),
+    api("admissible: a union in a union of narrow boxes", lambda tmp: js.admissible(
+        *js.make_env("CartPole-v1"), _root(),
+        js.Union(sets=(js.Union(sets=(js.Boxes(low=[[0.0] * 3], high=[[1.0] * 3]),)),)), 2),
+        ValueError, "width 4"),
+    api("admissible: a depth beyond any memory",
+        lambda tmp: js.admissible(*js.make_env("CartPole-v1"), _root(), None, 10**6),
+        ValueError, "2**1000 bytes"),
     api("union: a number", lambda tmp: js.union(1), TypeError, "not an unsafe set"),
     api("union: box sets of two widths",
         lambda tmp: js.union(js.Boxes.empty(4), js.Boxes.empty(2)), ValueError, "obs_dim"),
@@ -503,3 +556,15 @@ if __name__ == "__main__":  # the README's numbers
               f"from Python): {len(TABLE) - len(failed)} end in a one-line error")
         print("\n".join(failed))
         sys.exit(1 if failed else 0)
+
+
+def test_numpy_scalars_are_the_numbers_they_hold():
+    """A field, a depth or a seed count from a NumPy array is taken as the Python number
+    (a sweep over ``np.arange`` depths works), and the config is the same one."""
+    cfg = js.Config(depth=np.int64(3), lr=np.float32(0.5), double=np.bool_(True))
+    assert cfg == js.Config(depth=3, lr=float(np.float32(0.5)), double=True)
+    assert type(cfg.depth) is int and type(cfg.lr) is float and type(cfg.double) is bool
+    env, params = js.make_env("CartPole-v1")
+    root = _root()
+    assert js.admissible(env, params, root, None, np.int64(2)).tolist() == \
+        js.admissible(env, params, root, None, 2).tolist()

@@ -90,3 +90,33 @@ def test_readme_quotes_the_measured_figures():
     kills = sum(len(k["kills"]) for k in report["kills"])
     assert f"{kills} SIGKILLs" in section
     assert all(not k["differs"] for k in report["kills"])
+
+
+def test_a_run_writes_where_its_settings_belong_and_keeps_each_check_it_made(
+        tmp_path, monkeypatch, capsys):
+    """Other settings than the defaults asked to write the committed record write
+    ``results/quick/reliability``; the report is written after each check, so a failing
+    check loses none before it; ``--only`` adds to a report of its own settings only; a
+    mistake is one line, exit status 2, before anything runs (the checks are stand-ins)."""
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.setattr(rel, "bad_inputs", lambda: "all refused")
+    monkeypatch.setattr(rel.jax.config, "update", lambda *args: None)  # this process's cache
+
+    def no_space(*args, **kwargs):
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(rel, "zero_violations", no_space)
+    assert rel.main(["--quick"]) == 1
+    quick = tmp_path / "results" / "quick" / "reliability"
+    saved = json.loads((quick / "reliability.json").read_text())
+    assert saved["bad_inputs"] == "all refused" and "violations" not in saved
+    assert saved["settings"]["quick"] is True
+    assert "No space left" in capsys.readouterr().err
+    assert not (tmp_path / "results" / "reliability").exists()
+
+    assert rel.main(["--only", "bad-inputs"]) == 0  # the defaults: the record itself
+    assert (tmp_path / "results" / "reliability" / "reliability.json").exists()
+    assert rel.main(["--only", "bad-inputs", "--seeds", "5", "--out", str(quick)]) == 2
+    assert rel.main(["--seeds", "0"]) == 2
+    err = capsys.readouterr().err.splitlines()
+    assert len(err) == 2 and "holds checks made with" in err[0] and "--seeds" in err[1]

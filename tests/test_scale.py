@@ -153,6 +153,18 @@ def test_two_processes_split_the_seeds_of_one_run(tmp_path, subprocess_env):
                            env=subprocess_env(), capture_output=True, text=True, timeout=300)
     assert alone.returncode == 0, alone.stderr[-2000:]
 
+    # Asked again for 8 seeds, each process compares its stored point with its own
+    # seeds: process 0 holds 0-3 either way (skipped), process 1 held 4 of 4-7 (refused).
+    eight = [*args[:args.index("--seeds")], "--seeds", "8", *args[args.index("--seeds") + 2:]]
+    join = ["--coordinator", f"localhost:{_free_port()}", "--num-processes", "2",
+            "--cpu-devices", "2", "--out", str(tmp_path / "hosts")]
+    again = [subprocess.Popen([sys.executable, *eight, *join, "--process-id", str(i)],
+                              env=subprocess_env(), stdout=subprocess.PIPE,
+                              stderr=subprocess.PIPE, text=True) for i in range(2)]
+    (out0, err0), (_, err1) = (p.communicate(timeout=300) for p in again)
+    assert again[0].returncode == 0 and "skipped" in out0, err0[-2000:]
+    assert again[1].returncode == 2 and "holds another run (seeds [4] there" in err1, err1
+
     name = "backtrack-depth2-regions1.npz"
     parts = [js.load(tmp_path / "hosts" / f"process{i}" / name) for i in range(2)]
     whole = js.load(tmp_path / "alone" / name)

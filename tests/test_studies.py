@@ -7,6 +7,7 @@ from. One run per study (module-scoped), since compiling dominates a quick run.
 
 from __future__ import annotations
 
+import dataclasses
 import os
 
 import numpy as np
@@ -14,7 +15,7 @@ import pytest
 
 from jaxshield import Config, run
 from jaxshield.bench import processor_name
-from jaxshield.studies import STUDIES, main
+from jaxshield.studies import STUDIES, cases, compare_modes, main
 from jaxshield.studies.backtrack_timeline import backtrack_events, pick_episode, timeline_case
 from jaxshield.studies.tables import column, read_csv, select
 
@@ -100,6 +101,70 @@ def test_bad_arguments_exit_2(capsys, tmp_path):
     assert main("compare_modes", ["--out", str(blocked / "x")]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 4 and all(line.startswith("compare_modes: error:") for line in err)
+
+
+@pytest.mark.parametrize("name", sorted(STUDIES))
+def test_a_run_other_than_the_default_never_writes_the_record(name, tmp_path, monkeypatch):
+    """Asked to write ``results/<study>`` (the default ``--out``) with other settings, a
+    study writes ``results/quick/<study>``; its default run, and any other folder, are
+    written as asked. Decided before the study runs (its ``run`` is a stand-in here)."""
+    monkeypatch.chdir(tmp_path)
+    written = []
+    study = STUDIES[name]
+    monkeypatch.setitem(STUDIES, name, dataclasses.replace(
+        study, run=lambda out, s: written.append(out) or {"text": ""}))
+    record = os.path.join("results", name)
+    assert main(name, ["--quick"]) == 0
+    assert main(name, ["--steps", "7"]) == 0
+    assert main(name, []) == 0
+    assert main(name, ["--quick", "--out", "mine"]) == 0
+    assert written == [os.path.join("results", "quick", name)] * 2 + [record, "mine"]
+    assert os.path.realpath(cases.output_folder(name, os.path.join(os.getcwd(), record),
+                                                study.quick, study.default, False)) == \
+        os.path.realpath(os.path.join("results", "quick", name))
+
+
+def test_a_folder_of_a_users_files_is_refused_and_a_studys_own_is_not(tmp_path):
+    """``config.json`` a study did not write, or files without one: refused before
+    anything runs (the files untouched); missing, empty, or a study's own folder: used."""
+    mine = tmp_path / "mine"
+    mine.mkdir()
+    (mine / "config.json").write_text("my notes\n")
+    notes = tmp_path / "notes"
+    notes.mkdir()
+    (notes / "summary.md").write_text("my summary\n")
+    for folder in (mine, notes, notes / "summary.md"):
+        with pytest.raises(ValueError, match="is invalid: it is a"):
+            cases.check_output_folder(os.fspath(folder))
+    assert main("compare_modes", ["--quick", "--out", os.fspath(mine)]) == 2
+    assert (mine / "config.json").read_text() == "my notes\n"
+    ours = tmp_path / "ours"
+    cases.write_config(os.fspath(ours), STUDIES["compare_modes"].quick,
+                       compare_modes.cases(STUDIES["compare_modes"].quick))
+    (tmp_path / "empty").mkdir()
+    for folder in (ours, tmp_path / "empty", tmp_path / "missing"):
+        cases.check_output_folder(os.fspath(folder))
+
+
+def test_a_failure_or_an_interrupt_during_a_study_ends_in_one_line(capsys, monkeypatch,
+                                                                   tmp_path):
+    for error, status in ((OSError(28, "No space left on device"), 1),
+                          (KeyboardInterrupt(), 130)):
+        def failing(out, s, error=error):
+            raise error
+        monkeypatch.setitem(STUDIES, "compare_modes", dataclasses.replace(
+            STUDIES["compare_modes"], run=failing))
+        assert main("compare_modes", ["--quick", "--out", os.fspath(tmp_path)]) == status
+        err = capsys.readouterr().err
+        assert err.count("\n") == 1 and f"in {tmp_path}/" in err, err
+        assert status == 130 or "No space left" in err
+
+
+def test_a_case_that_cannot_fit_its_seeds_is_refused_before_anything_runs(capsys):
+    """Each case runs on one device with all its seeds: the deepest case of the depth
+    sweep cannot hold a million trees, which ends the command before any case runs."""
+    assert main("sweep_depth", ["--seeds", "1000000", "--out", "/nonexistent/x"]) == 2
+    assert "GiB" in capsys.readouterr().err
 
 
 def test_sweep_depth(tmp_path_factory):

@@ -25,7 +25,14 @@ from jaxshield.envs import EnvSpec, make_env, observe, spec
 from jaxshield.files import write_atomic
 from jaxshield.results import seed_keys
 from jaxshield.studies import figures
-from jaxshield.studies.cases import PRESET, Case, base_config, write_config
+from jaxshield.studies.cases import (
+    PRESET,
+    Case,
+    base_config,
+    check_output_folder,
+    output_folder,
+    write_config,
+)
 from jaxshield.studies.figures import plt
 from jaxshield.studies.tables import column, markdown, read_csv, write_csv
 from jaxshield.train import make_parts
@@ -211,6 +218,8 @@ def timeline_rows(rec: dict, seed: int, i: int, a: int, b: int, events: list[dic
 
 def run(out: str, s: Settings = DEFAULT, progress: bool = True) -> dict:
     """One shielded episode, with each dead end, restored state and ban drawn."""
+    out = output_folder("backtrack_timeline", out, s, DEFAULT, progress)
+    check_output_folder(out)
     cfg, seeds = timeline_case(s), list(range(s.seeds))
     env = spec(cfg.env_id)
     write_config(out, s, cases(s))
@@ -232,7 +241,7 @@ def run(out: str, s: Settings = DEFAULT, progress: bool = True) -> dict:
     draw(os.path.join(out, "backtrack_timeline.png"), rows, ep, s, env)
     text = summary(rows, ep, s, env)
     write_atomic(os.path.join(out, "summary.md"), text)
-    return {"rows": rows, "events": events, "seed": ep.seed, "text": text}
+    return {"rows": rows, "events": events, "seed": ep.seed, "text": text, "out": out}
 
 
 # --------------------------------------------------------------------------- the summary

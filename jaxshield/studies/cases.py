@@ -15,6 +15,11 @@ its outputs are the same bit for bit, every case is compiled once, and the cases
 compile side by side (laying one case's seeds over the devices instead, the cases and
 their compilations would run one after the other).
 
+A study's default run writes its committed record, ``results/<study>/``; any other run
+asked to write there writes ``results/quick/<study>/`` instead (:func:`output_folder`),
+and a folder that holds files no study wrote is refused before anything runs
+(:func:`check_output_folder`).
+
 >>> cfg = base_config(1_000, shield="backtrack", depth=2)
 >>> (cfg.invalid_regions, cfg.on_violation, label({"mode": "backtrack", "depth": 2}))
 (1, 'end_episode', 'mode=backtrack, depth=2')
@@ -23,6 +28,7 @@ their compilations would run one after the other).
 from __future__ import annotations
 
 import dataclasses
+import json
 import math
 import os
 import queue
@@ -97,6 +103,62 @@ def seed_rows(labels: dict, res: Results, steps_lost: bool = True) -> list[dict]
 def episode_rows(labels: dict, res: Results) -> list[dict]:
     """One tidy row per finished episode: the ``labels``, then ``EPISODE_COLUMNS``."""
     return [{**labels, **{k: row[k] for k in EPISODE_COLUMNS}} for row in res.episodes_table()]
+
+
+# ----------------------------------------------------------------- where a study writes
+
+
+def output_folder(name: str, out: str, settings: object, default: object,
+                  progress: bool = True) -> str:
+    """``out``, unless it is study ``name``'s committed record (``results/<name>``, from
+    the working folder or this checkout) and ``settings`` are not its ``default``: then
+    the ``quick/<name>`` folder beside it (said in one line when ``progress``).
+
+    >>> from jaxshield.studies import compare_modes as cm
+    >>> output_folder("compare_modes", "results/compare_modes", cm.QUICK, cm.DEFAULT, False)
+    'results/quick/compare_modes'
+    >>> output_folder("compare_modes", "/tmp/x", cm.QUICK, cm.DEFAULT, False)
+    '/tmp/x'
+    """
+    if settings == default:
+        return out
+    record = os.path.join("results", name)
+    checkout = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+    records = {os.path.realpath(record), os.path.realpath(os.path.join(checkout, record))}
+    if os.path.realpath(out) not in records:
+        return out
+    target = os.path.join(os.path.dirname(os.path.normpath(out)), "quick", name)
+    if progress:
+        print(f"[{name}] not the default settings: writing {target}/, not the committed "
+              f"record {out}/", flush=True)
+    return target
+
+
+def is_study_folder(out: str) -> bool:
+    """Whether ``out`` is missing, empty, or a study's folder (its ``config.json`` one a
+    study wrote: its settings and its cases)."""
+    if not os.path.isdir(out) or not os.listdir(out):
+        return not os.path.exists(out) or os.path.isdir(out)
+    try:
+        with open(os.path.join(out, "config.json")) as f:
+            record = json.load(f)
+    except (OSError, ValueError):
+        return False
+    return isinstance(record, dict) and {"settings", "cases"} <= set(record)
+
+
+def check_output_folder(out: str) -> None:
+    """Refuse, before anything runs, a folder a study would write its files into that
+    holds files no study wrote (a study replaces its own files, never a user's).
+
+    Raises:
+      ValueError: naming the folder.
+    """
+    if not is_study_folder(out):
+        what = "a file" if os.path.exists(out) and not os.path.isdir(out) else (
+            "a folder whose config.json no study wrote")
+        raise ValueError(f"out={out!r} is invalid: it is {what}; give a new or empty "
+                         "folder, or one a study wrote")
 
 
 def write_config(out: str, settings: object, cases: list[Case]) -> None:

@@ -4,8 +4,12 @@
 ``results/<study>/``; ``--quick`` starts from its quick settings instead, and
 ``--seeds N`` / ``--steps N`` replace the number of seeds and the decisions per seed of
 either. A mistake (a value that is not a positive integer, settings that no
-configuration accepts, a folder that cannot be written) ends in one line on stderr
-and exit status 2, before anything runs. ``--cpu-devices N`` splits the CPU into ``N``
+configuration accepts, a case whose trees do not fit in memory, a folder that cannot be
+written or that holds files no study wrote) ends in one line on stderr and exit status
+2, before anything runs; a non-default run asked to write the committed record writes
+``results/quick/<study>/`` (:func:`jaxshield.studies.cases.output_folder`). A failure
+or an interrupt during the run ends in one line too (exit status 1 or 130), the files
+written so far kept. ``--cpu-devices N`` splits the CPU into ``N``
 devices (default: one per core, when JAX has not started yet) and the study runs ``N``
 of its cases at once, each on one device (:func:`jaxshield.studies.cases.run_each`).
 
@@ -33,6 +37,10 @@ from jaxshield.args import (
     split_cpu,
     writable_folder,
 )
+from jaxshield.envs import spec
+from jaxshield.lookahead import check_fits
+from jaxshield.runner import check_runners_fit
+from jaxshield.studies.cases import check_output_folder, output_folder
 
 if TYPE_CHECKING:
     from jaxshield.studies import Study
@@ -68,18 +76,41 @@ def main(study: Study, argv: list[str] | None = None, prog: str | None = None) -
     try:
         args = parser(study, prog).parse_args(argv)
         s = settings(study, args)
+        out = output_folder(study.name, args.out, s, study.default)
         try:
-            study.cases(s)  # every configuration, built (and checked) before any run
+            check_cases(study.cases(s), s.seeds)  # built and checked before any run
+            check_output_folder(out)
         except ValueError as e:
             raise UsageError(f"{prog}: error: {e}") from None
         # One device per core unless asked, if JAX has not started yet.
         split_cpu(args.cpu_devices or cpu_cores(), prog, required=args.cpu_devices is not None)
-        writable_folder(args.out, prog)
+        writable_folder(out, prog)
     except UsageError as e:  # one line, exit status 2
         sys.stderr.write(f"{e}\n")
         return 2
     start = time.perf_counter()
-    result = study.run(args.out, s)
+    try:
+        result = study.run(out, s)
+    except KeyboardInterrupt:
+        sys.stderr.write(f"{prog}: interrupted; what was done is in {out}/\n")
+        return 130
+    except (OSError, ValueError) as e:  # one line; the files written so far stay
+        sys.stderr.write(f"{prog}: error: {e}; what was done is in {out}/\n")
+        return 1
     print(result["text"])
-    print(f"wrote {result.get('out', args.out)}/ in {time.perf_counter() - start:.0f} s")
+    print(f"wrote {result.get('out', out)}/ in {time.perf_counter() - start:.0f} s")
     return 0
+
+
+def check_cases(cases: object, seeds: int) -> None:
+    """Refuse, before anything runs, a case whose look-ahead trees or runners do not fit
+    in memory with every seed on one device, as a study runs each case
+    (:func:`jaxshield.lookahead.check_fits`, :func:`jaxshield.runner.check_runners_fit`:
+    a ``ValueError``)."""
+    configs = cases.values() if isinstance(cases, dict) else [cfg for _, cfg in cases]
+    for cfg in configs:
+        if cfg.shield != "none":
+            env = spec(cfg.env_id)
+            check_fits(env.num_actions, env.obs_dim, cfg.depth, trees=seeds,
+                       carried=cfg.depth > 0)
+        check_runners_fit(cfg, seeds)

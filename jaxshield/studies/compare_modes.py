@@ -31,8 +31,10 @@ from jaxshield.studies.cases import (
     Case,
     aggregate,
     base_config,
+    check_output_folder,
     events,
     lost_share,
+    output_folder,
     run_cases,
 )
 from jaxshield.studies.figures import plt
@@ -74,6 +76,8 @@ def cases(s: Settings) -> list[Case]:
 
 def run(out: str, s: Settings = DEFAULT, progress: bool = True) -> dict:
     """Every shield mode on the same seeds and the same random regions."""
+    out = output_folder("compare_modes", out, s, DEFAULT, progress)
+    check_output_folder(out)
     run_cases(out, s, cases(s), progress)
     return report(out, s)
 
@@ -87,7 +91,7 @@ def report(out: str, s: Settings) -> dict:
     draw(os.path.join(out, "compare_modes.png"), rows, episodes, agg, s, env)
     text = summary(agg, s, env)
     write_atomic(os.path.join(out, "summary.md"), text)
-    return {"rows": rows, "summary": agg, "text": text}
+    return {"rows": rows, "summary": agg, "text": text, "out": out}
 
 
 # --------------------------------------------------------------------------- the table

@@ -25,7 +25,9 @@ from jaxshield.studies.cases import (
     Case,
     aggregate,
     base_config,
+    check_output_folder,
     events,
+    output_folder,
     run_cases,
 )
 from jaxshield.studies.figures import MODE_COLOURS, plt
@@ -61,6 +63,8 @@ def cases(s: Settings) -> list[Case]:
 
 def run(out: str, s: Settings = DEFAULT, progress: bool = True) -> dict:
     """``k`` random invalid regions per seed, without and with the shield."""
+    out = output_folder("many_regions", out, s, DEFAULT, progress)
+    check_output_folder(out)
     run_cases(out, s, cases(s), progress)
     return report(out, s)
 
@@ -74,7 +78,7 @@ def report(out: str, s: Settings) -> dict:
     draw(os.path.join(out, "many_regions.png"), rows, agg, s, env)
     text = summary(agg, s, env)
     write_atomic(os.path.join(out, "summary.md"), text)
-    return {"rows": rows, "summary": agg, "text": text}
+    return {"rows": rows, "summary": agg, "text": text, "out": out}
 
 
 def table(agg: dict[tuple[int, str], dict]) -> str:

@@ -25,7 +25,9 @@ from jaxshield.studies.cases import (
     Case,
     aggregate,
     base_config,
+    check_output_folder,
     events,
+    output_folder,
     run_cases,
 )
 from jaxshield.studies.figures import plt
@@ -60,6 +62,8 @@ def cases(s: Settings) -> list[Case]:
 
 def run(out: str, s: Settings = DEFAULT, progress: bool = True) -> dict:
     """The shield's guarantee and cost on Acrobot and MountainCar (same code path)."""
+    out = output_folder("other_envs", out, s, DEFAULT, progress)
+    check_output_folder(out)
     run_cases(out, s, cases(s), progress, steps_lost=False)
     return report(out, s)
 
@@ -72,7 +76,7 @@ def report(out: str, s: Settings) -> dict:
     draw(os.path.join(out, "other_envs.png"), rows, agg, s)
     text = summary(rows, agg, s)
     write_atomic(os.path.join(out, "summary.md"), text)
-    return {"rows": rows, "summary": agg, "text": text}
+    return {"rows": rows, "summary": agg, "text": text, "out": out}
 
 
 def table(rows: list[dict], agg: dict[tuple[str, str], dict]) -> str:

@@ -52,7 +52,13 @@ from jaxshield.config import Config
 from jaxshield.envs import EnvSpec, spec
 from jaxshield.files import csv_text, write_atomic, write_json
 from jaxshield.results import EPISODE_COLUMNS, Results, load
-from jaxshield.studies.cases import cases_at_once, in_order, run_each
+from jaxshield.studies.cases import (
+    cases_at_once,
+    check_output_folder,
+    in_order,
+    run_each,
+)
+from jaxshield.studies.cases import output_folder as study_folder
 from jaxshield.studies.figures import SEED_RULE, paper_figure, shown_seed
 from jaxshield.studies.paper_claims import (
     ALPHA,
@@ -147,20 +153,14 @@ def file_stem(case: str) -> str:
 def output_folder(out: str, s: Settings) -> str:
     """``out``, unless it is the committed record (:data:`RECORD`, from the working
     folder or this checkout) and ``s`` is not :data:`DEFAULT`: then the ``quick/paper``
-    folder beside it.
+    folder beside it (:func:`jaxshield.studies.cases.output_folder`).
 
     >>> output_folder("results/paper", QUICK), output_folder("/tmp/x", QUICK)
     ('results/quick/paper', '/tmp/x')
     >>> output_folder("results/paper", DEFAULT)
     'results/paper'
     """
-    if s == DEFAULT:
-        return out
-    checkout = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-    records = {os.path.realpath(RECORD), os.path.realpath(os.path.join(checkout, RECORD))}
-    if os.path.realpath(out) not in records:
-        return out
-    return os.path.join(os.path.dirname(os.path.normpath(out)), "quick", "paper")
+    return study_folder("paper", out, s, DEFAULT, progress=False)
 
 
 # --------------------------------------------------------------------------- episodes.csv
@@ -394,11 +394,8 @@ def run(out: str, s: Settings = DEFAULT, progress: bool = True) -> dict:
     """Run the seven cases and write every output file (see module doc) to ``out``, or
     to :func:`output_folder`'s ``results/quick/paper`` for a non-default run asked to
     write the committed record."""
-    target = output_folder(out, s)
-    if target != out:
-        print(f"[paper] not the default settings: writing {target}/, not the committed "
-              f"record {out}/", flush=True)
-        out = target
+    out = study_folder("paper", out, s, DEFAULT, progress)
+    check_output_folder(out)
     os.makedirs(out, exist_ok=True)
     configs, seeds = cases(s), list(range(s.seeds))
     env = spec(next(iter(configs.values())).env_id)

@@ -30,8 +30,10 @@ from jaxshield.studies.cases import (
     Case,
     aggregate,
     base_config,
+    check_output_folder,
     events,
     lost_share,
+    output_folder,
     run_cases,
 )
 from jaxshield.studies.figures import plt
@@ -71,6 +73,8 @@ def cases(s: Settings) -> list[Case]:
 
 def run(out: str, s: Settings = DEFAULT, progress: bool = True) -> dict:
     """Look-ahead depth ``n`` (cost against ``2**(n+1)``), then memory × thresh."""
+    out = output_folder("sweep_depth", out, s, DEFAULT, progress)
+    check_output_folder(out)
     run_cases(out, s, cases(s), progress)
     return report(out, s)
 
@@ -86,7 +90,7 @@ def report(out: str, s: Settings) -> dict:
     draw_memory(os.path.join(out, "sweep_memory.png"), rows, by_cell, s)
     text = summary(by_depth, by_cell, s, env)
     write_atomic(os.path.join(out, "summary.md"), text)
-    return {"rows": rows, "depth": by_depth, "grid": by_cell, "text": text}
+    return {"rows": rows, "depth": by_depth, "grid": by_cell, "text": text, "out": out}
 
 
 # --------------------------------------------------------------------------- the tables
