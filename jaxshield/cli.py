@@ -36,7 +36,12 @@ from jaxshield.bench import DEFAULT_OUT, QUICK_OUT, is_report
 from jaxshield.config import PRESETS, VIOLATION_MODES, Config
 from jaxshield.envs import SUPPORTED_ENVS
 from jaxshield.files import UnreadableFile, csv_text, write_atomic
-from jaxshield.outputs import check_checkpoint, check_output_file, save_or_rescue
+from jaxshield.outputs import (
+    check_checkpoint,
+    check_output_file,
+    is_record,
+    save_then_drop,
+)
 from jaxshield.shield import SHIELD_MODES
 
 # One set of defaults for a first run, Config's own: the command line shows them.
@@ -195,8 +200,8 @@ def cmd_train(args) -> int:
     _say(args, note)
     _say(args, cost)
     res = run(cfg, args.seeds, chunk_steps=args.chunk, progress=not args.quiet,
-              checkpoint=ckpt, resume=args.resume, devices=devices)
-    if res.num_seeds and save_or_rescue(res, out) != out:
+              checkpoint=ckpt, resume=args.resume, devices=devices, keep_checkpoint=True)
+    if res.num_seeds and save_then_drop(res, out, ckpt) != out:
         return 1
     print(_summary_line(os.path.basename(out), res))
     return 0
@@ -302,13 +307,16 @@ def cmd_sweep(args) -> int:
         else:
             _say(args, notes[name] and f"{name}: {notes[name]}")
             _say(args, costs[name])
+            point = os.path.join(out, f"{name}.ckpt.npz")
             res = run(cfg, args.seeds, chunk_steps=args.chunk, progress=not args.quiet,
-                      label=name, checkpoint=os.path.join(out, f"{name}.ckpt.npz"),
-                      resume=args.resume, devices=devices)
+                      label=name, checkpoint=point, resume=args.resume, devices=devices,
+                      keep_checkpoint=True)
             print(_summary_line(name, res))
             if not res.num_seeds:
+                if os.path.exists(point):
+                    os.remove(point)
                 continue
-            save_or_rescue(res, os.path.join(out, f"{name}.npz"))
+            save_then_drop(res, os.path.join(out, f"{name}.npz"), point)
         rows.append(_sweep_row(name, cfg, res))
     if not rows:
         return 0
@@ -327,6 +335,10 @@ def cmd_bench(args) -> int:
     report = "a benchmark report of jaxshield"
     if args.out is None:
         args.out = QUICK_OUT if args.quick else DEFAULT_OUT
+    elif args.quick and is_record(args.out, DEFAULT_OUT):  # never the committed record
+        sys.stderr.write(f"jaxshield: a quick bench: writing {QUICK_OUT}, not the committed "
+                         f"record {args.out}\n")
+        args.out = QUICK_OUT
     out = check_output_file(args.out, args.force, ours=is_report, what=report)
     md = os.path.splitext(out)[0] + ".md"
     if md == out:

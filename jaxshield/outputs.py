@@ -17,6 +17,18 @@ from jaxshield.args import UsageError, writable_folder
 from jaxshield.files import UnreadableFile, read_npz, written_by_us
 
 
+def is_record(path: str, record: str) -> bool:
+    """Whether ``path`` is the committed ``record`` (a path under this checkout's root,
+    e.g. ``results/bench.json``), reached from the working folder or from the checkout.
+
+    >>> is_record("results/../results/bench.json", "results/bench.json")
+    True
+    """
+    checkout = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    return os.path.realpath(path) in {os.path.realpath(record),
+                                      os.path.realpath(os.path.join(checkout, record))}
+
+
 def check_output_file(path: str, force: bool, flag: str = "--out", ours=written_by_us,
                       what: str = "a results file of jaxshield",
                       force_flag: str = "--force") -> str:
@@ -89,3 +101,18 @@ def save_or_rescue(res, path: str) -> str:
         sys.stderr.write(f"jaxshield: could not write {path!r} ({e.strerror or e}); the "
                          f"results are saved in {rescue!r}\n")
         return rescue
+
+
+def save_then_drop(res, path: str, checkpoint: str) -> str:
+    """:func:`save_or_rescue`, then remove the run's ``checkpoint`` (kept by the run,
+    ``run(..., keep_checkpoint=True)``). If even the rescue cannot be written, the
+    checkpoint stays, and the error says that ``--resume`` finishes the run from it."""
+    try:
+        saved = save_or_rescue(res, path)
+    except OSError as e:
+        raise OSError(e.errno, f"{e.strerror or e}: the results could not be written; "
+                      f"the checkpoint {checkpoint!r} is kept, and the same command with "
+                      "--resume finishes the run from it") from None
+    if os.path.exists(checkpoint):
+        os.remove(checkpoint)
+    return saved

@@ -301,6 +301,7 @@ def run(
     checkpoint: str | os.PathLike | None = None,
     resume: bool = False,
     devices: Sequence[jax.Device] | None = None,
+    keep_checkpoint: bool = False,
 ) -> Results:
     """Train ``cfg`` for every seed at once and gather the results on the host.
 
@@ -334,12 +335,14 @@ def run(
         uninterrupted run exactly.
       devices: devices to lay the seeds over (default: all). With several processes
         (``jax.distributed``), each returns the results of the seeds on its devices.
+      keep_checkpoint: leave the last checkpoint when the run completes, for a caller
+        that removes it once the results are saved (the command line does).
     """
     if not isinstance(cfg, Config):
         raise NotAConfig(f"cfg={cfg!r} is invalid: run takes a jaxshield.Config "
                          f"(got {type(cfg).__name__})")
     for name, flag in (("progress", progress), ("keep_steps", keep_steps),
-                       ("resume", resume)):
+                       ("resume", resume), ("keep_checkpoint", keep_checkpoint)):
         if not isinstance(flag, bool | np.bool_):
             raise ValueError(f"{name}={flag!r} is invalid: must be True or False")
     seed_arr = resolve_seeds(seeds)
@@ -389,7 +392,7 @@ def run(
     results = summarise(cfg.to_dict(), lay.local_seeds, per_decision,
                         time.perf_counter() - clock.start, clock.compile,
                         ran * n_real / max(clock.run, 1e-9))
-    if path is not None and os.path.exists(path):
+    if path is not None and os.path.exists(path) and not keep_checkpoint:
         os.remove(path)
     return (results, per_decision) if keep_steps else results
 

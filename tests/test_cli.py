@@ -145,4 +145,34 @@ def test_a_quick_bench_never_writes_the_committed_record(tmp_path, monkeypatch):
     assert main(["bench", "--quick"]) == 0
     assert main(["bench"]) == 0
     assert main(["bench", "--quick", "--out", "mine.json"]) == 0
-    assert written == ["results/quick/bench.json", "results/bench.json", "mine.json"]
+    assert main(["bench", "--quick", "--out", "results/bench.json"]) == 0  # the record
+    assert written == ["results/quick/bench.json", "results/bench.json", "mine.json",
+                       "results/quick/bench.json"]
+
+
+def test_results_that_cannot_be_written_anywhere_keep_the_checkpoint(tmp_path, capsys,
+                                                                     monkeypatch):
+    """A full disk at the end: the results go to a temporary file instead; when that
+    fails too, the run's last checkpoint stays and ``--resume`` finishes the run, with
+    the results of an uninterrupted one. Written, the checkpoint is removed."""
+    argv = ["train", "--preset", "batched", "--depth", "1", "--seeds", "1", "--steps", "40",
+            "--chunk", "20", "--quiet", "--out", str(tmp_path / "run.npz")]
+    save = js.Results.save
+
+    def full_disk(self, path):
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(js.Results, "save", full_disk)
+    assert main(argv) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "No space left" in err[0] and "--resume" in err[0], err
+    assert (tmp_path / "run.npz.ckpt").exists() and not (tmp_path / "run.npz").exists()
+
+    monkeypatch.setattr(js.Results, "save", save)
+    assert main([*argv, "--resume"]) == 0
+    assert not (tmp_path / "run.npz.ckpt").exists()
+    resumed = js.load(tmp_path / "run.npz")
+    assert main([*argv[:-1], str(tmp_path / "plain.npz")]) == 0
+    plain = js.load(tmp_path / "plain.npz")
+    np.testing.assert_array_equal(resumed.episode_returns, plain.episode_returns)
+    assert resumed.env_steps.tolist() == plain.env_steps.tolist()

@@ -40,6 +40,7 @@ import numpy as np
 
 from jaxshield.config import Config
 from jaxshield.files import write_json
+from jaxshield.outputs import is_record
 from jaxshield.results import EPISODE_COLUMNS, Results, estimate, run
 from jaxshield.studies.tables import column, fmt, median, median_iqr, read_csv, write_csv
 
@@ -120,12 +121,7 @@ def output_folder(name: str, out: str, settings: object, default: object,
     >>> output_folder("compare_modes", "/tmp/x", cm.QUICK, cm.DEFAULT, False)
     '/tmp/x'
     """
-    if settings == default:
-        return out
-    record = os.path.join("results", name)
-    checkout = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-    records = {os.path.realpath(record), os.path.realpath(os.path.join(checkout, record))}
-    if os.path.realpath(out) not in records:
+    if settings == default or not is_record(out, os.path.join("results", name)):
         return out
     target = os.path.join(os.path.dirname(os.path.normpath(out)), "quick", name)
     if progress:
