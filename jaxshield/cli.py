@@ -273,7 +273,8 @@ def cmd_sweep(args) -> int:
     seeds = placement.layout(resolve_seeds(args.seeds), devices).local_seeds.tolist()
     table = check_output_file(os.path.join(out, "sweep.csv"), args.recompute,
                               flag="the sweep table", ours=_is_sweep_table,
-                              what="a sweep table of jaxshield", force_flag="--recompute")
+                              what="a sweep table of jaxshield", force_flag="--recompute",
+                              example="sweep.csv")
     stored, notes, costs = {}, {}, {}
     for name, cfg in configs.items():  # every point is checked before any runs
         costs[name] = _cost_line(cfg, args.seeds, devices, name)
@@ -339,7 +340,8 @@ def cmd_bench(args) -> int:
         sys.stderr.write(f"jaxshield: a quick bench: writing {QUICK_OUT}, not the committed "
                          f"record {args.out}\n")
         args.out = QUICK_OUT
-    out = check_output_file(args.out, args.force, ours=is_report, what=report)
+    out = check_output_file(args.out, args.force, ours=is_report, what=report,
+                            example="bench.json")
     md = os.path.splitext(out)[0] + ".md"
     if md == out:
         raise UsageError(f"jaxshield: error: --out {out!r}: the report is JSON and a "

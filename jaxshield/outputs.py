@@ -31,18 +31,19 @@ def is_record(path: str, record: str) -> bool:
 
 def check_output_file(path: str, force: bool, flag: str = "--out", ours=written_by_us,
                       what: str = "a results file of jaxshield",
-                      force_flag: str = "--force") -> str:
+                      force_flag: str = "--force", example: str = "run.npz") -> str:
     """Refuse, before any work, an output path that would fail or destroy a user's file.
 
     An empty path, a folder, or an existing file this package did not write (``ours``
-    says; unless ``force``, the command's ``force_flag``) is a :class:`UsageError`; the
-    folder it goes in must be writable.
+    says; unless ``force``, the command's ``force_flag``) is a :class:`UsageError`
+    (suggesting a path like ``example``); the folder it goes in must be writable.
     """
     if not path.strip():
-        raise UsageError(f"jaxshield: error: {flag} is empty; give a file path such as run.npz")
+        raise UsageError(f"jaxshield: error: {flag} is empty; give a file path such as "
+                         f"{example}")
     if os.path.isdir(path):
         raise UsageError(f"jaxshield: error: {flag} {path!r} is a folder; give a file "
-                         "path such as run.npz")
+                         f"path such as {example}")
     if os.path.exists(path) and not force and not ours(path):
         raise UsageError(f"jaxshield: error: {flag} {path!r} exists and is not {what}; "
                          f"choose another path or pass {force_flag} to replace it")

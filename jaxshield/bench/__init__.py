@@ -67,7 +67,7 @@ def script_main(parse, work, key: str, what: str, argv=None) -> int:
     try:
         args = parse(argv)
         check_output_file(str(args.out), args.force, ours=lambda p: is_report(p, key),
-                          what=what)
+                          what=what, example="bench.json")
     except UsageError as e:
         sys.stderr.write(f"{e}\n")
         return 2
