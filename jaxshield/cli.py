@@ -190,8 +190,8 @@ def _cost_line(cfg: Config, seeds, devices, label: str | None = None) -> str:
 def cmd_train(args) -> int:
     from jaxshield.results import resumable, run
 
-    devices, process = start_jax(args)  # first: a configuration already starts JAX
-    cfg = _config(args, args.shield, args.depth, args.regions)
+    cfg = _config(args, args.shield, args.depth, args.regions)  # checked before joining
+    devices, process = start_jax(args)  # (a configuration does not start JAX's backend)
     out = check_output_file(_per_process(args.out, process), args.force)
     ckpt = out + ".ckpt"
     cost = _cost_line(cfg, args.seeds, devices)  # a tree too large is refused here
@@ -266,8 +266,8 @@ def cmd_sweep(args) -> int:
     from jaxshield import placement
     from jaxshield.results import load, resolve_seeds, resumable, run
 
-    devices, process = start_jax(args)  # first: a configuration already starts JAX
-    configs = _sweep_grid(args)
+    configs = _sweep_grid(args)  # checked before joining other processes
+    devices, process = start_jax(args)  # (a configuration does not start JAX's backend)
     out = writable_folder(_per_process(args.out, process, folder=True))
     # The seeds a stored point must hold: with several processes, this process's own.
     seeds = placement.layout(resolve_seeds(args.seeds), devices).local_seeds.tolist()

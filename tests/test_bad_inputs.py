@@ -183,6 +183,12 @@ TABLE: list[Bad] = [
     cli("a depth beyond any memory", ["train", "--depth", "2000"], "2**1000 bytes"),
     cli("more seeds than a run takes", ["train", "--seeds", "1000000000000"], "at most"),
     # ---------------------------------------------------------- command line: several hosts
+    cli("a bad value beside a coordinator that is not there",
+        ["train", "--coordinator", "localhost:1", "--num-processes", "2", "--process-id", "1",
+         "--join-timeout", "1", "--depth", "-1"], "Config.depth=-1"),
+    cli("sweep: a bad value beside a coordinator that is not there",
+        ["sweep", "--coordinator", "localhost:1", "--num-processes", "2", "--process-id", "1",
+         "--join-timeout", "1", "--memory", "0"], "Config.memory=0"),
     cli("coordinator without a port", ["train", "--coordinator", "nohost"], "HOST:PORT"),
     cli("coordinator on port 0", ["train", "--coordinator", "host:0"], "HOST:PORT"),
     cli("coordinator without a host", ["train", "--coordinator", ":80"], "HOST:PORT"),
