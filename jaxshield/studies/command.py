@@ -104,7 +104,9 @@ def main(study: Study, argv: list[str] | None = None, prog: str | None = None) -
 
 def check_cases(cases: object, seeds: int) -> None:
     """Refuse, before anything runs, a case whose look-ahead trees or runners do not fit
-    in memory with every seed on one device, as a study runs each case
+    in memory with every seed on one device, as a study runs each of its cases when it
+    runs several at once (a study of one case, or on one device, lays the seeds over
+    the devices: this check is then on the safe side), without starting JAX's backend
     (:func:`jaxshield.lookahead.check_fits`, :func:`jaxshield.runner.check_runners_fit`:
     a ``ValueError``)."""
     configs = cases.values() if isinstance(cases, dict) else [cfg for _, cfg in cases]
