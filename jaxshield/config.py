@@ -22,7 +22,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from jaxshield.envs import DEFAULT_ENV, SUPPORTED_ENVS, spec
-from jaxshield.safety import Boxes, NonFinite, Predicate, Union
+from jaxshield.safety import Boxes, NonFinite, Predicate, Union, members
 from jaxshield.shield import SHIELD_MODES
 
 PRESETS = ("paper", "batched", "tuned")
@@ -232,16 +232,15 @@ def _fail(name: str, value, allowed: str):
 INT32_MAX = 2**31 - 1
 
 
-def _int(cfg, name, lo=None, hi=INT32_MAX, allowed=None):
+def _int(cfg, name, lo=None, hi=None, allowed=None):
     v = getattr(cfg, name)
     if isinstance(v, bool) or not isinstance(v, int):
         _fail(name, v, allowed or "must be an int")
     if (lo is not None and v < lo) or (hi is not None and v > hi):
-        if hi == INT32_MAX:  # the bound of every count: named only when it is crossed
-            rng = f">= {lo}" if v < lo else f"<= {INT32_MAX} (an int32)"
-        else:
-            rng = f">= {lo}" if hi is None else f"in [{lo}, {hi}]"
+        rng = f">= {lo}" if hi is None else f"in [{lo}, {hi}]"
         _fail(name, v, allowed or f"must be {rng}")
+    if v > INT32_MAX:  # every count, whatever its own range
+        _fail(name, v, allowed or f"must be <= {INT32_MAX} (an int32)")
 
 
 def _real(cfg, name, lo=-math.inf, hi=math.inf, allow_inf=False):
@@ -356,19 +355,14 @@ def _validate(cfg: Config) -> None:
 
 
 def _check_unsafe(u, d: int) -> None:
-    if u is None or isinstance(u, (NonFinite, Predicate)):
-        return
-    if isinstance(u, Boxes):
-        if not all(hasattr(x, "shape") and len(x.shape) == 2 for x in (u.low, u.high)):
-            got = " and ".join(str(getattr(x, "shape", type(x).__name__)) for x in (u.low, u.high))
-            _fail("unsafe", f"Boxes of {got}", "a fixed box set is Boxes of two arrays "
+    for s in members(u):
+        if s is None or isinstance(s, (NonFinite, Predicate)):
+            continue
+        if not isinstance(s, Boxes):
+            _fail("unsafe", s, "must be None, Boxes, NonFinite, Predicate or a union of them")
+        if not s.is_one_set():
+            _fail("unsafe", f"Boxes of {s.shapes()}", "a fixed box set is Boxes of two arrays "
                   "[K, obs_dim] (one set for every seed; random_boxes draws one per seed)")
-        if u.obs_dim != d:
-            _fail("unsafe", f"Boxes[{u.num_boxes}, {u.obs_dim}]", f"boxes must have width {d}, "
+        if s.obs_dim != d:
+            _fail("unsafe", f"Boxes[{s.num_boxes}, {s.obs_dim}]", f"boxes must have width {d}, "
                   "the observation size of the environment")
-        return
-    if isinstance(u, Union):
-        for s in u.sets:
-            _check_unsafe(s, d)
-        return
-    _fail("unsafe", u, "must be None, Boxes, NonFinite, Predicate or a union of them")

@@ -82,7 +82,7 @@ from jaxshield.envs import (
     successors,
     unsafe_judge,
 )
-from jaxshield.safety import Boxes, NonFinite, Predicate, Union, UnsafeSet
+from jaxshield.safety import Boxes, NonFinite, Predicate, Union, UnsafeSet, members
 from jaxshield.seedwise import with_rows
 
 
@@ -129,25 +129,16 @@ def check_arguments(env, params, state, unsafe: UnsafeSet | None, depth: int) ->
         raise TypeError(f"state of type {type(state).__name__} is invalid: must be a "
                         f"{state_type.__module__}.{state_type.__name__} of this environment "
                         "(e.g. from env.reset_env)")
-    for boxes in _members(unsafe):
+    for boxes in members(unsafe):
         if not isinstance(boxes, Boxes):
             continue
-        if not all(hasattr(x, "shape") and len(x.shape) == 2 for x in (boxes.low, boxes.high)):
-            got = " and ".join(str(getattr(x, "shape", type(x).__name__))
-                               for x in (boxes.low, boxes.high))
-            raise ValueError(f"unsafe=Boxes of {got} is invalid: boxes must be two arrays "
-                             "[K, obs_dim] (under vmap, one such set per root)")
+        if not boxes.is_one_set():
+            raise ValueError(f"unsafe=Boxes of {boxes.shapes()} is invalid: boxes must be two "
+                             "arrays [K, obs_dim] (under vmap, one such set per root)")
         if boxes.obs_dim != obs_dim:
             raise ValueError(f"unsafe=Boxes[{boxes.num_boxes}, {boxes.obs_dim}] is invalid: "
                              f"boxes must have width {obs_dim}, the observation size")
     check_fits(num_actions(env), obs_dim, depth)
-
-
-def _members(unsafe: UnsafeSet | None) -> list:
-    """The sets a (possibly nested) union is made of; a set that is no union itself."""
-    if isinstance(unsafe, Union):
-        return [m for s in unsafe.sets for m in _members(s)]
-    return [unsafe]
 
 
 def expand(env, params, state, unsafe: UnsafeSet | None, depth: int) -> Tree:

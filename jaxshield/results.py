@@ -33,7 +33,7 @@ from jaxshield import placement, rounding
 from jaxshield.config import Config, NotAConfig
 from jaxshield.envs import SolveRules, spec
 from jaxshield.files import UnreadableFile, read_npz, write_atomic
-from jaxshield.lookahead import check_fits, memory_limit, tree_bytes, tree_steps
+from jaxshield.lookahead import memory_limit, tree_bytes, tree_steps
 from jaxshield.placement import resolve_seeds, seed_keys
 from jaxshield.progress import (
     Clock,
@@ -43,7 +43,7 @@ from jaxshield.progress import (
     progress_bar,
     status,
 )
-from jaxshield.runner import STEP_FIELDS, check_runners_fit
+from jaxshield.runner import STEP_FIELDS, check_memory
 from jaxshield.train import make_parts
 
 # Events counted per episode (``Results.episode_<name>``) and per seed (``Results.<name>``).
@@ -156,9 +156,8 @@ def estimate(cfg: Config, seeds: int | Sequence[int] = 8,
     whole tree again, so the time is priced at the leaves.
 
     Nothing is compiled or run; ``done`` decisions already made (a resume) are left out.
-    ``check``: first refuse, as ``run`` does, trees that do not fit in memory
-    (:func:`jaxshield.lookahead.check_fits`, a ``ValueError``), and runners that do not
-    (:func:`jaxshield.runner.check_runners_fit`).
+    ``check``: first refuse, as ``run`` does, trees or runners that do not fit in memory
+    (:func:`jaxshield.runner.check_memory`, a ``ValueError``).
     """
     if not isinstance(cfg, Config):
         raise NotAConfig(f"cfg={cfg!r} is invalid: give a jaxshield.Config "
@@ -171,11 +170,8 @@ def estimate(cfg: Config, seeds: int | Sequence[int] = 8,
     depth = cfg.depth if looks else 0
     nodes = tree_steps(env.num_actions, depth)
     leaves = env.num_actions**depth if depth else 0
-    if check and looks:
-        check_fits(env.num_actions, env.obs_dim, depth, trees=per_device,
-                   carried=depth > 0)
     if check:
-        check_runners_fit(cfg, per_device)
+        check_memory(cfg, per_device)
     once, per_seed = _LEARNER_SECONDS.get(cfg.preset, _LEARNER_SECONDS["paper"])
     return Cost(
         shield=cfg.shield, depth=depth, leaves=leaves, nodes=leaves, tree_nodes=nodes,
@@ -362,12 +358,7 @@ def run(
                       "before jaxshield was imported, or XLA_FLAGS caps the ISA above AVX): "
                       "a seed's results may depend on the seeds beside it on a device "
                       "(see jaxshield.rounding)", stacklevel=2)
-    per_device = max(b.stop - b.start for _, b in lay.blocks)
-    if cfg.shield != "none":  # every seed of a device holds its tree at once
-        env = spec(cfg.env_id)
-        check_fits(env.num_actions, env.obs_dim, cfg.depth, trees=per_device,
-                   carried=cfg.depth > 0)
-    check_runners_fit(cfg, per_device)
+    check_memory(cfg, max(b.stop - b.start for _, b in lay.blocks))
     n_real = lay.local_seeds.size  # this process's real seeds: the first rows of its blocks
     init, advance = make_parts(cfg)
     init_fn = jax.jit(jax.vmap(init))

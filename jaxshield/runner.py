@@ -30,6 +30,7 @@ from jaxshield.canopy import plant_by_paths
 from jaxshield.config import Config, Hyper
 from jaxshield.dqn import QNetwork, make_optimizer
 from jaxshield.envs import make_env, observe, spec
+from jaxshield.lookahead import check_fits, gibibytes, memory_limit
 from jaxshield.memory import Transition, Visit
 from jaxshield.safety import Boxes, random_boxes, union
 
@@ -198,8 +199,6 @@ def check_runners_fit(cfg: Config, seeds: int) -> None:
       ValueError: naming the field whose part is the largest (``buffer_size``,
         ``memory`` or ``hidden``), the memory needed and the memory available.
     """
-    from jaxshield.lookahead import gibibytes, memory_limit
-
     parts = _runner_parts(cfg)
     need, limit = seeds * sum(parts.values()), memory_limit()
     if need <= limit:
@@ -212,3 +211,14 @@ def check_runners_fit(cfg: Config, seeds: int) -> None:
                      f"need {gibibytes(need)}, more than the {limit / 2**30:.1f} GiB "
                      f"available; lower {name}"
                      + (" or run fewer seeds on a device" if seeds > 1 else ""))
+
+
+def check_memory(cfg: Config, seeds: int) -> None:
+    """Refuse, before anything is traced, ``seeds`` seeds of ``cfg`` on one device whose
+    look-ahead trees (:func:`jaxshield.lookahead.check_fits`, the carried one included)
+    or runners (:func:`check_runners_fit`) do not fit in memory: a ``ValueError``."""
+    if cfg.shield != "none":  # every seed of a device holds its tree at once
+        env = spec(cfg.env_id)
+        check_fits(env.num_actions, env.obs_dim, cfg.depth, trees=seeds,
+                   carried=cfg.depth > 0)
+    check_runners_fit(cfg, seeds)

@@ -121,6 +121,16 @@ class Boxes:
                 f"({low[at]} > {high[at]}); every low must be <= its high"
             )
 
+    def is_one_set(self) -> bool:
+        """Whether ``low`` and ``high`` are arrays ``[K, obs_dim]``: one set of boxes, not
+        one per seed (nor placeholders of a pytree)."""
+        return all(hasattr(x, "shape") and len(x.shape) == 2 for x in (self.low, self.high))
+
+    def shapes(self) -> str:
+        """The shapes of ``low`` and ``high`` in words, for an error message."""
+        return " and ".join(str(getattr(x, "shape", type(x).__name__))
+                            for x in (self.low, self.high))
+
     @property
     def num_boxes(self) -> int:
         return self.low.shape[-2]
@@ -190,6 +200,18 @@ class Union:
 
 
 UnsafeSet = Boxes | NonFinite | Predicate | Union
+
+
+def members(unsafe: UnsafeSet | None) -> list:
+    """The sets a union is made of, unions inside it opened too; ``[unsafe]`` for a set
+    (or ``None``) that is no union.
+
+    >>> members(Union(sets=(NonFinite(), Union(sets=(NonFinite(),))))) == [NonFinite()] * 2
+    True
+    """
+    if isinstance(unsafe, Union):
+        return [m for s in unsafe.sets for m in members(s)]
+    return [unsafe]
 
 
 def union(*sets: UnsafeSet | None) -> UnsafeSet:

@@ -29,8 +29,7 @@ from jaxshield.studies.cases import (
     PRESET,
     Case,
     base_config,
-    check_output_folder,
-    output_folder,
+    study_output,
     write_config,
 )
 from jaxshield.studies.figures import plt
@@ -218,8 +217,7 @@ def timeline_rows(rec: dict, seed: int, i: int, a: int, b: int, events: list[dic
 
 def run(out: str, s: Settings = DEFAULT, progress: bool = True) -> dict:
     """One shielded episode, with each dead end, restored state and ban drawn."""
-    out = output_folder("backtrack_timeline", out, s, DEFAULT, progress)
-    check_output_folder(out)
+    out = study_output("backtrack_timeline", out, s, DEFAULT, progress)
     cfg, seeds = timeline_case(s), list(range(s.seeds))
     env = spec(cfg.env_id)
     write_config(out, s, cases(s))

@@ -157,6 +157,15 @@ def check_output_folder(out: str) -> None:
                          "folder, or one a study wrote")
 
 
+def study_output(name: str, out: str, settings: object, default: object,
+                 progress: bool = True) -> str:
+    """The folder a study's ``run`` writes: :func:`output_folder`, checked
+    (:func:`check_output_folder`) before anything runs."""
+    out = output_folder(name, out, settings, default, progress)
+    check_output_folder(out)
+    return out
+
+
 def write_config(out: str, settings: object, cases: list[Case]) -> None:
     """``config.json``: the settings and every case's labels and configuration."""
     write_json(os.path.join(out, "config.json"), {

@@ -37,9 +37,7 @@ from jaxshield.args import (
     split_cpu,
     writable_folder,
 )
-from jaxshield.envs import spec
-from jaxshield.lookahead import check_fits
-from jaxshield.runner import check_runners_fit
+from jaxshield.runner import check_memory
 from jaxshield.studies.cases import check_output_folder, output_folder
 
 if TYPE_CHECKING:
@@ -107,12 +105,7 @@ def check_cases(cases: object, seeds: int) -> None:
     in memory with every seed on one device, as a study runs each of its cases when it
     runs several at once (a study of one case, or on one device, lays the seeds over
     the devices: this check is then on the safe side), without starting JAX's backend
-    (:func:`jaxshield.lookahead.check_fits`, :func:`jaxshield.runner.check_runners_fit`:
-    a ``ValueError``)."""
+    (:func:`jaxshield.runner.check_memory`, a ``ValueError``)."""
     configs = cases.values() if isinstance(cases, dict) else [cfg for _, cfg in cases]
     for cfg in configs:
-        if cfg.shield != "none":
-            env = spec(cfg.env_id)
-            check_fits(env.num_actions, env.obs_dim, cfg.depth, trees=seeds,
-                       carried=cfg.depth > 0)
-        check_runners_fit(cfg, seeds)
+        check_memory(cfg, seeds)

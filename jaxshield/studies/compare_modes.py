@@ -31,11 +31,10 @@ from jaxshield.studies.cases import (
     Case,
     aggregate,
     base_config,
-    check_output_folder,
     events,
     lost_share,
-    output_folder,
     run_cases,
+    study_output,
 )
 from jaxshield.studies.figures import plt
 from jaxshield.studies.tables import (
@@ -76,8 +75,7 @@ def cases(s: Settings) -> list[Case]:
 
 def run(out: str, s: Settings = DEFAULT, progress: bool = True) -> dict:
     """Every shield mode on the same seeds and the same random regions."""
-    out = output_folder("compare_modes", out, s, DEFAULT, progress)
-    check_output_folder(out)
+    out = study_output("compare_modes", out, s, DEFAULT, progress)
     run_cases(out, s, cases(s), progress)
     return report(out, s)
 

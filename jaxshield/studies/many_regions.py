@@ -25,10 +25,9 @@ from jaxshield.studies.cases import (
     Case,
     aggregate,
     base_config,
-    check_output_folder,
     events,
-    output_folder,
     run_cases,
+    study_output,
 )
 from jaxshield.studies.figures import MODE_COLOURS, plt
 from jaxshield.studies.tables import column, fmt, markdown, read_csv, select
@@ -63,8 +62,7 @@ def cases(s: Settings) -> list[Case]:
 
 def run(out: str, s: Settings = DEFAULT, progress: bool = True) -> dict:
     """``k`` random invalid regions per seed, without and with the shield."""
-    out = output_folder("many_regions", out, s, DEFAULT, progress)
-    check_output_folder(out)
+    out = study_output("many_regions", out, s, DEFAULT, progress)
     run_cases(out, s, cases(s), progress)
     return report(out, s)
 

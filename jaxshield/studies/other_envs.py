@@ -25,10 +25,9 @@ from jaxshield.studies.cases import (
     Case,
     aggregate,
     base_config,
-    check_output_folder,
     events,
-    output_folder,
     run_cases,
+    study_output,
 )
 from jaxshield.studies.figures import plt
 from jaxshield.studies.tables import column, fmt, markdown, median, read_csv, select
@@ -62,8 +61,7 @@ def cases(s: Settings) -> list[Case]:
 
 def run(out: str, s: Settings = DEFAULT, progress: bool = True) -> dict:
     """The shield's guarantee and cost on Acrobot and MountainCar (same code path)."""
-    out = output_folder("other_envs", out, s, DEFAULT, progress)
-    check_output_folder(out)
+    out = study_output("other_envs", out, s, DEFAULT, progress)
     run_cases(out, s, cases(s), progress, steps_lost=False)
     return report(out, s)
 

@@ -54,9 +54,9 @@ from jaxshield.files import csv_text, write_atomic, write_json
 from jaxshield.results import EPISODE_COLUMNS, Results, load
 from jaxshield.studies.cases import (
     cases_at_once,
-    check_output_folder,
     in_order,
     run_each,
+    study_output,
 )
 from jaxshield.studies.cases import output_folder as study_folder
 from jaxshield.studies.figures import SEED_RULE, paper_figure, shown_seed
@@ -394,8 +394,7 @@ def run(out: str, s: Settings = DEFAULT, progress: bool = True) -> dict:
     """Run the seven cases and write every output file (see module doc) to ``out``, or
     to :func:`output_folder`'s ``results/quick/paper`` for a non-default run asked to
     write the committed record."""
-    out = study_folder("paper", out, s, DEFAULT, progress)
-    check_output_folder(out)
+    out = study_output("paper", out, s, DEFAULT, progress)
     os.makedirs(out, exist_ok=True)
     configs, seeds = cases(s), list(range(s.seeds))
     env = spec(next(iter(configs.values())).env_id)

@@ -30,11 +30,10 @@ from jaxshield.studies.cases import (
     Case,
     aggregate,
     base_config,
-    check_output_folder,
     events,
     lost_share,
-    output_folder,
     run_cases,
+    study_output,
 )
 from jaxshield.studies.figures import plt
 from jaxshield.studies.tables import column, fmt, markdown, read_csv, select, share
@@ -73,8 +72,7 @@ def cases(s: Settings) -> list[Case]:
 
 def run(out: str, s: Settings = DEFAULT, progress: bool = True) -> dict:
     """Look-ahead depth ``n`` (cost against ``2**(n+1)``), then memory × thresh."""
-    out = output_folder("sweep_depth", out, s, DEFAULT, progress)
-    check_output_folder(out)
+    out = study_output("sweep_depth", out, s, DEFAULT, progress)
     run_cases(out, s, cases(s), progress)
     return report(out, s)
 
