@@ -175,7 +175,8 @@ def _config(args, shield: str, depth: int, regions: int) -> Config:
 
 def _summary_line(name: str, res) -> str:
     if not res.num_seeds:
-        return f"{name}: no seeds on this process's devices (all padding); nothing written"
+        return (f"{name}: no seeds on this process's devices (the seeds fill fewer devices "
+                "than the run has); nothing written")
     solved = res.solved_at
     return (f"{name}: {res.num_seeds} seeds, episodes {int(np.median(res.episodes))} (median), "
             f"solved {np.mean(~np.isnan(solved)):.0%}, violations {int(res.violations.sum())}, "
@@ -235,7 +236,7 @@ def cmd_train(args) -> int:
     note = check_checkpoint(ckpt, args.resume, args.force, "--force",
                             lambda p: resumable(cfg, args.seeds, p, devices))
     # Resuming this very run (its checkpoint checked above) finishes what was started;
-    # a process with no seeds (all padding) writes nothing.
+    # a process with no seeds (they fill other processes' devices) writes nothing.
     seeds = _local_seeds(args, devices)
     finishing = args.resume and os.path.exists(ckpt)
     why = None if args.force or finishing or not seeds else another_run(out, cfg, seeds)

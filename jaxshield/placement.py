@@ -1,8 +1,12 @@
 """Seeds over devices: a 1-D mesh, one block of seeds per device, one program per block.
 
 The seed axis is laid out by ``NamedSharding(seed_mesh(devices), PartitionSpec("seeds"))``:
-the seeds are padded to a multiple of the device count (with copies of the first seed)
-and device ``i`` of the mesh holds the ``i``-th contiguous block. Each block is then run
+every device holds a block of ``ceil(S / N)`` seeds for ``S`` seeds on ``N`` devices, and
+the mesh takes only the first ``ceil(S / ceil(S / N))`` devices, as many as those blocks
+need (1 seed on 64 devices runs on one; 5 on 4 run in blocks of 2 on three). The last
+block is padded to that size with copies of the first seed, and device ``i`` of the
+mesh holds the ``i``-th contiguous block. A device left out would hold only padding:
+it costs the host's cores as much as a real block and gives nothing. Each block is then run
 by the *single-device* program of its batch, the same program on every device, rather
 than by one program partitioned over the mesh. That is what makes a seed's results
 independent of the device count: XLA optimises a partitioned module differently (it
@@ -30,6 +34,8 @@ its own devices: :attr:`SeedLayout.local_seeds`.
 >>> lay = layout(np.array([4, 7, 9]))
 >>> lay.padded.size % len(lay.blocks) == 0, lay.local_seeds.tolist()
 (True, [4, 7, 9])
+>>> lay.padded.size == lay.per_device * len(lay.blocks)
+True
 """
 
 from __future__ import annotations
@@ -67,15 +73,23 @@ def seed_mesh(devices: Sequence[jax.Device] | None = None) -> Mesh:
 class SeedLayout:
     """Where every seed lives: the mesh's sharding and this process's blocks."""
 
-    sharding: NamedSharding  # of the padded seed axis
-    padded: np.ndarray  # int [P], the seeds padded to a multiple of the device count
+    sharding: NamedSharding  # of the padded seed axis, over the devices the blocks need
+    padded: np.ndarray  # int [P], the seeds padded to a multiple of the mesh's devices
     num_seeds: int  # S, the real seeds (the first S entries of ``padded``)
-    blocks: tuple[tuple[jax.Device, slice], ...]  # this process's devices, in seed order
+    # This process's devices in the mesh, in seed order: none when the blocks need only
+    # other processes' devices.
+    blocks: tuple[tuple[jax.Device, slice], ...]
+
+    @property
+    def per_device(self) -> int:
+        """Seeds in every block (padding included), on every process alike."""
+        return self.padded.size // self.sharding.mesh.devices.size
 
     @property
     def local_rows(self) -> np.ndarray:
         """Indices into ``padded`` of this process's blocks, concatenated in order."""
-        return np.concatenate([np.arange(s.start, s.stop) for _, s in self.blocks])
+        return np.arange(0) if not self.blocks else np.concatenate(
+            [np.arange(s.start, s.stop) for _, s in self.blocks])
 
     @property
     def local_seeds(self) -> np.ndarray:
@@ -88,17 +102,19 @@ class SeedLayout:
 
 
 def layout(seeds: np.ndarray, devices: Sequence[jax.Device] | None = None) -> SeedLayout:
-    """Pad ``seeds`` ``[S]`` to the device count and assign each device its block."""
-    mesh = seed_mesh(devices)
-    n_dev = mesh.devices.size
-    padded = np.concatenate([seeds, np.repeat(seeds[:1], (-seeds.size) % n_dev)])
+    """Assign ``seeds`` ``[S]`` to blocks of ``ceil(S / N)`` on the first of the ``N``
+    devices, as many as the blocks need, and pad the last block (module doc)."""
+    given = seed_mesh(devices).devices.ravel().tolist()
+    if not any(d.process_index == jax.process_index() for d in given):
+        raise ValueError(f"devices={given!r} is invalid: none of them belongs to this "
+                         f"process (process {jax.process_index()})")
+    per_device = -(-seeds.size // len(given))
+    mesh = seed_mesh(given[:-(-seeds.size // per_device)])
+    padded = np.concatenate([seeds, np.repeat(seeds[:1], (-seeds.size) % per_device)])
     sharding = NamedSharding(mesh, PartitionSpec("seeds"))
     where = sharding.addressable_devices_indices_map(padded.shape)
     blocks = sorted(((d, slice(*idx[0].indices(padded.size))) for d, idx in where.items()),
                     key=lambda b: b[1].start)
-    if not blocks:
-        raise ValueError(f"devices={list(mesh.devices.flat)!r} is invalid: none of them "
-                         f"belongs to this process (process {jax.process_index()})")
     return SeedLayout(sharding, padded, int(seeds.size), tuple(blocks))
 
 
@@ -111,7 +127,7 @@ class BlockPool:
 
     def __init__(self, lay: SeedLayout) -> None:
         self.layout = lay
-        self._pool = ThreadPoolExecutor(max_workers=len(lay.blocks))
+        self._pool = ThreadPoolExecutor(max_workers=max(1, len(lay.blocks)))
 
     def __enter__(self) -> BlockPool:
         return self

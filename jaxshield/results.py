@@ -164,7 +164,7 @@ def estimate(cfg: Config, seeds: int | Sequence[int] = 8,
                          f"(got {type(cfg).__name__})")
     seed_arr = resolve_seeds(seeds)
     lay = placement.layout(seed_arr, devices)
-    per_device = max(b.stop - b.start for _, b in lay.blocks)
+    per_device = lay.per_device
     env = spec(cfg.env_id)
     looks = cfg.shield != "none"
     depth = cfg.depth if looks else 0
@@ -239,7 +239,7 @@ def _train(blocks: placement.BlockPool, fns: tuple, total: int, chunk: int, cloc
            ) -> list[dict]:
     """Every chunk of the run on every block: ``-> per-decision outputs of each chunk``.
 
-    A process whose devices hold only padding has nothing to do (there are no
+    A process whose devices the seeds do not need has nothing to do (there are no
     collectives, so the others do not wait for it). A checkpoint that cannot be written
     (a full disk) is reported once and the run goes on without checkpoints.
     """
@@ -302,8 +302,9 @@ def run(
     """Train ``cfg`` for every seed at once and gather the results on the host.
 
     The seed axis is laid out on a 1-D mesh of ``devices`` by a ``NamedSharding``;
-    seeds are padded to a multiple of the device count and the padding is dropped from
-    the results. Every device runs the same single-device program on its block of seeds
+    each device holds a block of ``ceil(S / N)`` of the ``S`` seeds, only as many of the
+    ``N`` devices are used as those blocks need, and the last block's padding is dropped
+    from the results. Every device runs the same single-device program on its block of seeds
     (:mod:`jaxshield.placement`), so the same seeds give bit-identical results on any
     number of devices (tested on the CPU, where :mod:`jaxshield.rounding` keeps every
     multiply and add rounded on its own).
@@ -358,7 +359,7 @@ def run(
                       "before jaxshield was imported, or XLA_FLAGS caps the ISA above AVX): "
                       "a seed's results may depend on the seeds beside it on a device "
                       "(see jaxshield.rounding)", stacklevel=2)
-    check_memory(cfg, max(b.stop - b.start for _, b in lay.blocks))
+    check_memory(cfg, lay.per_device)
     n_real = lay.local_seeds.size  # this process's real seeds: the first rows of its blocks
     init, advance = make_parts(cfg)
     init_fn = jax.jit(jax.vmap(init))

@@ -22,26 +22,31 @@ SRC = textwrap.dedent("""
     from jaxshield import placement
     assert len(jax.devices()) == 4, jax.devices()
     one = jax.devices()[:1]
+    # Blocks of ceil(5 / 4) = 2 need three of the four devices: the fourth would hold
+    # only padding, and is left out.
     lay = placement.layout(np.array([7, 1, 4, 9, 2]))
-    assert lay.padded.tolist() == [7, 1, 4, 9, 2, 7, 7, 7]
-    assert [(d.id, s.start, s.stop) for d, s in lay.blocks] == [
-        (0, 0, 2), (1, 2, 4), (2, 4, 6), (3, 6, 8)]
-    assert lay.local_seeds.tolist() == [7, 1, 4, 9, 2]
+    assert lay.padded.tolist() == [7, 1, 4, 9, 2, 7]
+    assert [(d.id, s.start, s.stop) for d, s in lay.blocks] == [(0, 0, 2), (1, 2, 4), (2, 4, 6)]
+    assert lay.local_seeds.tolist() == [7, 1, 4, 9, 2] and lay.per_device == 2
+    lone = placement.layout(np.array([3]))
+    assert [d.id for d, _ in lone.blocks] == [0] and lone.padded.tolist() == [3]
+    even = placement.layout(np.arange(9))
+    assert [s.stop - s.start for _, s in even.blocks] == [3, 3, 3] and even.padded.size == 9
     # Learning from the first decisions on: the per-decision TD loss exposes any
     # last-bit difference in the parameters at once, long before an action flips.
     cfg = js.Config(preset="batched", shield="backtrack", depth=2, invalid_regions=1,
                     total_steps=600,
                     learning_starts=20)
     chunk = 200  # divides the 600 decisions: one chunk program per device, not two
-    seeds = [0, 3, 5]  # not a multiple of the device count
+    seeds = [0, 3, 5, 8, 9]  # not a multiple of the device count: blocks of 2 on three
     # Record where the blocks of every call ran: one block per device.
     call, ran_on = placement.BlockPool.call, []
     def recording(self, compiled, values, *args):
         outs = call(self, compiled, values, *args)
         ran_on.append([jax.tree.leaves(o)[0].devices() for o in outs])
         return outs
-    def each_block_ran_on_its_own_device():
-        return ran_on and all(r == [{d} for d in jax.devices()] for r in ran_on)
+    def each_block_ran_on_its_own_device(devices=jax.devices()[:3]):
+        return ran_on and all(r == [{d} for d in devices] for r in ran_on)
     placement.BlockPool.call = recording
     # Build each block on its own device too, as on accelerators (CPU devices share one
     # memory, so by default one device builds them all).
@@ -55,7 +60,7 @@ SRC = textwrap.dedent("""
     # Blocks of another size are another program; with no multiply and add fused
     # (jaxshield.rounding) it rounds every seed as the single block does, bit for bit.
     for k in single:
-        assert four[k].shape == single[k].shape == (3, 600), (k, four[k].shape)
+        assert four[k].shape == single[k].shape == (5, 600), (k, four[k].shape)
         assert np.array_equal(four[k], single[k]), k
 
     # Killed after its first checkpoint (one chunk) on 1 device, resumed on 4 (one
@@ -128,7 +133,7 @@ def _free_port() -> int:
 def test_two_processes_split_the_seeds_of_one_run(tmp_path, subprocess_env):
     """Two processes (2 CPU devices each) joined by jax.distributed: each writes its own
     seeds, and together they give exactly the single-process run. A ``train`` of one
-    seed beside it leaves the second process only padding: it trains nothing, writes
+    seed beside it needs no device of the second process: it trains nothing, writes
     nothing, and succeeds."""
     args = ["-m", "jaxshield.cli", "sweep", "--shield", "backtrack", "--depth", "2",
             "--regions", "1", "--seeds", "5", "--steps", "300", "--quiet"]
@@ -168,7 +173,7 @@ def test_two_processes_split_the_seeds_of_one_run(tmp_path, subprocess_env):
     name = "backtrack-depth2-regions1.npz"
     parts = [js.load(tmp_path / "hosts" / f"process{i}" / name) for i in range(2)]
     whole = js.load(tmp_path / "alone" / name)
-    # 5 seeds padded to 8 over 4 devices: process 0 holds seeds 0-3, process 1 seed 4.
+    # 5 seeds in blocks of 2 on 3 of the 4 devices: process 0 holds seeds 0-3, process 1 seed 4.
     assert [p.seeds.tolist() for p in parts] == [[0, 1, 2, 3], [4]]
     for f in ("episode_returns", "episode_lengths", "backtracks", "violations", "episodes"):
         joined = np.concatenate([_pad(getattr(p, f), getattr(whole, f)) for p in parts])
