@@ -115,11 +115,16 @@ def in_options(message: str, options: dict[str, str]) -> str:
     >>> in_options("depth=40 is invalid: … more than the 1.0 GiB available; lower depth",
     ...            {"depth": "--depth"})
     '--depth 40 is invalid: … more than the 1.0 GiB available; lower --depth'
+    >>> in_options("holds another run (depth 1 there, 2 asked; total_steps 40 there, 60 asked)",
+    ...            {"depth": "--depth", "total_steps": "--steps"})
+    'holds another run (--depth 1 there, 2 asked; --steps 40 there, 60 asked)'
     """
     for field, option in options.items():
         # ``Config.field=`` anywhere; ``field=`` first (a memory check's)
         message = re.sub(rf"(?:\bConfig\.|^){field}=", f"{option} ", message)
         message = re.sub(rf"(<=|\blower) {field}\b", rf"\1 {option}", message)
+        # a stored run's difference: ``field X there, Y asked``
+        message = re.sub(rf"(^|; |\(){field} (?=[^;()]*? there, )", rf"\1{option} ", message)
     return message
 
 

@@ -209,6 +209,22 @@ def _local_seeds(args, devices) -> list[int]:
     return placement.layout(resolve_seeds(args.seeds), devices).local_seeds.tolist()
 
 
+def _resumable(cfg: Config, args, devices):
+    """``path -> decisions done`` of the checkpoint there (:func:`jaxshield.results.resumable`),
+    a mismatch named in the command line's options."""
+    from jaxshield.results import resumable
+
+    def done(path: str) -> int:
+        try:
+            return resumable(cfg, args.seeds, path, devices)
+        except UnreadableFile:
+            raise
+        except ValueError as e:
+            raise UsageError(f"jaxshield: error: {in_options(str(e), OPTIONS)}") from None
+
+    return done
+
+
 def another_run(path: str, cfg: Config, seeds) -> str | None:
     """What makes the file at ``path`` another run than ``cfg`` over ``seeds`` (None: no
     file there, or the results of this very run, which a rerun computes again bit for
@@ -226,7 +242,7 @@ def another_run(path: str, cfg: Config, seeds) -> str | None:
 
 
 def cmd_train(args) -> int:
-    from jaxshield.results import resumable, run
+    from jaxshield.results import run
 
     cfg = _config(args, args.shield, args.depth, args.regions)  # checked before joining
     devices, process = start_jax(args)  # (a configuration does not start JAX's backend)
@@ -234,7 +250,7 @@ def cmd_train(args) -> int:
     out = check_output_file(_per_process(args.out, process), args.force)
     ckpt = out + ".ckpt"
     note = check_checkpoint(ckpt, args.resume, args.force, "--force",
-                            lambda p: resumable(cfg, args.seeds, p, devices))
+                            _resumable(cfg, args, devices))
     # Resuming this very run (its checkpoint checked above) finishes what was started;
     # a process with no seeds (they fill other processes' devices) writes nothing.
     seeds = _local_seeds(args, devices)
@@ -276,7 +292,7 @@ def stored_difference(res, cfg: Config, seeds) -> str | None:
 
     why = config_difference(res.config, cfg.to_dict())
     if why is not None:
-        return why
+        return in_options(why, OPTIONS)
     if seeds is not None and sorted(res.seeds.tolist()) != sorted(seeds):
         return f"seeds {res.seeds.tolist()} there, {list(seeds)} asked"
     return None
@@ -310,7 +326,7 @@ def _sweep_row(name: str, cfg: Config, res) -> dict:
 
 
 def cmd_sweep(args) -> int:
-    from jaxshield.results import load, resumable, run
+    from jaxshield.results import load, run
 
     configs = _sweep_grid(args)  # checked before joining other processes
     devices, process = start_jax(args)  # (a configuration does not start JAX's backend)
@@ -345,7 +361,7 @@ def cmd_sweep(args) -> int:
                                  "use another --out, or --recompute to replace it")
         notes[name] = check_checkpoint(
             os.path.join(out, f"{name}.ckpt.npz"), args.resume, args.recompute,
-            "--recompute", lambda p, cfg=cfg: resumable(cfg, args.seeds, p, devices))
+            "--recompute", _resumable(cfg, args, devices))
     rows = []
     for name, cfg in configs.items():
         if name in stored:

@@ -195,7 +195,7 @@ def test_train_does_not_replace_another_runs_results(tmp_path, capsys):
         assert len(err) == 1, err
         assert "holds another run" in err[0] and named in err[0] and "--force" in err[0], err
 
-    refused([*argv, "--depth", "2"], "depth")
+    refused([*argv, "--depth", "2"], "(--depth 1 there, 2 asked)")
     refused([*argv, "--seeds", "2"], "seeds [0] there, [0, 1] asked")
     assert out.read_bytes() == first and not (tmp_path / "r.npz.ckpt").exists()
     assert main(argv) == 0  # the same run again: the same results
