@@ -101,8 +101,21 @@ def writable_folder(path: str, prog: str = "jaxshield") -> str:
         with tempfile.TemporaryFile(dir=path):  # a fresh name: processes never collide
             pass
     except OSError as e:
-        raise UsageError(f"{prog}: error: cannot write to {path!r}: {e.strerror or e}") from None
+        # the path, or a folder on the way to it, is a file
+        on_the_way = next((p for p in _ancestors(path) if os.path.isfile(p)), None)
+        why = (f"{on_the_way!r} is a file, not a folder" if on_the_way is not None
+               else e.strerror or e)
+        raise UsageError(f"{prog}: error: cannot write to {path!r}: {why}") from None
     return path
+
+
+def _ancestors(path: str) -> list[str]:
+    """``path`` and the folders above it, nearest first: ``a/b/c -> [a/b/c, a/b, a]``."""
+    out, path = [], os.path.normpath(path)
+    while path and path not in out:
+        out.append(path)
+        path = os.path.dirname(path)
+    return out
 
 
 def in_options(message: str, options: dict[str, str]) -> str:
