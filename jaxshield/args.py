@@ -110,8 +110,9 @@ def writable_folder(path: str, prog: str = "jaxshield") -> str:
 
 
 def _ancestors(path: str) -> list[str]:
-    """``path`` and the folders above it, nearest first: ``a/b/c -> [a/b/c, a/b, a]``."""
-    out, path = [], os.path.normpath(path)
+    """``path`` and the folders above it, nearest first, as written (a ``..`` is not
+    resolved away): ``a/b/c -> [a/b/c, a/b, a]``."""
+    out, path = [], path.rstrip(os.sep) or path
     while path and path not in out:
         out.append(path)
         path = os.path.dirname(path)

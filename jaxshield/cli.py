@@ -174,7 +174,8 @@ def _config(args, shield: str, depth: int, regions: int) -> Config:
 
 
 def _summary_line(name: str, res) -> str:
-    if not res.num_seeds:
+    """One line on a finished run (``res`` None or without seeds: a process with none)."""
+    if res is None or not res.num_seeds:
         return (f"{name}: no seeds on this process's devices (the seeds fill fewer devices "
                 "than the run has); nothing written")
     solved = res.solved_at
@@ -332,8 +333,11 @@ def cmd_sweep(args) -> int:
     devices, process = start_jax(args)  # (a configuration does not start JAX's backend)
     # Every point's tree and replay checked against memory before the folder is made.
     costs = {name: _cost_line(cfg, args.seeds, devices, name) for name, cfg in configs.items()}
-    out = writable_folder(_per_process(args.out, process, folder=True))
     seeds = _local_seeds(args, devices)  # the seeds a stored point must hold
+    if not seeds:  # they fill other processes' devices: no folder, no file
+        print(_summary_line(_per_process(args.out, process, folder=True), None))
+        return 0
+    out = writable_folder(_per_process(args.out, process, folder=True))
     table = check_output_file(os.path.join(out, "sweep.csv"), args.recompute,
                               flag="the sweep table", ours=_is_sweep_table,
                               what="a sweep table of jaxshield", force_flag="--recompute",
@@ -375,14 +379,8 @@ def cmd_sweep(args) -> int:
                       label=name, checkpoint=point, resume=args.resume, devices=devices,
                       keep_checkpoint=True)
             print(_summary_line(name, res))
-            if not res.num_seeds:
-                if os.path.exists(point):
-                    os.remove(point)
-                continue
             save_then_drop(res, os.path.join(out, f"{name}.npz"), point)
         rows.append(_sweep_row(name, cfg, res))
-    if not rows:
-        return 0
     write_atomic(table, csv_text(rows, SWEEP_FIELDS))
     print(f"wrote {table}")
     return 0

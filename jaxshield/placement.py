@@ -1,12 +1,12 @@
 """Seeds over devices: a 1-D mesh, one block of seeds per device, one program per block.
 
 The seed axis is laid out by ``NamedSharding(seed_mesh(devices), PartitionSpec("seeds"))``:
-every device holds a block of ``ceil(S / N)`` seeds for ``S`` seeds on ``N`` devices, and
-the mesh takes only the first ``ceil(S / ceil(S / N))`` devices, as many as those blocks
-need (1 seed on 64 devices runs on one; 5 on 4 run in blocks of 2 on three). The last
-block is padded to that size with copies of the first seed, and device ``i`` of the
-mesh holds the ``i``-th contiguous block. A device left out would hold only padding:
-it costs the host's cores as much as a real block and gives nothing. Each block is then run
+every block holds ``ceil(S / N)`` seeds for ``S`` seeds on ``N`` devices, and the mesh
+takes only the first ``ceil(S / ceil(S / N))`` devices, as many as those blocks need (1
+seed on 64 devices runs on one; 5 on 4 in blocks of 2 on three). The last block is
+padded to that size with copies of the first seed, and device ``i`` of the mesh holds
+the ``i``-th contiguous block. A device left out would hold only padding: it costs the
+host's cores as much as a real block and gives nothing. Each block is then run
 by the *single-device* program of its batch, the same program on every device, rather
 than by one program partitioned over the mesh. That is what makes a seed's results
 independent of the device count: XLA optimises a partitioned module differently (it
@@ -104,6 +104,8 @@ class SeedLayout:
 def layout(seeds: np.ndarray, devices: Sequence[jax.Device] | None = None) -> SeedLayout:
     """Assign ``seeds`` ``[S]`` to blocks of ``ceil(S / N)`` on the first of the ``N``
     devices, as many as the blocks need, and pad the last block (module doc)."""
+    if seeds.size == 0:
+        raise ValueError("seeds=[] is invalid: need at least one seed")
     given = seed_mesh(devices).devices.ravel().tolist()
     if not any(d.process_index == jax.process_index() for d in given):
         raise ValueError(f"devices={given!r} is invalid: none of them belongs to this "

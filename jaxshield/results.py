@@ -302,9 +302,9 @@ def run(
     """Train ``cfg`` for every seed at once and gather the results on the host.
 
     The seed axis is laid out on a 1-D mesh of ``devices`` by a ``NamedSharding``;
-    each device holds a block of ``ceil(S / N)`` of the ``S`` seeds, only as many of the
-    ``N`` devices are used as those blocks need, and the last block's padding is dropped
-    from the results. Every device runs the same single-device program on its block of seeds
+    every block holds ``ceil(S / N)`` of the ``S`` seeds, only as many of the ``N``
+    devices are used as those blocks need, and the last block's padding is dropped from
+    the results. Every device runs the same single-device program on its block of seeds
     (:mod:`jaxshield.placement`), so the same seeds give bit-identical results on any
     number of devices (tested on the CPU, where :mod:`jaxshield.rounding` keeps every
     multiply and add rounded on its own).

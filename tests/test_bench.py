@@ -327,9 +327,13 @@ def test_a_standalone_bench_refuses_a_users_file_before_any_work(script, tmp_pat
     no benchmark run; their own earlier report is replaced; ``--force`` replaces any."""
     import importlib
 
+    from jaxshield import bench
+
     module = importlib.import_module(f"jaxshield.bench.{script}")
-    ran = []
+    ran, afresh = [], []
     monkeypatch.setattr(module, "_run", lambda args: ran.append(args.out))
+    # A run compiles afresh, whatever cache the environment names (not timed loads).
+    monkeypatch.setattr(bench, "compile_afresh", lambda: afresh.append(len(ran)))
     notes = tmp_path / "notes.json"
     notes.write_text('{"mine": 1}')
     assert module.main(["--out", str(notes)]) == 2
@@ -342,3 +346,4 @@ def test_a_standalone_bench_refuses_a_users_file_before_any_work(script, tmp_pat
     report.write_text(f'{{"{key}": []}}')
     assert module.main(["--out", str(report)]) == 0 and len(ran) == 2
     assert module.main(["--bogus"]) == 2 and len(ran) == 2
+    assert afresh == [0, 1]  # before each run's work, never for a refused one

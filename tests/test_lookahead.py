@@ -645,6 +645,7 @@ def test_the_core_comparison_alternates_fresh_processes_and_pairs_depths(monkeyp
     seen = []
 
     def fake_run(cmd, env, **_):
+        assert env["JAX_ENABLE_COMPILATION_CACHE"] == "false"  # compiles, not cache loads
         one = cmd[2].startswith(bench.ONE_CORE)
         seen.append(one)
         scale = (0.5 if one else 1.0) * (1 + len(seen) // 3)  # round 2 runs twice as long

@@ -110,6 +110,14 @@ SRC = textwrap.dedent("""
     on_one = js.run(empty, 3, progress=False, devices=one)
     on_four = js.run(empty, 3, progress=False, chunk_steps=100)
     np.testing.assert_array_equal(on_four.episode_returns, on_one.episode_returns)
+    # One seed on the four devices: one block, on the first, the one-device run's bits.
+    call, ran_on = placement.BlockPool.call, []
+    placement.BlockPool.call = recording
+    _, lone_four = js.run(cfg, [5], progress=False, chunk_steps=chunk, keep_steps=True)
+    placement.BlockPool.call = call
+    assert ran_on and all(r == [{jax.devices()[0]}] for r in ran_on), ran_on
+    for k in single:
+        assert np.array_equal(lone_four[k], single[k][2:3]), k
     print("OK")
 """)
 
@@ -139,8 +147,10 @@ def test_two_processes_split_the_seeds_of_one_run(tmp_path, subprocess_env):
             "--regions", "1", "--seeds", "5", "--steps", "300", "--quiet"]
     one_seed = ["-m", "jaxshield.cli", "train", "--seeds", "1", "--steps", "50", "--quiet",
                 "--out", str(tmp_path / "one" / "run.npz")]
+    one_seed_sweep = [*args[:args.index("--seeds")], "--seeds", "1", "--steps", "50",
+                      "--quiet", "--out", str(tmp_path / "sweep1")]
     procs = []
-    for argv in ([*args, "--out", str(tmp_path / "hosts")], one_seed):
+    for argv in ([*args, "--out", str(tmp_path / "hosts")], one_seed, one_seed_sweep):
         join = ["--coordinator", f"localhost:{_free_port()}", "--num-processes", "2",
                 "--cpu-devices", "2"]
         procs += [subprocess.Popen([sys.executable, *argv, *join, "--process-id", str(i)],
@@ -151,8 +161,9 @@ def test_two_processes_split_the_seeds_of_one_run(tmp_path, subprocess_env):
         out, err = p.communicate(timeout=300)
         assert p.returncode == 0, err[-2000:]
         outs.append(out)
-    assert "no seeds on this process" in outs[3]
+    assert "no seeds on this process" in outs[3] and "no seeds on this process" in outs[5]
     assert sorted(os.listdir(tmp_path / "one")) == ["run.process0.npz"]
+    assert sorted(os.listdir(tmp_path / "sweep1")) == ["process0"]  # no folder for process 1
     assert js.load(tmp_path / "one" / "run.process0.npz").seeds.tolist() == [0]
     alone = subprocess.run([sys.executable, *args, "--out", str(tmp_path / "alone")],
                            env=subprocess_env(), capture_output=True, text=True, timeout=300)

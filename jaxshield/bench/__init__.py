@@ -59,6 +59,13 @@ def is_report(path: str, key: str = "machine") -> bool:
         return False
 
 
+def compile_afresh() -> None:
+    """Turn JAX's on-disk compilation cache off in this process (the bench's compile
+    seconds time compilations, not loads of a cache the user's environment names); the
+    bench's fresh processes get it off too (:func:`_in_fresh_process`)."""
+    jax.config.update("jax_enable_compilation_cache", False)
+
+
 def script_main(parse, work, key: str, what: str, argv=None) -> int:
     """A standalone benchmark script's ``main``: ``parse(argv)`` its arguments (a
     :class:`jaxshield.args.Parser`, with ``--out`` and ``--force``), refuse before any
@@ -71,6 +78,7 @@ def script_main(parse, work, key: str, what: str, argv=None) -> int:
     except UsageError as e:
         sys.stderr.write(f"{e}\n")
         return 2
+    compile_afresh()
     work(args)
     return 0
 
@@ -179,7 +187,8 @@ _SCALING = """
 import json, sys, jax, jaxshield as js
 cfg = js.Config(shield="backtrack", depth=4, invalid_regions=1, total_steps={steps})
 res = js.run(cfg, {seeds}, progress=False)
-print(json.dumps({{"devices": jax.device_count(), "decisions_per_second": res.steps_per_second,
+print(json.dumps({{"devices": len(js.placement.layout(js.placement.resolve_seeds({seeds})).blocks),
+                  "decisions_per_second": res.steps_per_second,
                   "compile_s": res.compile_time}}))
 """
 
@@ -188,7 +197,8 @@ def _in_fresh_process(code: str, xla_flags: str, what: str, timeout: float):
     """Run ``code`` in a fresh Python on the CPU with ``XLA_FLAGS=xla_flags`` (read only
     when a backend starts, hence the new process) and return the JSON of its last line
     of output; ``what`` names it in the error when it fails."""
-    env = dict(os.environ, XLA_FLAGS=xla_flags, JAX_PLATFORMS="cpu")
+    env = dict(os.environ, XLA_FLAGS=xla_flags, JAX_PLATFORMS="cpu",
+               JAX_ENABLE_COMPILATION_CACHE="false")  # compile seconds, not cache loads
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                          env=env, timeout=timeout)
     if out.returncode != 0:
@@ -297,6 +307,7 @@ def main(args) -> int:
     from jaxshield.bench import lookahead, training
 
     quick = bool(getattr(args, "quick", False))
+    compile_afresh()
     start = time.perf_counter()
     report = {"machine": machine()}
     print("look-ahead cost …", flush=True)
