@@ -26,7 +26,7 @@ from typing import Any
 import jax
 import numpy as np
 
-from jaxshield.files import UnreadableFile, read_npz, write_atomic
+from jaxshield.files import UnreadableFile, folder_of, read_npz, write_atomic
 
 
 def is_key(x: Any) -> bool:
@@ -165,7 +165,7 @@ def check_path(path: str) -> None:
     """A checkpoint path must not be a folder, and its folder must take new files."""
     if os.path.isdir(path):
         raise ValueError(f"checkpoint={path!r} is invalid: it is a folder; give a file path")
-    folder = os.path.dirname(os.path.abspath(path))
+    folder = folder_of(path)
     try:
         os.makedirs(folder, exist_ok=True)
         with tempfile.TemporaryFile(dir=folder):

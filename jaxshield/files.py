@@ -26,6 +26,16 @@ from typing import IO, Any
 Content = str | bytes | Callable[[IO[bytes]], None]
 
 
+def folder_of(path: str | os.PathLike) -> str:
+    """The folder a file at ``path`` goes in, as the system will resolve it: ``..`` is
+    not collapsed (``f/../x`` is not ``x`` when ``f`` is a file).
+
+    >>> folder_of("run.npz"), folder_of("a/b/run.npz"), folder_of("f/../run.npz")
+    ('.', 'a/b', 'f/..')
+    """
+    return os.path.dirname(os.fspath(path)) or os.curdir
+
+
 def write_atomic(path: str | os.PathLike, content: Content) -> None:
     """Write ``content`` to ``path`` atomically (module doc).
 
@@ -35,7 +45,7 @@ def write_atomic(path: str | os.PathLike, content: Content) -> None:
         file object it is given (e.g. ``lambda f: np.savez(f, **arrays)``).
     """
     path = os.fspath(path)
-    folder = os.path.dirname(os.path.abspath(path))
+    folder = folder_of(path)
     os.makedirs(folder, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=folder, prefix=f".{os.path.basename(path)}.",
                                suffix=".partial")

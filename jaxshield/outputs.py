@@ -14,7 +14,7 @@ import sys
 import tempfile
 
 from jaxshield.args import UsageError, writable_folder
-from jaxshield.files import UnreadableFile, read_npz, written_by_us
+from jaxshield.files import UnreadableFile, folder_of, read_npz, written_by_us
 
 
 def is_record(path: str, record: str) -> bool:
@@ -47,7 +47,7 @@ def check_output_file(path: str, force: bool, flag: str = "--out", ours=written_
     if os.path.exists(path) and not force and not ours(path):
         raise UsageError(f"jaxshield: error: {flag} {path!r} exists and is not {what}; "
                          f"choose another path or pass {force_flag} to replace it")
-    writable_folder(os.path.dirname(os.path.abspath(path)))
+    writable_folder(folder_of(path))
     return path
 
 
