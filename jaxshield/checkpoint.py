@@ -26,7 +26,7 @@ from typing import Any
 import jax
 import numpy as np
 
-from jaxshield.files import UnreadableFile, folder_of, read_npz, write_atomic
+from jaxshield.files import UnreadableFile, folder_of, holds_results, read_npz, write_atomic
 
 
 def is_key(x: Any) -> bool:
@@ -162,9 +162,13 @@ def read_saved(path: str, identity: dict, template, total: int, n_real: int,
 
 
 def check_path(path: str) -> None:
-    """A checkpoint path must not be a folder, and its folder must take new files."""
+    """A checkpoint path must not be a folder or hold a finished run's results (the run
+    would overwrite and then remove them), and its folder must take new files."""
     if os.path.isdir(path):
         raise ValueError(f"checkpoint={path!r} is invalid: it is a folder; give a file path")
+    if os.path.isfile(path) and holds_results(path):
+        raise ValueError(f"checkpoint={path!r} is invalid: it holds the results of a "
+                         "finished run, which the run would overwrite; give another path")
     folder = folder_of(path)
     try:
         os.makedirs(folder, exist_ok=True)

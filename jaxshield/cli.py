@@ -400,12 +400,12 @@ def cmd_bench(args) -> int:
         sys.stderr.write(f"jaxshield: a quick bench: writing {QUICK_OUT}, not the committed "
                          f"record {args.out}\n")
         args.out = QUICK_OUT
-    out = check_output_file(args.out, args.force, ours=is_report, what=report,
-                            example="bench.json")
-    md = os.path.splitext(out)[0] + ".md"
-    if md == out:
-        raise UsageError(f"jaxshield: error: --out {out!r}: the report is JSON and a "
+    stem, ext = os.path.splitext(args.out)
+    if ext != ".json":  # its Markdown twin is the stem's .md: results/bench would be the record's
+        raise UsageError(f"jaxshield: error: --out {args.out!r}: the report is JSON and a "
                          "Markdown copy goes beside it; give a .json path")
+    check_output_file(args.out, args.force, ours=is_report, what=report, example="bench.json")
+    md = stem + ".md"
     check_output_file(md, args.force, flag="the Markdown report beside --out",
                       ours=is_report, what=report)
     from jaxshield.bench import main as bench_main

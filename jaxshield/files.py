@@ -160,6 +160,19 @@ def read_npz(path: str | os.PathLike, what: str, arrays: bool = True) -> tuple[d
     return meta, arrays
 
 
+def holds_results(path: str | os.PathLike) -> bool:
+    """Whether ``path`` is a results file of this package (``Results.save``'s: its
+    metadata names a configuration and no checkpoint's identity, and it reads whole)."""
+    try:
+        meta, _ = read_npz(path, "file", arrays=False)
+        if "config" not in meta or "identity" in meta:
+            return False
+        read_npz(path, "file")  # no Python objects inside
+    except UnreadableFile:
+        return False
+    return True
+
+
 def written_by_us(path: str | os.PathLike) -> bool:
     """Whether ``path`` is an ``.npz`` this package wrote (results or a checkpoint)."""
     try:

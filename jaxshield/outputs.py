@@ -14,7 +14,7 @@ import sys
 import tempfile
 
 from jaxshield.args import UsageError, writable_folder
-from jaxshield.files import UnreadableFile, folder_of, read_npz, written_by_us
+from jaxshield.files import UnreadableFile, folder_of, holds_results, read_npz, written_by_us
 
 
 def is_record(path: str, record: str) -> bool:
@@ -41,7 +41,7 @@ def check_output_file(path: str, force: bool, flag: str = "--out", ours=written_
     if not path.strip():
         raise UsageError(f"jaxshield: error: {flag} is empty; give a file path such as "
                          f"{example}")
-    if os.path.isdir(path):
+    if os.path.isdir(path) or path.endswith(("/", os.sep)):
         raise UsageError(f"jaxshield: error: {flag} {path!r} is a folder; give a file "
                          f"path such as {example}")
     if os.path.exists(path) and not force and not ours(path):
@@ -55,7 +55,9 @@ def check_checkpoint(path: str, resume: bool, force: bool, start_over: str,
                      resumable=None) -> str | None:
     """Before any work: the checkpoint a run will write, and maybe resume from.
 
-    A folder there is an error. An interrupted run's checkpoint is never overwritten
+    A folder there is an error, and so are the results of a finished run (a run's
+    ``--out`` once named like this one's checkpoint), even with ``force``: the run would
+    overwrite and then remove them. An interrupted run's checkpoint is never overwritten
     silently: without ``--resume`` it is an error unless ``force`` (``start_over``
     names the flag that starts over). With ``--resume``, ``resumable(path)`` checks it
     in full against the run asked for and returns the decisions it holds (a
@@ -67,6 +69,10 @@ def check_checkpoint(path: str, resume: bool, force: bool, start_over: str,
                          "move it away or choose another --out")
     if not os.path.exists(path):
         return f"no checkpoint at {path!r} yet: starting from the beginning" if resume else None
+    if holds_results(path):
+        raise UsageError(f"jaxshield: error: {path!r} holds the results of a finished run, "
+                         "not a checkpoint, and the run would overwrite them; move it away "
+                         "or choose another --out")
     if resume:
         try:
             done = resumable(path) if resumable is not None else None

@@ -46,15 +46,17 @@ DEFAULT_OUT = "results/bench.json"
 QUICK_OUT = "results/quick/bench.json"
 
 
-def is_report(path: str, key: str = "machine") -> bool:
+def is_report(path: str, key: str = "lookahead") -> bool:
     """Whether ``path`` is a JSON report of these benchmarks (an object with ``key``:
-    ``machine`` for ``jaxshield bench``'s), or the Markdown twin beside one."""
+    ``lookahead`` for ``jaxshield bench``'s, not ``machine``, which a study's
+    ``config.json`` holds too), or the Markdown twin beside one."""
     stem, ext = os.path.splitext(path)
     if ext == ".md":
         path = stem + ".json"
     try:
         with open(path, encoding="utf-8") as f:
-            return key in json.load(f)
+            report = json.load(f)
+        return key in report
     except (OSError, ValueError, TypeError, AttributeError):
         return False
 

@@ -143,13 +143,27 @@ def is_study_folder(out: str) -> bool:
     return isinstance(record, dict) and {"settings", "cases"} <= set(record)
 
 
-def check_output_folder(out: str) -> None:
+def check_output_folder(out: str, name: str | None = None) -> None:
     """Refuse, before anything runs, a folder a study would write its files into that
-    holds files no study wrote (a study replaces its own files, never a user's).
+    holds files no study wrote (a study replaces its own files, never a user's), or,
+    for study ``name``, another study's committed record (``results/<other>``: its
+    ``config.json`` is a study's too).
 
     Raises:
       ValueError: naming the folder.
+
+    >>> try:
+    ...     check_output_folder("results/compare_modes", "paper")
+    ... except ValueError as e:
+    ...     print(str(e).split(": ")[1])
+    it is the committed record of the compare_modes study; give another folder
     """
+    from jaxshield.studies import STUDIES
+
+    for other in sorted(STUDIES):
+        if other != name and is_record(out, os.path.join("results", other)):
+            raise ValueError(f"out={out!r} is invalid: it is the committed record of the "
+                             f"{other} study; give another folder")
     if not is_study_folder(out):
         what = "a file" if os.path.exists(out) and not os.path.isdir(out) else (
             "a folder whose config.json no study wrote")
@@ -162,7 +176,7 @@ def study_output(name: str, out: str, settings: object, default: object,
     """The folder a study's ``run`` writes: :func:`output_folder`, checked
     (:func:`check_output_folder`) before anything runs."""
     out = output_folder(name, out, settings, default, progress)
-    check_output_folder(out)
+    check_output_folder(out, name)
     return out
 
 

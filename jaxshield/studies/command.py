@@ -69,6 +69,11 @@ def settings(study: Study, args: argparse.Namespace) -> object:
     return dataclasses.replace(s, seeds=args.seeds or s.seeds, steps=args.steps or s.steps)
 
 
+# The fields a study's errors name that its command line sets: every case builds
+# ``total_steps`` from --steps (their depths and other fields are the study's own).
+STUDY_OPTIONS = {"total_steps": "--steps", "out": "--out"}
+
+
 def main(study: Study, argv: list[str] | None = None, prog: str | None = None) -> int:
     """Run ``study`` as its command line says; print its summary. Exit status 0, or 2."""
     prog = prog or study.name
@@ -78,10 +83,9 @@ def main(study: Study, argv: list[str] | None = None, prog: str | None = None) -
         out = output_folder(study.name, args.out, s, study.default)
         try:
             check_cases(study.cases(s), s.seeds)  # built and checked before any run
-            check_output_folder(out)
-        except ValueError as e:  # a case's configuration: --steps is the user's
-            raise UsageError(f"{prog}: error: "
-                             f"{in_options(str(e), {'total_steps': '--steps'})}") from None
+            check_output_folder(out, study.name)
+        except ValueError as e:  # a case's configuration (--steps is the user's), --out
+            raise UsageError(f"{prog}: error: {in_options(str(e), STUDY_OPTIONS)}") from None
         # One device per core unless asked, if JAX has not started yet.
         split_cpu(args.cpu_devices or cpu_cores(), prog, required=args.cpu_devices is not None)
         writable_folder(out, prog)
