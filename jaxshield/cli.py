@@ -326,6 +326,29 @@ def _sweep_row(name: str, cfg: Config, res) -> dict:
             "halted": int(res.halted.sum()), "decisions_per_second": res.steps_per_second}
 
 
+def _earlier_points(out: str, configs: dict, args, seeds) -> list[dict]:
+    """The table rows of points in ``out`` outside this sweep's grid that an earlier
+    sweep with the same settings and seeds stored (another depth, shield or region
+    count), in name order: a sweep that adds depths to a folder extends its table."""
+    from jaxshield.results import load
+
+    rows = []
+    for file in sorted(os.listdir(out)):
+        name = file[:-len(".npz")]
+        if not file.endswith(".npz") or file.endswith(".ckpt.npz") or name in configs:
+            continue
+        try:
+            res = load(os.path.join(out, file))
+            there = res.config
+            cfg = _config(args, there["shield"], there["depth"], there["invalid_regions"])
+        except (UnreadableFile, UsageError, KeyError, TypeError, OSError):
+            continue
+        if sweep_name(cfg.shield, cfg.depth, cfg.invalid_regions) == name and \
+                stored_difference(res, cfg, seeds) is None:
+            rows.append(_sweep_row(name, cfg, res))
+    return rows
+
+
 def cmd_sweep(args) -> int:
     from jaxshield.results import load, run
 
@@ -381,6 +404,7 @@ def cmd_sweep(args) -> int:
             print(_summary_line(name, res))
             save_then_drop(res, os.path.join(out, f"{name}.npz"), point)
         rows.append(_sweep_row(name, cfg, res))
+    rows += _earlier_points(out, configs, args, seeds)
     write_atomic(table, csv_text(rows, SWEEP_FIELDS))
     print(f"wrote {table}")
     return 0

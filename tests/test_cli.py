@@ -217,6 +217,30 @@ def test_train_does_not_replace_another_runs_results(tmp_path, capsys):
     assert ckpt.read_bytes() == kept
 
 
+def test_a_sweep_adding_depths_extends_the_folders_table(tmp_path, capsys):
+    """A second sweep into a folder with other depths lists the earlier points too (same
+    settings and seeds, their results kept); a sweep with other settings lists only its
+    own points, and the earlier ones stay on disk."""
+    import csv
+
+    out = tmp_path / "sw"
+    base = ["sweep", "--preset", "batched", "--shield", "backtrack", "--regions", "1",
+            "--seeds", "1", "--chunk", "20", "--quiet", "--out", str(out)]
+
+    def names():
+        with open(out / "sweep.csv", encoding="utf-8") as f:
+            return [row["name"] for row in csv.DictReader(f)]
+
+    assert main([*base, "--depth", "1", "--steps", "40"]) == 0
+    assert main([*base, "--depth", "2,3", "--steps", "40"]) == 0
+    assert names() == ["backtrack-depth2-regions1", "backtrack-depth3-regions1",
+                       "backtrack-depth1-regions1"]
+    assert main([*base, "--depth", "4", "--steps", "60"]) == 0  # other --steps
+    assert names() == ["backtrack-depth4-regions1"]
+    assert {p.name for p in out.glob("*.npz")} == {
+        f"backtrack-depth{d}-regions1.npz" for d in (1, 2, 3, 4)}
+
+
 @pytest.mark.parametrize("command", ["train", "sweep"])
 def test_a_tree_that_cannot_fit_leaves_no_folder_behind(tmp_path, capsys, command):
     """The memory check comes before ``--out``'s folder is made."""
