@@ -101,9 +101,12 @@ def writable_folder(path: str, prog: str = "jaxshield") -> str:
         with tempfile.TemporaryFile(dir=path):  # a fresh name: processes never collide
             pass
     except OSError as e:
-        # the path, or a folder on the way to it, is a file
-        on_the_way = next((p for p in _ancestors(path) if os.path.isfile(p)), None)
-        why = (f"{on_the_way!r} is a file, not a folder" if on_the_way is not None
+        # the path, or a folder on the way to it, is a file or a link to nothing
+        ways = _ancestors(path)
+        file = next((p for p in ways if os.path.isfile(p)), None)
+        dangling = next((p for p in ways if os.path.islink(p) and not os.path.exists(p)), None)
+        why = (f"{file!r} is a file, not a folder" if file is not None
+               else f"{dangling!r} is a link to nothing" if dangling is not None
                else e.strerror or e)
         raise UsageError(f"{prog}: error: cannot write to {path!r}: {why}") from None
     return path

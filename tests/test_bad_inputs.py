@@ -158,6 +158,8 @@ TABLE: list[Bad] = [
         "notes.txt' is a file, not a folder", files={"notes.txt": "notes"}),
     cli("sweep folder two levels under a file", ["sweep", "--out", "{tmp}/notes.txt/a/sw"],
         "notes.txt' is a file, not a folder", files={"notes.txt": "notes"}),
+    cli("output in a folder that is a link to nothing", ["train", "--out", "{tmp}/gone/run.npz"],
+        "gone' is a link to nothing", files={"gone": "dangling-link"}),
     cli("output through a file and back out", [*TRAIN[:-1], "{tmp}/notes.txt/../run.npz"],
         "notes.txt' is a file, not a folder", files={"notes.txt": "notes"}),
     cli("bench output that cannot be written", ["bench", "--out", "/proc/forbidden/b.json"],
@@ -488,6 +490,8 @@ def place(entry: Bad, tmp: Path, sources: dict[str, Path]) -> None:
         dest.parent.mkdir(parents=True, exist_ok=True)
         if kind == "folder":
             dest.mkdir()
+        elif kind == "dangling-link":
+            dest.symlink_to(tmp / "nowhere")
         else:
             shutil.copyfile(sources[kind], dest)
 
