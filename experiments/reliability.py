@@ -39,7 +39,7 @@ from jaxshield.checkpoint import read_saved
 from jaxshield.files import read_npz, write_atomic, write_json
 from jaxshield.results import seed_keys
 from jaxshield.runner import STEP_FIELDS
-from jaxshield.studies.cases import output_folder
+from jaxshield.studies.cases import another_record, output_folder
 from jaxshield.train import make_parts
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -317,6 +317,13 @@ def main(argv: list[str] | None = None) -> int:
         settings = {"quick": args.quick, "seeds": args.seeds, "steps": args.steps,
                     "kill_runs": args.kill_runs}
         out = output_folder("reliability", args.out, settings, DEFAULT)
+        other = another_record(out, None)
+        if other is not None or (os.path.isfile(os.path.join(out, "summary.md"))
+                                 and not os.path.isfile(os.path.join(out, "reliability.json"))):
+            why = (f"the committed record of the {other} study" if other is not None
+                   else "a folder whose summary.md this check did not write")
+            raise UsageError(f"reliability: error: --out {out!r} is {why}; give another "
+                             "folder")
         writable_folder(out, "reliability")
         report = _earlier_report(os.path.join(out, "reliability.json"), settings, args.only)
     except UsageError as e:

@@ -425,7 +425,9 @@ def cmd_bench(args) -> int:
                          f"record {args.out}\n")
         args.out = QUICK_OUT
     stem, ext = os.path.splitext(args.out)
-    if ext != ".json":  # its Markdown twin is the stem's .md: results/bench would be the record's
+    # Its Markdown twin is the stem's .md: results/bench would be the record's. (An empty
+    # path or a folder: check_output_file's own words.)
+    if ext.lower() != ".json" and args.out.strip() and not os.path.isdir(args.out):
         raise UsageError(f"jaxshield: error: --out {args.out!r}: the report is JSON and a "
                          "Markdown copy goes beside it; give a .json path")
     check_output_file(args.out, args.force, ours=is_report, what=report, example="bench.json")

@@ -41,7 +41,7 @@ def check_output_file(path: str, force: bool, flag: str = "--out", ours=written_
     if not path.strip():
         raise UsageError(f"jaxshield: error: {flag} is empty; give a file path such as "
                          f"{example}")
-    if os.path.isdir(path) or path.endswith(("/", os.sep)):
+    if os.path.isdir(path) or os.path.basename(path) in ("", os.curdir, os.pardir):
         raise UsageError(f"jaxshield: error: {flag} {path!r} is a folder; give a file "
                          f"path such as {example}")
     if os.path.exists(path) and not force and not ours(path):

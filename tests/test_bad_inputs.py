@@ -152,6 +152,7 @@ TABLE: list[Bad] = [
         "not a results file", files={"notes.txt": "notes"}),
     cli("output is empty", ["train", "--out", ""], "empty"),
     cli("output ends in a slash", ["train", "--out", "{tmp}/new/"], "--out '"),
+    cli("output ends in ..", ["train", "--out", "{tmp}/new/.."], "is a folder"),
     cli("output under a file", ["train", "--out", "{tmp}/notes.txt/run.npz"],
         "notes.txt' is a file, not a folder", files={"notes.txt": "notes"}),
     cli("sweep folder is a file", ["sweep", "--out", "{tmp}/notes.txt"],

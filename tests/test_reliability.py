@@ -120,3 +120,15 @@ def test_a_run_writes_where_its_settings_belong_and_keeps_each_check_it_made(
     assert rel.main(["--seeds", "0"]) == 2
     err = capsys.readouterr().err.splitlines()
     assert len(err) == 2 and "holds checks made with" in err[0] and "--seeds" in err[1]
+
+    # Never into a study's committed record, nor over a summary.md it did not write.
+    paper = rel.ROOT / "results" / "paper" / "summary.md"
+    before = paper.read_bytes()
+    assert rel.main(["--only", "bad-inputs", "--out", os.fspath(paper.parent)]) == 2
+    mine = tmp_path / "mine"
+    mine.mkdir()
+    (mine / "summary.md").write_text("my notes")
+    assert rel.main(["--only", "bad-inputs", "--out", os.fspath(mine)]) == 2
+    err = capsys.readouterr().err.splitlines()
+    assert "committed record of the paper study" in err[0] and "did not write" in err[1]
+    assert paper.read_bytes() == before and (mine / "summary.md").read_text() == "my notes"

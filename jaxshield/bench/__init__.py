@@ -56,7 +56,7 @@ def is_report(path: str, key: str = "lookahead") -> bool:
     try:
         with open(path, encoding="utf-8") as f:
             report = json.load(f)
-        return key in report
+        return isinstance(report, dict) and key in report
     except (OSError, ValueError, TypeError, AttributeError):
         return False
 

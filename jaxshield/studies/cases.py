@@ -17,8 +17,8 @@ their compilations would run one after the other).
 
 A study's default run writes its committed record, ``results/<study>/``; any other run
 asked to write there writes ``results/quick/<study>/`` instead (:func:`output_folder`),
-and a folder that holds files no study wrote is refused before anything runs
-(:func:`check_output_folder`).
+and a folder that holds files no study wrote, or another study's record, is refused
+before anything runs (:func:`check_output_folder`).
 
 >>> cfg = base_config(1_000, shield="backtrack", depth=2)
 >>> (cfg.invalid_regions, cfg.on_violation, label({"mode": "backtrack", "depth": 2}))
@@ -143,10 +143,27 @@ def is_study_folder(out: str) -> bool:
     return isinstance(record, dict) and {"settings", "cases"} <= set(record)
 
 
+def another_record(out: str, name: str | None) -> str | None:
+    """The study (other than ``name``) whose committed record ``out`` is: this
+    checkout's ``results/<study>``, or a folder of that name that holds files, from the
+    working folder (None: none). With ``name`` None, every study is another."""
+    from jaxshield.studies import STUDIES
+
+    checkout = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+    for other in sorted(STUDIES):
+        record = os.path.join("results", other)
+        if other == name or not is_record(out, record):
+            continue
+        ours = os.path.realpath(out) == os.path.realpath(os.path.join(checkout, record))
+        if ours or (os.path.isdir(out) and os.listdir(out)):
+            return other
+    return None
+
+
 def check_output_folder(out: str, name: str | None = None) -> None:
     """Refuse, before anything runs, a folder a study would write its files into that
     holds files no study wrote (a study replaces its own files, never a user's), or,
-    for study ``name``, another study's committed record (``results/<other>``: its
+    for study ``name``, another study's committed record (:func:`another_record`: its
     ``config.json`` is a study's too).
 
     Raises:
@@ -158,12 +175,10 @@ def check_output_folder(out: str, name: str | None = None) -> None:
     ...     print(str(e).split(": ")[1])
     it is the committed record of the compare_modes study; give another folder
     """
-    from jaxshield.studies import STUDIES
-
-    for other in sorted(STUDIES):
-        if other != name and is_record(out, os.path.join("results", other)):
-            raise ValueError(f"out={out!r} is invalid: it is the committed record of the "
-                             f"{other} study; give another folder")
+    other = another_record(out, name)
+    if other is not None:
+        raise ValueError(f"out={out!r} is invalid: it is the committed record of the "
+                         f"{other} study; give another folder")
     if not is_study_folder(out):
         what = "a file" if os.path.exists(out) and not os.path.isdir(out) else (
             "a folder whose config.json no study wrote")

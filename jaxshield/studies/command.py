@@ -5,9 +5,10 @@
 ``--seeds N`` / ``--steps N`` replace the number of seeds and the decisions per seed of
 either. A mistake (a value that is not a positive integer, settings that no
 configuration accepts, a case whose trees do not fit in memory, a folder that cannot be
-written or that holds files no study wrote) ends in one line on stderr and exit status
-2, before anything runs; a non-default run asked to write the committed record writes
-``results/quick/<study>/`` (:func:`jaxshield.studies.cases.output_folder`). A failure
+written, that holds files no study wrote or that is another study's record) ends in one
+line on stderr and exit status 2, before anything runs; a non-default run asked to
+write the committed record writes ``results/quick/<study>/``
+(:func:`jaxshield.studies.cases.output_folder`). A failure
 or an interrupt during the run ends in one line too (exit status 1 or 130), the files
 written so far kept. ``--cpu-devices N`` splits the CPU into ``N``
 devices (default: one per core, when JAX has not started yet) and the study runs ``N``
