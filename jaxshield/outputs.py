@@ -17,6 +17,13 @@ from jaxshield.args import UsageError, writable_folder
 from jaxshield.files import UnreadableFile, folder_of, holds_results, read_npz, written_by_us
 
 
+def in_checkout(record: str) -> str:
+    """The real path of ``record`` (a path under this checkout's root, e.g.
+    ``results/bench.json``) in this checkout."""
+    checkout = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    return os.path.realpath(os.path.join(checkout, record))
+
+
 def is_record(path: str, record: str) -> bool:
     """Whether ``path`` is the committed ``record`` (a path under this checkout's root,
     e.g. ``results/bench.json``), reached from the working folder or from the checkout.
@@ -24,9 +31,7 @@ def is_record(path: str, record: str) -> bool:
     >>> is_record("results/../results/bench.json", "results/bench.json")
     True
     """
-    checkout = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-    return os.path.realpath(path) in {os.path.realpath(record),
-                                      os.path.realpath(os.path.join(checkout, record))}
+    return os.path.realpath(path) in {os.path.realpath(record), in_checkout(record)}
 
 
 def check_output_file(path: str, force: bool, flag: str = "--out", ours=written_by_us,

@@ -40,7 +40,7 @@ import numpy as np
 
 from jaxshield.config import Config
 from jaxshield.files import write_json
-from jaxshield.outputs import is_record
+from jaxshield.outputs import in_checkout, is_record
 from jaxshield.results import EPISODE_COLUMNS, Results, estimate, run
 from jaxshield.studies.tables import column, fmt, median, median_iqr, read_csv, write_csv
 
@@ -149,12 +149,11 @@ def another_record(out: str, name: str | None) -> str | None:
     working folder (None: none). With ``name`` None, every study is another."""
     from jaxshield.studies import STUDIES
 
-    checkout = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
     for other in sorted(STUDIES):
         record = os.path.join("results", other)
         if other == name or not is_record(out, record):
             continue
-        ours = os.path.realpath(out) == os.path.realpath(os.path.join(checkout, record))
+        ours = os.path.realpath(out) == in_checkout(record)
         if ours or (os.path.isdir(out) and os.listdir(out)):
             return other
     return None
