@@ -10,7 +10,8 @@ See ``jaxshield.studies.backtrack_timeline``.
 
 import sys
 
+from jaxshield.interrupts import run_program
 from jaxshield.studies import main
 
 if __name__ == "__main__":
-    sys.exit(main("backtrack_timeline", sys.argv[1:]))
+    run_program(main, "backtrack_timeline", sys.argv[1:])

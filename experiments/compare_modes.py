@@ -10,7 +10,8 @@ See ``jaxshield.studies.compare_modes``.
 
 import sys
 
+from jaxshield.interrupts import run_program
 from jaxshield.studies import main
 
 if __name__ == "__main__":
-    sys.exit(main("compare_modes", sys.argv[1:]))
+    run_program(main, "compare_modes", sys.argv[1:])

@@ -10,7 +10,8 @@ See ``jaxshield.studies.many_regions``.
 
 import sys
 
+from jaxshield.interrupts import run_program
 from jaxshield.studies import main
 
 if __name__ == "__main__":
-    sys.exit(main("many_regions", sys.argv[1:]))
+    run_program(main, "many_regions", sys.argv[1:])

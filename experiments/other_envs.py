@@ -10,7 +10,8 @@ See ``jaxshield.studies.other_envs``.
 
 import sys
 
+from jaxshield.interrupts import run_program
 from jaxshield.studies import main
 
 if __name__ == "__main__":
-    sys.exit(main("other_envs", sys.argv[1:]))
+    run_program(main, "other_envs", sys.argv[1:])

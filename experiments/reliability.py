@@ -37,6 +37,7 @@ from jaxshield.args import Parser, UsageError, positive_int, writable_folder
 from jaxshield.bench import processor_name
 from jaxshield.checkpoint import read_saved
 from jaxshield.files import read_npz, write_atomic, write_json
+from jaxshield.interrupts import INTERRUPTED, run_program
 from jaxshield.results import seed_keys
 from jaxshield.runner import STEP_FIELDS
 from jaxshield.studies.cases import another_record, output_folder
@@ -333,7 +334,7 @@ def main(argv: list[str] | None = None) -> int:
         _measure(report, args, settings, out)
     except KeyboardInterrupt:
         sys.stderr.write(f"reliability: interrupted; the checks done are in {out}/\n")
-        return 130
+        return INTERRUPTED
     except Exception as e:  # noqa: BLE001 - one line; the checks done are written
         sys.stderr.write(f"reliability: error: {type(e).__name__}: {e}; the checks done are "
                          f"in {out}/\n")
@@ -396,4 +397,4 @@ def _measure(report: dict, args, settings: dict, out: str) -> None:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    run_program(main)

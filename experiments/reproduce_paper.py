@@ -17,6 +17,7 @@ from __future__ import annotations
 import sys
 
 from jaxshield.args import UsageError
+from jaxshield.interrupts import run_program
 from jaxshield.studies import STUDIES, command, main, paper
 
 
@@ -41,4 +42,4 @@ def with_out(argv: list[str]) -> list[str]:
 
 
 if __name__ == "__main__":
-    sys.exit(main("paper", with_out(sys.argv[1:]), prog="reproduce_paper"))
+    run_program(main, "paper", with_out(sys.argv[1:]), prog="reproduce_paper")

@@ -10,7 +10,8 @@ See ``jaxshield.studies.sweep_depth``.
 
 import sys
 
+from jaxshield.interrupts import run_program
 from jaxshield.studies import main
 
 if __name__ == "__main__":
-    sys.exit(main("sweep_depth", sys.argv[1:]))
+    run_program(main, "sweep_depth", sys.argv[1:])

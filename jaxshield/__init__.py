@@ -13,10 +13,18 @@ The public API:
   (all seeds, host results), :class:`Results` and :func:`load`;
 - reproducible rounding on the CPU: :mod:`jaxshield.rounding` (imported first: it caps
   XLA's CPU instruction set so that no multiply and add are fused, before any backend
-  starts).
+  starts);
+- Ctrl-C: :mod:`jaxshield.interrupts` (also imported first: from here on a Ctrl-C that
+  lands in a garbage-collection callback, where Python would drop it, is raised once the
+  callback returns; :func:`jaxshield.interrupts.run_program` runs the package's
+  programs).
 """
 
-from jaxshield import rounding
+from jaxshield import interrupts
+
+interrupts.heed_swallowed()
+
+from jaxshield import rounding  # noqa: E402
 
 rounding.cap_cpu_isa()
 
@@ -51,6 +59,7 @@ __all__ = [
     "admissible",
     "backtrack",
     "canopy",
+    "interrupts",
     "rounding",
     "decide",
     "expand",

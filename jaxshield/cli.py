@@ -37,6 +37,7 @@ from jaxshield.bench import DEFAULT_OUT, QUICK_OUT, is_report
 from jaxshield.config import PRESETS, VIOLATION_MODES, Config
 from jaxshield.envs import SUPPORTED_ENVS
 from jaxshield.files import UnreadableFile, csv_text, read_npz, write_atomic
+from jaxshield.interrupts import INTERRUPTED, run_program
 from jaxshield.outputs import (
     check_checkpoint,
     check_output_file,
@@ -505,8 +506,14 @@ def main(argv: list[str] | None = None) -> int:
         again = (" (completed chunks are checkpointed: run it again with --resume)"
                  if command in ("train", "sweep") else "")
         sys.stderr.write(f"jaxshield: interrupted{again}\n")
-        return 130
+        return INTERRUPTED
+
+
+def entry() -> None:
+    """The ``jaxshield`` console script: :func:`main` run as a program
+    (:func:`jaxshield.interrupts.run_program`)."""
+    run_program(main, prog="jaxshield")
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    entry()

@@ -39,6 +39,7 @@ from jaxshield.args import (
     split_cpu,
     writable_folder,
 )
+from jaxshield.interrupts import INTERRUPTED
 from jaxshield.runner import check_memory
 from jaxshield.studies.cases import check_output_folder, output_folder
 
@@ -98,7 +99,7 @@ def main(study: Study, argv: list[str] | None = None, prog: str | None = None) -
         result = study.run(out, s)
     except KeyboardInterrupt:
         sys.stderr.write(f"{prog}: interrupted; what was done is in {out}/\n")
-        return 130
+        return INTERRUPTED
     except (OSError, ValueError) as e:  # one line; the files written so far stay
         sys.stderr.write(f"{prog}: error: {e}; what was done is in {out}/\n")
         return 1

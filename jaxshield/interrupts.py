@@ -1,0 +1,103 @@
+"""Ctrl-C in the package's programs: always heeded, always one line, never a crash at exit.
+
+A program (``jaxshield``, a study's script, ``experiments/reliability.py``) catches
+``KeyboardInterrupt`` in its ``main``, says in one line what was kept and returns
+:data:`INTERRUPTED`. Two things stood in the way, and :func:`run_program` removes both:
+
+- Python cannot raise an exception out of a garbage-collection callback, a ``__del__``
+  or a weak-reference callback: it prints ``Exception ignored in …`` and goes on. JAX
+  runs such a callback at every collection, and while a program compiles collections
+  are frequent, so a Ctrl-C in those seconds was often lost: the run went on to its end
+  and exited 0. :func:`heed_swallowed` delivers such an interrupt again as soon as the
+  callback has returned, where it stops the program as any other does.
+- XLA's CPU compiler generates machine code on threads of its own, and they may still
+  be at it when a compilation interrupted on the Python side returns. A program that
+  then exits normally runs the C++ destructors of the process's libraries under those
+  threads and can end in a segmentation fault, after its line was written. So an
+  interrupted program exits at once (:func:`exit_with`): its streams flushed, every
+  file it writes already complete (they are written whole or not at all), nothing of
+  the teardown left to run.
+
+``main`` itself returns its status, so tests and other Python code call it as before.
+
+>>> INTERRUPTED
+130
+"""
+
+from __future__ import annotations
+
+import _thread
+import os
+import sys
+import threading
+from collections.abc import Callable
+from typing import NoReturn
+
+# The exit status of a program stopped by Ctrl-C (128 + SIGINT), as shells report it.
+INTERRUPTED = 130
+
+
+# How long after an interrupt was dropped it is delivered again: time for the code that
+# dropped it (the hook itself runs inside it) to return.
+_AGAIN_S = 0.01
+
+
+def _deliver_again(unraisable, previous=None) -> None:
+    """A ``sys.unraisablehook``: an interrupt Python had to drop is delivered to the main
+    thread again a moment later (``_thread.interrupt_main``, from a timer: raised in the
+    hook, it would be dropped too); anything else is reported by ``previous`` as before.
+    Delivered while the main thread is in such code again, it comes back here."""
+    if unraisable.exc_type is not None and issubclass(unraisable.exc_type, KeyboardInterrupt):
+        again = threading.Timer(_AGAIN_S, _thread.interrupt_main)
+        again.daemon = True
+        again.start()
+        return
+    (previous or sys.__unraisablehook__)(unraisable)
+
+
+def heed_swallowed() -> None:
+    """From now on, a Ctrl-C that lands where Python cannot raise it (a garbage-collection
+    callback, a ``__del__``) is raised once that code has returned, instead of being
+    printed as ``Exception ignored`` and dropped. Installs a ``sys.unraisablehook`` that
+    passes every other report on to the hook before it; calling it again changes
+    nothing."""
+    hook = sys.unraisablehook
+    if getattr(hook, "delivers_interrupts", False):
+        return
+    previous = hook
+
+    def deliver(unraisable) -> None:
+        _deliver_again(unraisable, previous)
+
+    deliver.delivers_interrupts = True
+    sys.unraisablehook = deliver
+
+
+def exit_with(status: int) -> NoReturn:
+    """End the process with ``status``; an :data:`INTERRUPTED` one at once, its standard
+    streams flushed, without the interpreter's teardown (module doc)."""
+    if status == INTERRUPTED:
+        for stream in (sys.stdout, sys.stderr):
+            try:
+                stream.flush()
+            except (OSError, ValueError):  # a closed pipe: nothing more can be said
+                pass
+        os._exit(status)
+    sys.exit(status)
+
+
+def run_program(main: Callable[..., int], *args, prog: str | None = None) -> NoReturn:
+    """Run a program's ``main(*args)`` (its exit status) and exit with that status:
+    interrupts heeded wherever they land (:func:`heed_swallowed`), an interrupted
+    program ended at once (:func:`exit_with`). An interrupt that ``main`` does not catch
+    (one before its work starts) is the line ``PROG: interrupted``, ``prog`` or the
+    script's name. The entry point of every program of the package, e.g.
+    ``run_program(main, sys.argv[1:])``."""
+    heed_swallowed()
+    try:
+        status = main(*args)
+    except KeyboardInterrupt:
+        name = prog or os.path.splitext(os.path.basename(sys.argv[0]))[0] or "python"
+        sys.stderr.write(f"{name}: interrupted\n")
+        status = INTERRUPTED
+    exit_with(status)

@@ -1,0 +1,117 @@
+"""Ctrl-C in the package's programs (jaxshield.interrupts): heeded where Python would drop
+it, one line, exit status 130, no teardown after an interrupt. Each case runs in a
+process of its own, as a program does."""
+
+import subprocess
+import sys
+import textwrap
+
+import pytest
+
+from jaxshield.interrupts import INTERRUPTED
+
+
+def _python(*parts: str, timeout: float = 300) -> subprocess.CompletedProcess:
+    """Run the program made of ``parts`` (each dedented) in a fresh Python."""
+    code = "\n".join(textwrap.dedent(part) for part in parts)
+    return subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                          timeout=timeout)
+
+
+# A gc callback that raises KeyboardInterrupt once, at its ``n``-th call, as a Ctrl-C
+# landing in JAX's own gc callback does; Python prints it as "Exception ignored" and
+# drops it.
+_INTERRUPT_IN_GC = """
+import gc
+calls = []
+def interrupt_in_gc(phase, info):
+    calls.append(phase)
+    if len(calls) == {n}:
+        raise KeyboardInterrupt
+gc.callbacks.append(interrupt_in_gc)
+"""
+
+
+def test_interrupt_dropped_in_a_gc_callback_is_delivered_again():
+    out = _python("""
+        import gc, time
+        import jaxshield  # installs the hook
+    """, _INTERRUPT_IN_GC.format(n=1), """
+        try:
+            gc.collect()
+            deadline = time.monotonic() + 20
+            while time.monotonic() < deadline:
+                pass
+            print("went on")
+        except KeyboardInterrupt:
+            print("stopped")
+    """, timeout=120)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.split() == ["stopped"]
+    assert "Exception ignored" not in out.stderr  # dropped once, silently, then heeded
+
+
+def test_other_unraisable_exceptions_are_still_reported():
+    out = _python("""
+        import gc
+        import jaxshield
+        def broken(phase, info):
+            raise RuntimeError("a broken callback")
+        gc.callbacks.append(broken)
+        gc.collect()
+        gc.callbacks.remove(broken)
+        print("done")
+    """, timeout=120)
+    assert out.returncode == 0 and out.stdout.split() == ["done"]
+    assert "RuntimeError: a broken callback" in out.stderr
+
+
+@pytest.mark.parametrize("n", [1, 40])
+def test_train_interrupted_in_a_gc_callback_ends_in_one_line(tmp_path, n):
+    """The n-th garbage collection of a real ``jaxshield train`` (n = 40: while it
+    compiles) is interrupted: the run stops with the command's one line and 130 (it used
+    to go on to its end and exit 0), and writes no results."""
+    out_file = tmp_path / "run.npz"
+    out = _python("""
+        import sys
+        import jaxshield.cli as cli
+    """, _INTERRUPT_IN_GC.format(n=n), f"""
+        sys.argv = ["jaxshield", "train", "--depth", "2", "--steps", "400", "--seeds", "2",
+                    "--chunk", "100", "--quiet", "--out", {str(out_file)!r}]
+        cli.entry()
+    """)
+    assert out.returncode == INTERRUPTED, out.stderr
+    lines = out.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("jaxshield: interrupted"), out.stderr
+    assert not out_file.exists()
+
+
+def test_an_interrupted_program_exits_without_teardown():
+    out = _python("""
+        import atexit
+        from jaxshield.interrupts import run_program
+        atexit.register(print, "teardown")
+        run_program(lambda: 130)
+    """, timeout=120)
+    assert out.returncode == INTERRUPTED and "teardown" not in out.stdout
+
+
+def test_a_program_that_ends_otherwise_tears_down_and_keeps_its_status():
+    out = _python("""
+        import atexit
+        from jaxshield.interrupts import run_program
+        atexit.register(print, "teardown")
+        run_program(lambda code: code, 3)
+    """, timeout=120)
+    assert out.returncode == 3 and out.stdout.split() == ["teardown"]
+
+
+def test_an_interrupt_main_does_not_catch_is_one_line():
+    out = _python("""
+        from jaxshield.interrupts import run_program
+        def main():
+            raise KeyboardInterrupt
+        run_program(main, prog="study")
+    """, timeout=120)
+    assert out.returncode == INTERRUPTED
+    assert out.stderr.splitlines() == ["study: interrupted"]
