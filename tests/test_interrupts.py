@@ -66,11 +66,12 @@ def test_other_unraisable_exceptions_are_still_reported():
     assert "RuntimeError: a broken callback" in out.stderr
 
 
-@pytest.mark.parametrize("n", [1, 40])
+@pytest.mark.parametrize("n", [1, 700])
 def test_train_interrupted_in_a_gc_callback_ends_in_one_line(tmp_path, n):
-    """The n-th garbage collection of a real ``jaxshield train`` (n = 40: while it
-    compiles) is interrupted: the run stops with the command's one line and 130 (it used
-    to go on to its end and exit 0), and writes no results."""
+    """The n-th garbage collection of a real ``jaxshield train`` is interrupted (n = 1:
+    while it parses its arguments; n = 700: while it traces its programs, of about 1,100
+    collections in all): the run stops with the command's one line and 130 (it used to
+    go on to its end and exit 0), and writes no results."""
     out_file = tmp_path / "run.npz"
     out = _python("""
         import sys
