@@ -42,32 +42,28 @@ INTERRUPTED = 130
 _AGAIN_S = 0.01
 
 
-def _deliver_again(unraisable, previous=None) -> None:
-    """A ``sys.unraisablehook``: an interrupt Python had to drop is delivered to the main
-    thread again a moment later (``_thread.interrupt_main``, from a timer: raised in the
-    hook, it would be dropped too); anything else is reported by ``previous`` as before.
-    Delivered while the main thread is in such code again, it comes back here."""
-    if unraisable.exc_type is not None and issubclass(unraisable.exc_type, KeyboardInterrupt):
-        again = threading.Timer(_AGAIN_S, _thread.interrupt_main)
-        again.daemon = True
-        again.start()
-        return
-    (previous or sys.__unraisablehook__)(unraisable)
-
-
 def heed_swallowed() -> None:
     """From now on, a Ctrl-C that lands where Python cannot raise it (a garbage-collection
     callback, a ``__del__``) is raised once that code has returned, instead of being
-    printed as ``Exception ignored`` and dropped. Installs a ``sys.unraisablehook`` that
-    passes every other report on to the hook before it; calling it again changes
-    nothing."""
-    hook = sys.unraisablehook
-    if getattr(hook, "delivers_interrupts", False):
+    printed as ``Exception ignored`` and dropped.
+
+    Installs a ``sys.unraisablehook`` that delivers such an interrupt to the main thread
+    again a moment later (``_thread.interrupt_main``, from a timer: raised in the hook,
+    it would be dropped too; delivered while the main thread is in such code again, it
+    comes back here) and passes every other report to the hook before it. Calling it
+    again changes nothing."""
+    previous = sys.unraisablehook
+    if getattr(previous, "delivers_interrupts", False):
         return
-    previous = hook
 
     def deliver(unraisable) -> None:
-        _deliver_again(unraisable, previous)
+        if unraisable.exc_type is not None and issubclass(unraisable.exc_type,
+                                                          KeyboardInterrupt):
+            again = threading.Timer(_AGAIN_S, _thread.interrupt_main)
+            again.daemon = True
+            again.start()
+        else:
+            previous(unraisable)
 
     deliver.delivers_interrupts = True
     sys.unraisablehook = deliver
