@@ -32,14 +32,26 @@ it, so the program asks for it for the ``A**0 + … + A**(depth−1)`` states it
 CartPole's children share their angle (``θ' = θ + τ·θ̇``, whatever the action): in a
 looped level that part is invariant in the actions' loop, and XLA hoists it and
 computes it once per family; in a written-out level it fuses it into the kernel that
-writes both children's values, once per child. (A test counts what the compiled tree
-evaluates: one root at depth 14, about 9,200 sines for its 16,383 states.) The tree
-costs less than its steps stepped one by one from distinct states.
+writes both children's values, once per child. The tree costs less than its steps
+stepped one by one from distinct states.
 
 Under ``vmap`` over roots, :func:`admissible` grows the roots' trees as one tree
 (:func:`admissible_of_roots`, its batching rule): level ``l`` holds the ``R·A**l``
 nodes of all the roots, so each level is one step of the whole batch, instead of a loop
 per root whose output XLA then transposes to the roots' rows.
+
+A tree of at least :data:`APART_LEAVES` leaves (all its roots together: one root from
+depth 10, 32 roots from depth 5) is grown by :func:`levels_apart` instead of the loops:
+each level in small programs of their own (:func:`apart`, a conditional XLA keeps),
+whose kernels XLA's CPU runtime runs one after the other on the calling thread, and
+the siblings' action-free values computed once per family. Grown in one program, a
+level's independent kernels were handed out to the other core, and on a small machine
+waking a thread costs more than such a kernel: on 2 cores, one root at depths 10–14
+took 0.55–0.8× the time grown apart and 32 roots at depths 6–12 0.6–0.8×, for 1–3 s
+more compile time per depth. A smaller tree costs less in one program (one root at
+depth 8: 1.25× apart; at depth 9, 1.8×). Both ways give the same flags, bit for bit
+(tests; a test counts what the compiled tree evaluates: one root at depth 14, about
+8,200 sines for its 16,383 states).
 
 A path is *safe* when none of its states ``s_1 … s_depth`` is unsafe; a path that ends
 naturally (gymnax ``is_terminated``) before ``depth`` is safe from there on, and a state
@@ -79,6 +91,7 @@ from jaxshield.envs import (
     inline_level,
     num_actions,
     observe,
+    siblings_share,
     successors,
     unsafe_judge,
 )
@@ -301,6 +314,10 @@ def admissible_of_roots(env, params, roots, unsafe: UnsafeSet | None, depth: int
             return test(unsafe, rows).reshape(-1)
     else:
         judge = unsafe_judge(env, params, unsafe)
+    if depth and n_roots * n_act**depth >= APART_LEAVES:
+        bads, ends = levels_apart(env, params, roots, judge, depth)
+        return reduce_safe(n_act, bads, ends).reshape(n_act, n_roots).T
+
     def judge_and_ahead(states):  # a level stepped again: its children's next step too
         return judge(states), action_free(env, params, states)
 
@@ -318,6 +335,107 @@ def admissible_of_roots(env, params, roots, unsafe: UnsafeSet | None, depth: int
     if not bads:
         return jnp.ones((n_roots, n_act), bool)
     return reduce_safe(n_act, bads, ends).reshape(n_act, n_roots).T
+
+
+# A tree with at least this many leaves (all its roots together) grows its levels apart
+# (:func:`levels_apart`); a smaller one costs less written out in one program.
+APART_LEAVES = 1024
+
+
+def levels_apart(env, params, roots, judge, depth: int) -> tuple[list, list]:
+    """Each level's unsafe and end flags (``bool [R·A**l]``, :func:`reduce_safe`'s
+    inputs) of the tree grown from ``roots [R, ...]``, every level in programs of its own.
+
+    Per level, one program steps the frontier (its children written out,
+    :func:`jaxshield.envs.successors`) and a second tests them and computes what their
+    own step needs of them (:func:`jaxshield.envs.action_free`; where siblings share
+    those values, once per family, from the first action's block, repeated for the
+    family's members where the next level reads them: repeated before they are stored,
+    XLA computed them once per copy); the leaves are stepped and tested in one. Each
+    is :func:`apart`, so XLA stores every level, and each holds at most eight kernels:
+    XLA's CPU runtime runs such a program's kernels one after the other on the calling
+    thread, and the chain of programs (each after the last) too. Grown in one program,
+    the independent kernels of a level (one per state field) were handed out to the
+    other core, and on a small machine waking a thread costs more than the kernel; so
+    did the loops' zero-filled outputs. The tests are written in place by blocks
+    (:func:`by_blocks`): XLA splits a large elementwise kernel over the cores, an
+    in-place update never.
+    """
+    n_act = num_actions(env)
+    share = siblings_share(env, params)
+
+    def children(frontier, ahead):
+        if share and ahead is not None:  # the families' values, for each of their members
+            ahead = [jnp.concatenate([v] * n_act) for v in ahead]
+        nxt, _, end = successors(env, params, frontier, inline=True, flat=True, ahead=ahead)
+        return nxt, end
+
+    def tested_leaves(frontier, ahead):
+        nxt, end = children(frontier, ahead)
+        return by_blocks(judge, nxt, n_act, frontier), end
+
+    def tested(states):
+        first = jax.tree.map(lambda x: x[:x.shape[0] // n_act], states) if share else states
+        return by_blocks(judge, states, n_act, states), action_free(env, params, first)
+
+    frontier, ahead, after, bads, ends = roots, None, roots, [], []
+    for level in range(1, depth + 1):
+        if level == depth:
+            bad, end = apart(after, tested_leaves, frontier, ahead)
+        else:
+            frontier, end = apart(after, children, frontier, ahead)
+            bad, ahead = apart(frontier, tested, frontier)
+            after = ahead or bad
+        bads.append(bad)
+        ends.append(end)
+    return bads, ends
+
+
+def _some_int(tree) -> jax.Array:
+    """``int32 []``: the bits of ``tree``'s first element (a value XLA cannot know)."""
+    x = jnp.ravel(jax.tree.leaves(tree)[0])[0]
+    return (jax.lax.bitcast_convert_type(x, jnp.int32) if x.dtype == jnp.float32
+            else x.astype(jnp.int32))
+
+
+def by_blocks(fn, states, n_blocks: int, after):
+    """``fn(states)`` for a row-wise ``fn`` (``[B·n, ...] -> [B·n, ...]``), computed block
+    by block and each block's rows written in place into one buffer.
+
+    Block ``b`` starts at ``b·n + z``, with ``z`` a zero that XLA cannot fold,
+    ``(bits & 0xFFFF) >> 16`` of ``after``'s first element: at constant starts XLA
+    rewrites the updates into a padding, an elementwise kernel again.
+
+    >>> by_blocks(lambda x: 2 * x, jnp.arange(6.0), 3, jnp.ones(1)).tolist()
+    [0.0, 2.0, 4.0, 6.0, 8.0, 10.0]
+    """
+    n = jax.tree.leaves(states)[0].shape[0] // n_blocks
+    zero = (_some_int(after) & 0xFFFF) >> 16
+    out = None
+    for b in range(n_blocks):
+        part = fn(jax.tree.map(lambda x, b=b: x[b * n:(b + 1) * n], states))
+        if out is None:
+            out = jnp.zeros((n_blocks * n, *part.shape[1:]), part.dtype)
+        out = jax.lax.dynamic_update_slice_in_dim(out, part, b * n + zero, 0)
+    return out
+
+
+def apart(after, fn, *operands):
+    """``fn(*operands)``, computed as a program of its own after ``after`` (any arrays).
+
+    A ``lax.cond`` on a predicate that is true whatever ``after`` holds and that XLA
+    cannot fold, ``(bits | 1) != 0`` of its first element; its other branch (zeros) is
+    never taken. XLA fuses nothing across it, stores its outputs, and runs its kernels
+    in a program of their own. Under ``vmap`` with a batched ``after`` both branches
+    are computed and the true one selected: the same values.
+
+    >>> apart(jnp.float32(-0.0), lambda x: x + 1, jnp.arange(3)).tolist()
+    [1, 2, 3]
+    """
+    shapes = jax.eval_shape(fn, *operands)
+    return jax.lax.cond((_some_int(after) | 1) != 0, fn,
+                        lambda *_: jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), shapes),
+                        *operands)
 
 
 def leaf_actions(num_actions: int, depth: int) -> jax.Array:

@@ -308,19 +308,22 @@ def test_one_cartpole_step_is_one_cos_and_four_divisions():
     assert _count(seen, "cos") == 0 and _count(seen, "div") == 0
 
 
-@pytest.mark.parametrize("depth", range(0, 11))
+@pytest.mark.parametrize("depth", range(0, 12))
 def test_tree_costs_exactly_2_pow_depth_plus_1_minus_2_steps(depth):
     """Every step's arithmetic once per step (its divisions), and what does not depend
     on the action (``cos θ``) once per state stepped: the root and every level but
-    the leaves, ``2**depth - 1`` states."""
+    the leaves, ``2**depth - 1`` states; a tree grown by levels apart (from depth 10,
+    ``APART_LEAVES`` leaves) computes it once per family of siblings (they share it),
+    the root and ``2**(l−1)`` families per level ``l < depth``: ``2**(depth−1)``."""
     state = _index(_states(np.zeros((1, 4))), 0)
     box = Boxes(low=jnp.array([[-1.0, -1.0, 0.1, -1.0]]), high=jnp.array([[1.0, 1.0, 0.2, 1.0]]))
     want = 2 ** (depth + 1) - 2
     assert tree_steps(2, depth) == want
-    for fn in (admissible, lambda *a: expand(*a).obs):
+    apart = 2**depth >= jaxshield.lookahead.APART_LEAVES
+    for fn, per_family in ((admissible, apart), (lambda *a: expand(*a).obs, False)):
         jaxpr = jax.make_jaxpr(lambda s, u, fn=fn: fn(ENV, PARAMS, s, u, depth))(state, box)
         assert _count(jaxpr.jaxpr, "div") == 4 * want
-        assert _count(jaxpr.jaxpr, "cos") == 2**depth - 1
+        assert _count(jaxpr.jaxpr, "cos") == (2 ** (depth - 1) if per_family else 2**depth - 1)
 
 
 @pytest.mark.parametrize("roots,depth", [(1, 10), (1, 14), (32, 8)])
@@ -666,3 +669,89 @@ def test_the_core_comparison_alternates_fresh_processes_and_pairs_depths(monkeyp
     assert bench._cores_markdown([]) == []
     with pytest.raises(ValueError, match="rounds=0 is invalid"):
         bench.core_comparison((10,), rounds=0)
+
+
+# --------------------------------------------------------------------------------------
+# Levels grown apart (from APART_LEAVES leaves): the same flags as the tree.
+
+
+@pytest.mark.parametrize("env_id,depth,n_roots", [
+    ("CartPole-v1", 6, 1), ("CartPole-v1", 4, 5), ("MountainCar-v0", 4, 2),
+    ("Acrobot-v1", 4, 1)])
+def test_levels_apart_flags_are_the_trees_tests_level_by_level(env_id, depth, n_roots):
+    """Each level's unsafe and end flags of :func:`levels_apart` are the unsafe tests of
+    :func:`expand`'s observations and its natural ends, node for node and root for
+    root: CartPole (siblings share their action-free values), MountainCar (three
+    actions: a block between the first and the last) and Acrobot (no action-free
+    values). The box holds about half of each level's observations."""
+    env, params = jaxshield.make_env(env_id)
+    roots = jax.vmap(lambda k: env.reset_env(k, params)[1])(
+        jax.random.split(jax.random.key(depth), n_roots))
+    first = jax.tree.map(lambda x: x[0], roots)
+    obs = expand(env, params, first, None, depth).obs
+    dim = obs[-1].shape[-1]
+    cut = jnp.median(jnp.concatenate([o[:, 1] for o in obs]))
+    box = Boxes(low=jnp.full((1, dim), -jnp.inf).at[0, 1].set(cut),
+                high=jnp.full((1, dim), jnp.inf))
+    bads, ends = jax.jit(lambda r, u: jaxshield.lookahead.levels_apart(
+        env, params, r, jaxshield.envs.unsafe_judge(env, params, u), depth))(roots, box)
+    tested = 0
+    for r in range(n_roots):
+        tree = expand(env, params, jax.tree.map(lambda x, r=r: x[r], roots), box, depth)
+        for level in range(depth):
+            want = jax.vmap(lambda o: box.contains(o))(tree.obs[level])
+            got = np.asarray(bads[level]).reshape(-1, n_roots)[:, r]
+            np.testing.assert_array_equal(got, np.asarray(want))
+            np.testing.assert_array_equal(np.asarray(ends[level]).reshape(-1, n_roots)[:, r],
+                                          np.asarray(tree.terminated[level]))
+            tested += int(want.sum())
+    assert tested >= depth * n_roots, "the box holds too few nodes to test anything"
+
+
+@pytest.mark.parametrize("depth", [10, 11])
+def test_one_root_grown_apart_has_the_masks_of_the_looped_tree(depth):
+    """One root's deep tree (grown apart, ``APART_LEAVES`` leaves or more) has the masks
+    of :func:`expand` (its levels looped, in one program) on cases built to make both
+    answers common."""
+    assert 2**depth >= jaxshield.lookahead.APART_LEAVES
+    roots, low, high = _random_cases(np.random.default_rng(depth), 40, depth)
+    states = _states(roots)
+    grow = jax.jit(lambda s, lo, hi: expand(ENV, PARAMS, s, Boxes(low=lo, high=hi),
+                                            depth).admissible)
+    got, want = [], []
+    for i in range(len(roots)):
+        case = (_index(states, i), low[i], high[i])
+        got.append(_single(ENV, PARAMS, case[0], Boxes(low=case[1], high=case[2]), depth))
+        want.append(grow(*case))
+    got, want = np.array(got), np.array(want)
+    np.testing.assert_array_equal(got, want)
+    assert 0.1 <= want.mean() <= 0.9 and (want.sum(axis=1) == 1).any()
+
+
+@pytest.mark.parametrize("n_blocks", [1, 2, 3])
+@pytest.mark.parametrize("after", [0.0, -0.0, -1.0, 3.0e38, float("nan")])
+def test_by_blocks_writes_every_block_where_it_belongs(n_blocks, after):
+    """Blocks written in place at starts computed from ``after`` (whatever it holds) land
+    where the whole computation puts them."""
+    rows = jnp.arange(4 * n_blocks * 2, dtype=jnp.float32).reshape(4 * n_blocks, 2)
+    fn = lambda x: x * 3 + 1  # noqa: E731
+    got = jax.jit(lambda x, a: jaxshield.lookahead.by_blocks(fn, x, n_blocks, a))(
+        rows, jnp.float32(after))
+    np.testing.assert_array_equal(np.asarray(got), np.asarray(fn(rows)))
+
+
+def test_apart_computes_its_function_for_every_after_and_stays_a_conditional():
+    """``apart`` is ``fn`` whatever ``after`` holds (its predicate is never false),
+    under ``vmap`` too, and XLA keeps it a conditional (it cannot fold the predicate)."""
+    fn = lambda x: x * 2 - 1  # noqa: E731
+    x = jnp.arange(5.0)
+    apart = jax.jit(jaxshield.lookahead.apart, static_argnums=1)
+    for after in (jnp.float32(0.0), jnp.float32(-0.0), jnp.float32(jnp.nan), jnp.int32(0),
+                  jnp.int32(-2**31), jnp.array([False]), jnp.zeros((2, 3), jnp.uint8)):
+        np.testing.assert_array_equal(np.asarray(apart(after, fn, x)), np.asarray(fn(x)))
+    batched = jax.vmap(lambda a, x: jaxshield.lookahead.apart(a, fn, x))(
+        jnp.array([0.0, -0.0, jnp.nan]), jnp.arange(6.0).reshape(3, 2))
+    np.testing.assert_array_equal(np.asarray(batched),
+                                  np.asarray(fn(jnp.arange(6.0))).reshape(3, 2))
+    hlo = apart.lower(jnp.float32(1.0), fn, x).compile().as_text()
+    assert " conditional(" in hlo
