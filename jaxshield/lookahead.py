@@ -78,6 +78,8 @@ from __future__ import annotations
 
 import functools
 import os
+from collections.abc import Callable
+from typing import Any
 
 import jax
 import jax.numpy as jnp
@@ -342,7 +344,7 @@ def admissible_of_roots(env, params, roots, unsafe: UnsafeSet | None, depth: int
 APART_LEAVES = 1024
 
 
-def levels_apart(env, params, roots, judge, depth: int) -> tuple[list, list]:
+def levels_apart(env, params, roots, judge: Callable, depth: int) -> tuple[list, list]:
     """Each level's unsafe and end flags (``bool [R·A**l]``, :func:`reduce_safe`'s
     inputs) of the tree grown from ``roots [R, ...]``, every level in programs of its own.
 
@@ -391,14 +393,14 @@ def levels_apart(env, params, roots, judge, depth: int) -> tuple[list, list]:
     return bads, ends
 
 
-def _some_int(tree) -> jax.Array:
+def _some_int(tree: Any) -> jax.Array:
     """``int32 []``: the bits of ``tree``'s first element (a value XLA cannot know)."""
     x = jnp.ravel(jax.tree.leaves(tree)[0])[0]
     return (jax.lax.bitcast_convert_type(x, jnp.int32) if x.dtype == jnp.float32
             else x.astype(jnp.int32))
 
 
-def by_blocks(fn, states, n_blocks: int, after):
+def by_blocks(fn: Callable, states: Any, n_blocks: int, after: Any) -> jax.Array:
     """``fn(states)`` for a row-wise ``fn`` (``[B·n, ...] -> [B·n, ...]``), computed block
     by block and each block's rows written in place into one buffer.
 
@@ -420,7 +422,7 @@ def by_blocks(fn, states, n_blocks: int, after):
     return out
 
 
-def apart(after, fn, *operands):
+def apart(after: Any, fn: Callable, *operands: Any) -> Any:
     """``fn(*operands)``, computed as a program of its own after ``after`` (any arrays).
 
     A ``lax.cond`` on a predicate that is true whatever ``after`` holds and that XLA
