@@ -354,9 +354,10 @@ def levels_apart(env, params, roots, judge: Callable, depth: int) -> tuple[list,
     those values, once per family, from the first action's block, repeated for the
     family's members where the next level reads them: repeated before they are stored,
     XLA computed them once per copy); the leaves are stepped and tested in one. Each
-    is :func:`apart`, so XLA stores every level, and each holds at most eight kernels:
-    XLA's CPU runtime runs such a program's kernels one after the other on the calling
-    thread, and the chain of programs (each after the last) too. Grown in one program,
+    is :func:`apart`, so XLA stores every level, and each (for CartPole; checked in the
+    runtime's log) holds at most eight kernels: XLA's CPU runtime runs such a program's
+    kernels one after the other on the calling thread, and the chain of programs (each
+    after the last) too. Grown in one program,
     the independent kernels of a level (one per state field) were handed out to the
     other core, and on a small machine waking a thread costs more than the kernel; so
     did the loops' zero-filled outputs. The tests are written in place by blocks
