@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import sys
 import time
 
 import jax
@@ -23,6 +24,7 @@ import jax.numpy as jnp
 from jaxshield import ring
 from jaxshield.config import PRESET_HYPER
 from jaxshield.dqn import QNetwork, fit_sequence, make_optimizer, sample_batches
+from jaxshield.interrupts import run_program
 from jaxshield.shield import Transition
 
 PUBLISHED = dataclasses.replace(
@@ -75,7 +77,7 @@ def _time(fn, args, repeats):
     return best
 
 
-def main(argv=None):
+def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--seeds", type=int, nargs="+", default=[1, 8, 32])
     ap.add_argument("--calls", type=int, default=64)
@@ -96,7 +98,8 @@ def main(argv=None):
                 row.append(_time(fn, (keys, replays, fixed), a.repeats) / a.calls * 1e6)
             print(f"{n:>5} {'yes' if with_draw else 'no':>5} {row[0]:>13.0f} {row[1]:>13.0f} "
                   f"{row[0] / row[1]:>6.2f}", flush=True)
+    return 0
 
 
 if __name__ == "__main__":
-    main()
+    run_program(main, sys.argv[1:])

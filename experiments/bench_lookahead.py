@@ -6,7 +6,10 @@
 The implementation is jaxshield.bench.lookahead (shared with ``jaxshield bench``).
 """
 
+import sys
+
 from jaxshield.bench.lookahead import main
+from jaxshield.interrupts import run_program
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    run_program(main, sys.argv[1:])

@@ -7,7 +7,10 @@
 The implementation is jaxshield.bench.training (shared with ``jaxshield bench``).
 """
 
+import sys
+
 from jaxshield.bench.training import main
+from jaxshield.interrupts import run_program
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    run_program(main, sys.argv[1:])

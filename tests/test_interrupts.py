@@ -2,6 +2,7 @@
 it, one line, exit status 130, no teardown after an interrupt. Each case runs in a
 process of its own, as a program does."""
 
+import os
 import subprocess
 import sys
 import textwrap
@@ -116,3 +117,24 @@ def test_an_interrupt_main_does_not_catch_is_one_line():
     """, timeout=120)
     assert out.returncode == INTERRUPTED
     assert out.stderr.splitlines() == ["study: interrupted"]
+
+
+@pytest.mark.parametrize("script, module", [("bench_lookahead", "lookahead"),
+                                            ("bench_train", "training")])
+def test_a_benchmark_script_interrupted_at_work_is_one_line(tmp_path, script, module):
+    """A Ctrl-C while a benchmark script works (its ``--out`` checked, its measurements
+    started) ends it with one line and 130, not a traceback, and writes no report."""
+    out_file = tmp_path / "bench.json"
+    path = os.path.join(os.path.dirname(__file__), os.pardir, "experiments", f"{script}.py")
+    out = _python(f"""
+        import runpy, sys
+        import jaxshield.bench.{module} as bench
+        def measuring(args):
+            raise KeyboardInterrupt
+        bench._run = measuring
+        sys.argv = [{path!r}, "--out", {str(out_file)!r}]
+        runpy.run_path(sys.argv[0], run_name="__main__")
+    """)
+    assert out.returncode == INTERRUPTED, out.stderr
+    assert out.stderr.splitlines() == [f"{script}: interrupted"]
+    assert not out_file.exists()

@@ -652,4 +652,8 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    import sys
+
+    from jaxshield.interrupts import run_program
+
+    run_program(main, sys.argv[1:])

@@ -77,7 +77,10 @@ STUDY_OPTIONS = {"total_steps": "--steps", "out": "--out"}
 
 
 def main(study: Study, argv: list[str] | None = None, prog: str | None = None) -> int:
-    """Run ``study`` as its command line says; print its summary. Exit status 0, or 2."""
+    """Run ``study`` as its command line says; print its summary. Exit status 0; 2 for a
+    usage error (one line, before any run); 1 for an error during the runs and
+    :data:`~jaxshield.interrupts.INTERRUPTED` for Ctrl-C (one line: what was done stays
+    in the output folder)."""
     prog = prog or study.name
     try:
         args = parser(study, prog).parse_args(argv)
