@@ -347,3 +347,27 @@ def test_a_standalone_bench_refuses_a_users_file_before_any_work(script, tmp_pat
     assert module.main(["--out", str(report)]) == 0 and len(ran) == 2
     assert module.main(["--bogus"]) == 2 and len(ran) == 2
     assert afresh == [0, 1]  # before each run's work, never for a refused one
+
+
+def test_the_learners_bench_brackets_each_published_run(monkeypatch):
+    """Each ``paper`` chunk runs between two ``batched`` ones, and its ratio is its time
+    over their mean: on a machine slowing by 1 s a run, a 2x cost reads 2x exactly."""
+    log, clock = [], iter(range(100))
+
+    class FakeChunk:
+        def __init__(self, cfg, n_seeds, steps):
+            self.name, self.steps, self.compile_s = cfg.preset, steps, 0.5
+
+        def __call__(self):
+            log.append(self.name)
+            return (2.0 if self.name == "paper" else 1.0) * (10 + next(clock))
+
+    monkeypatch.setattr(training, "_Chunk", FakeChunk)
+    monkeypatch.setattr(training, "_timed", lambda chunk: chunk())
+    (row,) = training.bench_learners(seeds=(4,), steps=10, repeats=3)
+    assert log == ["batched", "paper"] * 3 + ["batched"]
+    # paper runs at 11, 13, 15 (2x: 22, 26, 30 s) between batched 10/12, 12/14, 14/16.
+    assert row["ratio"] == pytest.approx(26 / 13)
+    assert row["ratio_quartiles"] == pytest.approx([2.0, 2.0])
+    assert row["paper_per_second"] == pytest.approx(40 / 26)
+    assert row["batched_per_second"] == pytest.approx(40 / 13)

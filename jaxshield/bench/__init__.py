@@ -24,6 +24,7 @@ functions.
 
 from __future__ import annotations
 
+import functools
 import json
 import os
 import platform
@@ -295,10 +296,13 @@ def _cores_markdown(rows: list[dict]) -> list[str]:
                 ("batch_raw_us_one_core", "32 raw, one core", ".1f")])]
 
 
-def _table(rows: list[dict], columns: list[tuple[str, str, str]]) -> str:
+def _table(rows: list[dict], columns: list[tuple]) -> str:
+    """A Markdown table of ``rows``: a column is ``(key, header, format)``, the format a
+    format spec of ``row[key]`` or a function of the row."""
     head = "| " + " | ".join(c[1] for c in columns) + " |"
     rule = "|" + "---:|" * len(columns)
-    body = ["| " + " | ".join(format(r[c[0]], c[2]) for c in columns) + " |" for r in rows]
+    body = ["| " + " | ".join(c[2](r) if callable(c[2]) else format(r[c[0]], c[2])
+                              for c in columns) + " |" for r in rows]
     return "\n".join([head, rule, *body])
 
 
@@ -307,6 +311,8 @@ def _table(rows: list[dict], columns: list[tuple[str, str, str]]) -> str:
 def main(args) -> int:
     """Run every benchmark and write ``args.out`` (JSON) and the Markdown beside it."""
     from jaxshield.bench import lookahead, training
+
+    spread = functools.partial(lookahead.spread, name="ratio")
 
     quick = bool(getattr(args, "quick", False))
     compile_afresh()
@@ -324,11 +330,11 @@ def main(args) -> int:
     print("learners …", flush=True)
     report["learners"] = training.bench_learners(
         seeds=(1, 8) if quick else (1, 8, 32), steps=200 if quick else 1000,
-        repeats=1 if quick else 3)
+        repeats=1 if quick else 7)
     print("the loop against a plain DQN …", flush=True)
     report["plain"] = training.bench_plain(
         seeds=(1, 8) if quick else (1, 8, 32), steps=500 if quick else 2000,
-        repeats=1 if quick else 5, warm=1000 if quick else 10_000)
+        repeats=1 if quick else 11, warm=1000 if quick else 10_000)
     print("seeds per minute …", flush=True)
     sweep_steps = 500 if quick else 2_000
     report["seeds_per_minute"] = seeds_per_minute((1, 8) if quick else (1, 8, 32, 128),
@@ -395,20 +401,22 @@ def main(args) -> int:
           training.alone_markdown(report["training"]),
           "", "The published learner (`paper`: 20 sequential single-sample steps per "
           "decision) against one batch step (`batched`), unshielded, decisions per second "
-          "over all seeds:", "",
+          "over all seeds; each `paper` run between two `batched` runs, the ratio's median "
+          "over the repeats with its quartiles:", "",
           _table(report["learners"], [
               ("seeds", "seeds", "d"), ("paper_per_second", "paper / s", ",.0f"),
               ("batched_per_second", "batched / s", ",.0f"),
-              ("ratio", "paper time / batched time", ".2f")]),
+              ("ratio", "paper time / batched time", spread)]),
           "", "The shield-free loop (`shield=\"none\"`) against a plain DQN scan written "
           "in the bench, both with PureJaxRL's CartPole hyperparameters (120-84 MLP, batch "
           "128, lr 2.5e-4, buffer 10 000, learning from 10 000, an update every 10 steps, a "
-          "target copy every 500), past the first 10 000 decisions; a ratio above 1 means "
-          "the loop is faster:", "",
+          "target copy every 500), past the first 10 000 decisions, each run of the loop "
+          "between two runs of the plain scan; the ratio's median over the repeats with its "
+          "quartiles, above 1 when the loop is faster:", "",
           _table(report["plain"], [
               ("seeds", "seeds", "d"), ("plain_per_second", "plain DQN / s", ",.0f"),
               ("ours_per_second", "jaxshield, shield none / s", ",.0f"),
-              ("ratio", "plain time / jaxshield time", ".2f")]),
+              ("ratio", "plain time / jaxshield time", spread)]),
           "", f"Seeds per minute of a sweep (backtrack, depth 4, one region, {sweep_steps} "
           "decisions per seed):", "",
           _table(report["seeds_per_minute"], [

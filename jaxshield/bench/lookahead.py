@@ -300,7 +300,7 @@ def lookahead_rows(depths=(4, 6, 8, 10, 12, 14), repeats: int = 30,
     return rows
 
 
-def _spread(row: dict, name: str) -> str:
+def spread(row: dict, name: str) -> str:
     """A ratio with its quartiles over the repeats, e.g. ``1.13 (1.08–1.19)``."""
     low, high = row[f"{name}_quartiles"]
     return f"{row[name]:.2f} ({low:.2f}–{high:.2f})"
@@ -313,8 +313,8 @@ def markdown(rows: list[dict]) -> str:
     for r in rows:
         lines.append(
             f"| {r['depth']} | {r['steps']} | {r['us_per_decision']:.1f} | {r['raw_us']:.1f} "
-            f"| {_spread(r, 'ratio')} | {r['batch_us']:.1f} | {r['batch_us_per_root']:.2f} "
-            f"| {r['batch_raw_us']:.1f} | {_spread(r, 'batch_ratio')} "
+            f"| {spread(r, 'ratio')} | {r['batch_us']:.1f} | {r['batch_us_per_root']:.2f} "
+            f"| {r['batch_raw_us']:.1f} | {spread(r, 'batch_ratio')} "
             f"| {r['compile_s']:.2f} / {r['compile_batch_s']:.2f} |"
         )
     return "\n".join(lines)
@@ -344,9 +344,9 @@ def regrow_markdown(rows: list[dict]) -> str:
     for r in rows:
         lines.append(
             f"| {r['depth']} | {r['regrow_steps']} | {r['regrow_us']:.1f} "
-            f"| {r['regrow_raw_us']:.1f} | {_spread(r, 'regrow_ratio')} "
+            f"| {r['regrow_raw_us']:.1f} | {spread(r, 'regrow_ratio')} "
             f"| {r['us_per_decision'] / r['regrow_us']:.2f} | {r['regrow_batch_us']:.1f} "
-            f"| {r['regrow_batch_raw_us']:.1f} | {_spread(r, 'regrow_batch_ratio')} "
+            f"| {r['regrow_batch_raw_us']:.1f} | {spread(r, 'regrow_batch_ratio')} "
             f"| {r['batch_us'] / r['regrow_batch_us']:.2f} |"
         )
     return "\n".join(lines)
@@ -362,8 +362,8 @@ def scan_markdown(rows: list[dict]) -> str:
     for r in rows:
         lines.append(
             f"| {r['depth']} | {r['scan_us']:.1f} | {r['scan_raw_us']:.1f} "
-            f"| {_spread(r, 'scan_ratio')} | {r['regrow_scan_us']:.1f} "
-            f"| {r['regrow_scan_raw_us']:.1f} | {_spread(r, 'regrow_scan_ratio')} "
+            f"| {spread(r, 'scan_ratio')} | {r['regrow_scan_us']:.1f} "
+            f"| {r['regrow_scan_raw_us']:.1f} | {spread(r, 'regrow_scan_ratio')} "
             f"| {r['regrow_scan_us'] / r['scan_raw_us']:.2f} |"
         )
     return "\n".join(lines)

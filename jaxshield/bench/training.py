@@ -534,10 +534,13 @@ def plain_dqn(cfg: Config):
     return init, advance
 
 
-def bench_plain(seeds=(1, 8, 32), steps: int = 2000, repeats: int = 3,
+def bench_plain(seeds=(1, 8, 32), steps: int = 2000, repeats: int = 11,
                 warm: int = 10_000) -> list[dict]:
     """Decisions per second of the shield-free loop against :func:`plain_dqn`, seeds
-    vmapped, both past ``warm`` decisions (learning has started), runs alternating."""
+    vmapped, both past ``warm`` decisions (learning has started). Each run of the loop
+    sits between two runs of the plain scan; ``ratio`` is the plain scan's time over the
+    loop's (the mean of the two around it, :func:`jaxshield.bench.bracketed`): the median
+    over the repeats and ``ratio_quartiles``."""
     cfg = plain_config(warm + steps * (repeats + 2))
     init, advance = plain_dqn(cfg)
     rows = []
@@ -553,38 +556,46 @@ def bench_plain(seeds=(1, 8, 32), steps: int = 2000, repeats: int = 3,
             if ours.clock < warm:
                 ours()
         t_plain, t_ours = [], []
-        for _ in range(repeats):
+        for r in range(repeats + 1):
+            if r:
+                t_ours.append(_timed(ours))
             start = time.perf_counter()
-            carry, r = plain_fn(carry, np.int32(t0), steps)
-            jax.block_until_ready(r)
+            carry, rewards = plain_fn(carry, np.int32(t0), steps)
+            jax.block_until_ready(rewards)
             t_plain.append(time.perf_counter() - start)
             t0 += steps
-            t_ours.append(_timed(ours))
+        # The loop's time over the plain scan's around it, inverted: above 1, ours is faster.
+        ratios = [1 / x for x in bracketed([t_ours], [t_plain[r:r + 2]
+                                                      for r in range(repeats)])[0]]
+        low, mid, high = quartiles(ratios)
         rows.append({"seeds": n, "plain_per_second": n * steps / statistics.median(t_plain),
                      "ours_per_second": n * steps / statistics.median(t_ours),
-                     "ratio": statistics.median(p / o for p, o in zip(t_plain, t_ours,
-                                                                        strict=True))})
+                     "ratio": mid, "ratio_quartiles": [low, high]})
     return rows
 
 
-def bench_learners(seeds=(1, 8, 32), steps: int = 1000, repeats: int = 3,
+def bench_learners(seeds=(1, 8, 32), steps: int = 1000, repeats: int = 7,
                    presets=("paper", "batched")) -> list[dict]:
     """Decisions per second of the unshielded loop with each learner (the published
-    sequence of 20 single-sample steps, one batch step), runs alternating; ``ratio`` is
-    the first preset's time over the second's (median over repeats)."""
+    sequence of 20 single-sample steps, one batch step); ``ratio`` is the first preset's
+    time over the second's, each run of the first between two of the second
+    (:func:`jaxshield.bench.bracketed`): the median over the repeats and
+    ``ratio_quartiles``."""
     rows = []
     for n in seeds:
-        chunks = [_Chunk(Config(preset=p, shield="none", invalid_regions=1,
-                                total_steps=steps * (repeats + 2)), n, steps)
-                  for p in presets]
-        times = [[], []]
+        first, second = [_Chunk(Config(preset=p, shield="none", invalid_regions=1,
+                                       total_steps=steps * (repeats + 2)), n, steps)
+                         for p in presets]
+        times, around = [], [_timed(second)]
         for _ in range(repeats):
-            for i, chunk in enumerate(chunks):
-                times[i].append(_timed(chunk))
-        rows.append({"seeds": n, **{f"{p}_per_second": n * steps / statistics.median(t)
-                                    for p, t in zip(presets, times, strict=True)},
-                     "ratio": statistics.median(a / b for a, b in zip(*times, strict=True)),
-                     "compile_s": [c.compile_s for c in chunks]})
+            times.append(_timed(first))
+            around.append(_timed(second))
+        ratios = bracketed([times], [around[r:r + 2] for r in range(repeats)])[0]
+        low, mid, high = quartiles(ratios)
+        rows.append({"seeds": n, f"{presets[0]}_per_second": n * steps / statistics.median(times),
+                     f"{presets[1]}_per_second": n * steps / statistics.median(around),
+                     "ratio": mid, "ratio_quartiles": [low, high],
+                     "compile_s": [first.compile_s, second.compile_s]})
     return rows
 
 
