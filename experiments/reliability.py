@@ -33,7 +33,7 @@ import numpy as np
 
 import jaxshield as js
 from jaxshield import checkpoint as ckpt
-from jaxshield.args import Parser, UsageError, positive_int, writable_folder
+from jaxshield.args import Parser, UsageError, path, positive_int, writable_folder
 from jaxshield.bench import processor_name
 from jaxshield.checkpoint import read_saved
 from jaxshield.files import read_npz, write_atomic, write_json
@@ -309,7 +309,7 @@ def main(argv: list[str] | None = None) -> int:
                    help="decisions per seed of the zero-violation runs")
     p.add_argument("--kill-runs", type=positive_int, default=DEFAULT["kill_runs"],
                    help="kill-and-resume runs (each killed twice)")
-    p.add_argument("--out", default="results/reliability", help="output folder")
+    p.add_argument("--out", type=path, default="results/reliability", help="output folder")
     p.add_argument("--only", choices=("bad-inputs", "violations", "kills", "corruption"),
                    help="one check only")
     p.add_argument("--quick", action="store_true", help="small versions of every check")

@@ -50,6 +50,17 @@ class Parser(argparse.ArgumentParser):
         raise UsageError(f"{self.prog}: error: {message}")
 
 
+def path(text: str) -> str:
+    """A file or folder path as given, a leading ``~`` expanded to the home folder as a
+    shell would: quoted (``--out '~/runs'``) it reaches the program as it is, and a
+    folder literally named ``~`` is never what was meant.
+
+    >>> path("~/runs") == os.path.join(os.path.expanduser("~"), "runs"), path("a/~b")
+    (True, 'a/~b')
+    """
+    return os.path.expanduser(text)
+
+
 def bounded_int(text: str, lo: int, what: str) -> int:
     """``int(text)`` if it is ``>= lo``, else an ``ArgumentTypeError`` naming ``what``."""
     try:

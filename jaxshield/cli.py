@@ -26,6 +26,7 @@ from jaxshield.args import (
     in_options,
     int_list,
     nonnegative_int,
+    path,
     positive_int,
     positive_seconds,
     split_cpu,
@@ -448,7 +449,7 @@ def parser() -> argparse.ArgumentParser:
                        description="Train one configuration over seeds; the defaults are a "
                                    "first run worth looking at (the same as Config()'s).")
     _add_config_args(t)
-    t.add_argument("--out", default="results/train.npz", help="results file (.npz); its "
+    t.add_argument("--out", type=path, default="results/train.npz", help="results file (.npz); its "
                    "checkpoint is OUT.ckpt")
     t.add_argument("--force", action="store_true",
                    help="replace --out even if it is not a jaxshield results file or holds "
@@ -459,7 +460,7 @@ def parser() -> argparse.ArgumentParser:
                                    "--regions; a point already stored with the same "
                                    "configuration and seeds is skipped.")
     _add_config_args(s, many=True)
-    s.add_argument("--out", default="results/sweep", help="output folder")
+    s.add_argument("--out", type=path, default="results/sweep", help="output folder")
     s.add_argument("--recompute", action="store_true",
                    help="recompute a stored point whose configuration or seeds differ, and "
                         "start over an interrupted one (default: stop with an error naming "
@@ -467,7 +468,7 @@ def parser() -> argparse.ArgumentParser:
     sub.add_parser("reproduce", help="reproduce the paper's figures (see --help)",
                    add_help=False)
     b = sub.add_parser("bench", help="benchmarks: look-ahead cost, training speed, scaling")
-    b.add_argument("--out", help="results JSON, Markdown beside it (default: "
+    b.add_argument("--out", type=path, help="results JSON, Markdown beside it (default: "
                    f"{DEFAULT_OUT}; with --quick {QUICK_OUT}, never the committed record)")
     b.add_argument("--quick", action="store_true", help="fewer depths, seeds and repeats")
     b.add_argument("--force", action="store_true",

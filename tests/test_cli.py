@@ -249,3 +249,17 @@ def test_a_tree_that_cannot_fit_leaves_no_folder_behind(tmp_path, capsys, comman
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "GiB" in err[0], err
     assert not (tmp_path / "new").exists()
+
+
+def test_an_out_path_under_a_quoted_tilde_goes_home(tmp_path, monkeypatch):
+    """``--out '~/x.npz'`` (the shell left ``~`` as it is) writes in the home folder, as
+    an unquoted one would; no folder named ``~`` appears where the command ran."""
+    home, work = tmp_path / "home", tmp_path / "work"
+    home.mkdir()
+    work.mkdir()
+    monkeypatch.setenv("HOME", str(home))
+    monkeypatch.chdir(work)
+    assert main(["train", "--preset", "batched", "--depth", "1", "--seeds", "1", "--steps",
+                 "40", "--chunk", "20", "--quiet", "--out", "~/runs/x.npz"]) == 0
+    assert js.results.load(home / "runs" / "x.npz").config["depth"] == 1
+    assert list(work.iterdir()) == []

@@ -29,13 +29,12 @@ from __future__ import annotations
 import os
 import statistics
 import time
-from pathlib import Path
 
 import jax
 import jax.numpy as jnp
 
 import jaxshield
-from jaxshield.args import Parser
+from jaxshield.args import Parser, path
 from jaxshield.bench import bracketed, machine, quartiles, script_main
 from jaxshield.bench.compiled import evaluated, launches
 from jaxshield.canopy import FOLLOW, canopy_admissible, plant, renew
@@ -373,7 +372,7 @@ def _parse(argv):
     ap = Parser(prog="bench_lookahead", description=__doc__.split("\n\n")[0])
     ap.add_argument("--depths", type=int, nargs="+", default=[4, 6, 8, 10, 12, 14])
     ap.add_argument("--repeats", type=int, default=30)
-    ap.add_argument("--out", type=Path, default=Path("results/bench_lookahead.json"))
+    ap.add_argument("--out", type=path, default="results/bench_lookahead.json")
     ap.add_argument("--force", action="store_true",
                     help="replace --out even if it is not a look-ahead benchmark")
     return ap.parse_args(argv)

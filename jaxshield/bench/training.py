@@ -52,7 +52,7 @@ import numpy as np
 import optax
 
 from jaxshield import Config, random_boxes, ring
-from jaxshield.args import Parser
+from jaxshield.args import Parser, path
 from jaxshield.bench import (
     _bracket_means,
     bracketed,
@@ -622,7 +622,7 @@ def _parse(argv):
     p.add_argument("--depths", type=int, nargs="+", default=[4, 8, 10])
     p.add_argument("--presets", nargs="+", default=["paper", "tuned"])
     p.add_argument("--repeats", type=int, default=3)
-    p.add_argument("--out", default="results/bench_train.json")
+    p.add_argument("--out", type=path, default="results/bench_train.json")
     p.add_argument("--force", action="store_true",
                    help="replace --out even if it is not a training benchmark")
     return p.parse_args(argv)

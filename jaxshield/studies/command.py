@@ -35,6 +35,7 @@ from jaxshield.args import (
     UsageError,
     cpu_cores,
     in_options,
+    path,
     positive_int,
     split_cpu,
     writable_folder,
@@ -55,7 +56,7 @@ def parser(study: Study, prog: str | None = None) -> Parser:
                    help=f"number of seeds (default {d.seeds})")
     p.add_argument("--steps", type=positive_int, default=None,
                    help=f"decisions per seed (default {d.steps})")
-    p.add_argument("--out", default=f"results/{study.name}", help="output folder")
+    p.add_argument("--out", type=path, default=f"results/{study.name}", help="output folder")
     p.add_argument("--quick", action="store_true",
                    help=f"tiny run: {q.seeds} seeds × {q.steps} decisions")
     p.add_argument("--cpu-devices", type=positive_int, metavar="N", default=None,
