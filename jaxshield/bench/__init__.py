@@ -354,9 +354,9 @@ def main(args) -> int:
            "; no multiply and add fused (XLA's CPU ISA capped at AVX, jaxshield.rounding)")
     md = [f"Benchmarks on {m['cpu_count']} CPUs ({m['processor']}), jax {m['jax']} "
           f"({m['device']}{fma}); ratios are measured in one process, compile excluded. "
-          "A look-ahead or shielded-training ratio is each timed run over the mean of the two "
-          "reference runs just before and after it, the median over the repeats with its "
-          "quartiles; the other ratios pair runs that alternate.", "",
+          "A look-ahead, shielded-training, learner or plain-DQN ratio is each timed run over "
+          "the mean of the two reference runs just before and after it, the median over the "
+          "repeats with its quartiles; the other ratios pair runs that alternate.", "",
           "Look-ahead decision (µs) against the raw cost of its 2^(n+1) − 2 model steps:", "",
           lookahead.markdown(report["lookahead"]),
           "", "What those compiled decisions run, whatever the machine's speed: the "
