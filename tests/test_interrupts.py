@@ -11,10 +11,16 @@ import pytest
 
 from jaxshield.interrupts import INTERRUPTED
 
+# A program's Ctrl-C as a terminal gives it: a test suite started in the background
+# (``cmd &`` in a script) passes its children SIGINT ignored, and Python then neither
+# raises KeyboardInterrupt nor delivers one again (``_thread.interrupt_main``).
+_AS_IN_A_TERMINAL = "import signal; signal.signal(signal.SIGINT, signal.default_int_handler)"
+
 
 def _python(*parts: str, timeout: float = 300) -> subprocess.CompletedProcess:
-    """Run the program made of ``parts`` (each dedented) in a fresh Python."""
-    code = "\n".join(textwrap.dedent(part) for part in parts)
+    """Run the program made of ``parts`` (each dedented) in a fresh Python, SIGINT
+    handled as in a terminal whatever this process inherited."""
+    code = "\n".join(textwrap.dedent(part) for part in (_AS_IN_A_TERMINAL, *parts))
     return subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                           timeout=timeout)
 
