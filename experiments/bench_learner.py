@@ -13,7 +13,6 @@ reported per learning call, with and without the draw from the replay.
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import sys
 import time
@@ -22,10 +21,11 @@ import jax
 import jax.numpy as jnp
 
 from jaxshield import ring
+from jaxshield.args import Parser, UsageError, positive_int
 from jaxshield.config import PRESET_HYPER
 from jaxshield.dqn import QNetwork, fit_sequence, make_optimizer, sample_batches
 from jaxshield.interrupts import run_program
-from jaxshield.shield import Transition
+from jaxshield.memory import Transition
 
 PUBLISHED = dataclasses.replace(
     PRESET_HYPER["paper"], batch_size=1, gradient_steps=20, sample_distinct=True,
@@ -78,12 +78,16 @@ def _time(fn, args, repeats):
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--seeds", type=int, nargs="+", default=[1, 8, 32])
-    ap.add_argument("--calls", type=int, default=64)
-    ap.add_argument("--repeats", type=int, default=5)
-    ap.add_argument("--capacity", type=int, default=100_000)
-    a = ap.parse_args(argv)
+    ap = Parser(prog="bench_learner", description=__doc__.split("\n\n")[0])
+    ap.add_argument("--seeds", type=positive_int, nargs="+", default=[1, 8, 32])
+    ap.add_argument("--calls", type=positive_int, default=64)
+    ap.add_argument("--repeats", type=positive_int, default=5)
+    ap.add_argument("--capacity", type=positive_int, default=100_000)
+    try:
+        a = ap.parse_args(argv)
+    except UsageError as e:  # one line, exit status 2
+        sys.stderr.write(f"{e}\n")
+        return 2
     print(f"device: {jax.devices()[0].device_kind}; {a.calls} learning calls per seed "
           f"per run; best of {a.repeats}; µs per learning call (all seeds)")
     print(f"{'seeds':>5} {'draw':>5} {'20 x batch-1':>13} {'1 x batch-20':>13} {'ratio':>6}")

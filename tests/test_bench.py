@@ -371,3 +371,55 @@ def test_the_learners_bench_brackets_each_published_run(monkeypatch):
     assert row["ratio_quartiles"] == pytest.approx([2.0, 2.0])
     assert row["paper_per_second"] == pytest.approx(40 / 26)
     assert row["batched_per_second"] == pytest.approx(40 / 13)
+
+
+def test_the_plain_dqn_bench_brackets_each_run_of_the_loop(monkeypatch):
+    """Past the warm-up, each chunk of the shield-free loop runs between two of the plain
+    scan, and the ratio is the plain scan's time over the loop's: a loop at half the
+    plain scan's cost on a machine slowing by 1 s a run reads 2x (above 1: faster)."""
+    log, clock = [], iter(range(100))
+
+    class Fake:
+        def __init__(self, cfg, n_seeds, steps):
+            self.steps, self.clock, self.compile_s = steps, 0, 0.0
+
+        def __call__(self):
+            log.append((self.name, self.clock))
+            self.clock += self.steps
+            return self.cost * (10 + next(clock))
+
+    class FakePlain(Fake):
+        name, cost = "plain", 1.0
+
+    class FakeOurs(Fake):
+        name, cost = "ours", 0.5
+
+    monkeypatch.setattr(training, "_PlainChunk", FakePlain)
+    monkeypatch.setattr(training, "_Chunk", FakeOurs)
+    monkeypatch.setattr(training, "_timed", lambda chunk: chunk())
+    (row,) = training.bench_plain(seeds=(2,), steps=10, repeats=3, warm=20)
+    assert log == [("plain", 0), ("ours", 0), ("plain", 10), ("ours", 10),  # warm-up
+                   ("plain", 20), ("ours", 20), ("plain", 30), ("ours", 30), ("plain", 40),
+                   ("ours", 40), ("plain", 50)]
+    # Timed: plain 14, 16, 18, 20 s; ours (half) 7.5, 8.5, 9.5 s between them.
+    assert row["ratio"] == pytest.approx(2.0)
+    assert row["ratio_quartiles"] == pytest.approx([2.0, 2.0])
+    assert row["plain_per_second"] == pytest.approx(20 / 17)
+    assert row["ours_per_second"] == pytest.approx(20 / 8.5)
+
+
+def test_the_learner_micro_benchmark_runs_and_refuses_a_bad_count(capsys):
+    """``experiments/bench_learner.py`` runs (it once imported a name that had moved) and
+    prints one row per seed count and draw; a count of 0 is one line and status 2."""
+    import os
+    import runpy
+
+    path = os.path.join(os.path.dirname(__file__), os.pardir, "experiments", "bench_learner.py")
+    main = runpy.run_path(path)["main"]
+    assert main(["--seeds", "1", "--calls", "2", "--repeats", "1", "--capacity", "64"]) == 0
+    rows = [line.split() for line in capsys.readouterr().out.splitlines()[2:]]
+    assert [row[:2] for row in rows] == [["1", "yes"], ["1", "no"]]
+    assert all(float(row[2]) > 0 and float(row[3]) > 0 for row in rows)
+    assert main(["--seeds", "0"]) == 2
+    assert capsys.readouterr().err.splitlines() == [
+        "bench_learner: error: argument --seeds: expected a positive integer, got 0"]

@@ -534,6 +534,24 @@ def plain_dqn(cfg: Config):
     return init, advance
 
 
+class _PlainChunk:
+    """One compiled chunk of ``steps`` decisions of :func:`plain_dqn` for ``n_seeds``
+    seeds, vmapped; each call goes on from the carry the last call returned (donated)
+    and returns the chunk's rewards."""
+
+    def __init__(self, cfg: Config, n_seeds: int, steps: int):
+        init, advance = plain_dqn(cfg)
+        self.fn = jax.jit(jax.vmap(advance, in_axes=(0, None, None)), static_argnums=2,
+                          donate_argnums=0)
+        self.carry = jax.jit(jax.vmap(init))(seed_keys(np.arange(n_seeds)))
+        self.steps, self.clock = steps, 0
+
+    def __call__(self):
+        self.carry, rewards = self.fn(self.carry, np.int32(self.clock), self.steps)
+        self.clock += self.steps
+        return rewards
+
+
 def bench_plain(seeds=(1, 8, 32), steps: int = 2000, repeats: int = 11,
                 warm: int = 10_000) -> list[dict]:
     """Decisions per second of the shield-free loop against :func:`plain_dqn`, seeds
@@ -542,28 +560,18 @@ def bench_plain(seeds=(1, 8, 32), steps: int = 2000, repeats: int = 11,
     loop's (the mean of the two around it, :func:`jaxshield.bench.bracketed`): the median
     over the repeats and ``ratio_quartiles``."""
     cfg = plain_config(warm + steps * (repeats + 2))
-    init, advance = plain_dqn(cfg)
     rows = []
     for n in seeds:
-        keys = seed_keys(np.arange(n))
-        plain_fn = jax.jit(jax.vmap(advance, in_axes=(0, None, None)), static_argnums=2,
-                           donate_argnums=0)
-        carry, t0 = jax.jit(jax.vmap(init))(keys), 0
+        plain = _PlainChunk(cfg, n, steps)
         ours = _Chunk(cfg, n, steps)  # compiled, and one chunk run
-        while t0 < warm:  # the same chunk length throughout: nothing timed compiles
-            carry, _ = plain_fn(carry, np.int32(t0), steps)
-            t0 += steps
+        while plain.clock < warm:  # the same chunk length throughout: nothing timed compiles
+            plain()
             if ours.clock < warm:
                 ours()
-        t_plain, t_ours = [], []
-        for r in range(repeats + 1):
-            if r:
-                t_ours.append(_timed(ours))
-            start = time.perf_counter()
-            carry, rewards = plain_fn(carry, np.int32(t0), steps)
-            jax.block_until_ready(rewards)
-            t_plain.append(time.perf_counter() - start)
-            t0 += steps
+        t_plain, t_ours = [_timed(plain)], []
+        for _ in range(repeats):
+            t_ours.append(_timed(ours))
+            t_plain.append(_timed(plain))
         # The loop's time over the plain scan's around it, inverted: above 1, ours is faster.
         ratios = [1 / x for x in bracketed([t_ours], [t_plain[r:r + 2]
                                                       for r in range(repeats)])[0]]
