@@ -423,3 +423,26 @@ def test_the_learner_micro_benchmark_runs_and_refuses_a_bad_count(capsys):
     assert main(["--seeds", "0"]) == 2
     assert capsys.readouterr().err.splitlines() == [
         "bench_learner: error: argument --seeds: expected a positive integer, got 0"]
+
+
+def test_the_plain_dqn_scan_learns_on_its_schedule_from_learning_starts():
+    """The bench's plain DQN: no learning step before the replay holds
+    ``learning_starts`` transitions, then one every ``train_every`` decisions; the
+    target copies the network every ``target_every`` (here first at decision 100)."""
+    import dataclasses
+
+    cfg = dataclasses.replace(training.plain_config(200), learning_starts=100, batch_size=16,
+                              buffer_size=200, target_every=100)
+    init, advance = training.plain_dqn(cfg)
+    run = jax.jit(advance, static_argnums=2)
+    carry = init(jax.random.key(3))
+    start = carry[0]
+    same = lambda a, b: all(jax.tree.leaves(jax.tree.map(  # noqa: E731
+        lambda x, y: bool(jnp.array_equal(x, y)), a, b)))
+    for t0 in (0, 50):  # decisions 0 … 99: the replay fills, nothing learns
+        carry, _ = run(carry, np.int32(t0), 50)
+    assert same(carry[0], start) and same(carry[1], start)
+    carry, _ = run(carry, np.int32(100), 50)  # learns at 100, 110, …, 140; copies at 100
+    params, target = carry[0], carry[1]
+    assert not same(params, start) and not same(target, start)
+    assert not same(params, target)  # moved on after the copy

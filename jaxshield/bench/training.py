@@ -517,13 +517,16 @@ def plain_dqn(cfg: Config):
         replay = ring.push(replay, Transition(obs=obs, action=a, reward=r, next_obs=next_obs,
                                               done=done))
 
-        def learned():  # on the schedule (t is shared by the seeds, so this is a cond)
+        def learned():
             batch = jax.tree.map(lambda x: x[None], ring.sample(replay, k_learn, h.batch_size))
             p, o, _ = fit_sequence(net.apply, h, tx, params, opt, target, batch)
-            ready = replay.size >= h.learning_starts  # per seed: a select under vmap
-            return jax.tree.map(lambda a, b: jnp.where(ready, a, b), (p, o), (params, opt))
+            return p, o
 
-        params, opt = jax.lax.cond(t % h.train_every == 0, learned, lambda: (params, opt))
+        # On the schedule once the replay holds learning_starts transitions (t + 1 of them
+        # after the push), as PureJaxRL's is_learn_time: t is shared by the seeds, so
+        # this is a cond, and no learning step runs before learning starts.
+        learn_now = (t % h.train_every == 0) & (t + 1 >= h.learning_starts)
+        params, opt = jax.lax.cond(learn_now, learned, lambda: (params, opt))
         target = jax.tree.map(lambda p, q: jnp.where(t % h.target_every == 0, p, q), params,
                               target)
         return (params, target, opt, state, next_obs, replay, key), r
