@@ -24,7 +24,6 @@ functions.
 
 from __future__ import annotations
 
-import functools
 import json
 import os
 import platform
@@ -119,6 +118,17 @@ def _bracket_means(variants: list[list[float]],
     (:func:`bracketed`'s order)."""
     return [[(runs[i] + runs[i + 1]) / 2 for _, runs in zip(times, baseline, strict=True)]
             for i, times in enumerate(variants)]
+
+
+def with_quartiles(row: dict, name: str) -> str:
+    """``row[name]``, a ratio, with its quartiles over the repeats
+    (``row[name + "_quartiles"]``), e.g. ``1.13 (1.08–1.19)``.
+
+    >>> with_quartiles({"ratio": 1.13, "ratio_quartiles": [1.08, 1.19]}, "ratio")
+    '1.13 (1.08–1.19)'
+    """
+    low, high = row[f"{name}_quartiles"]
+    return f"{row[name]:.2f} ({low:.2f}–{high:.2f})"
 
 
 def quartiles(xs: list[float]) -> tuple[float, float, float]:
@@ -312,8 +322,6 @@ def main(args) -> int:
     """Run every benchmark and write ``args.out`` (JSON) and the Markdown beside it."""
     from jaxshield.bench import lookahead, training
 
-    spread = functools.partial(lookahead.spread, name="ratio")
-
     quick = bool(getattr(args, "quick", False))
     compile_afresh()
     start = time.perf_counter()
@@ -406,7 +414,7 @@ def main(args) -> int:
           _table(report["learners"], [
               ("seeds", "seeds", "d"), ("paper_per_second", "paper / s", ",.0f"),
               ("batched_per_second", "batched / s", ",.0f"),
-              ("ratio", "paper time / batched time", spread)]),
+              ("ratio", "paper time / batched time", lambda r: with_quartiles(r, "ratio"))]),
           "", "The shield-free loop (`shield=\"none\"`) against a plain DQN scan written "
           "in the bench, both with PureJaxRL's CartPole hyperparameters (120-84 MLP, batch "
           "128, lr 2.5e-4, buffer 10 000, learning from 10 000, an update every 10 steps, a "
@@ -416,7 +424,8 @@ def main(args) -> int:
           _table(report["plain"], [
               ("seeds", "seeds", "d"), ("plain_per_second", "plain DQN / s", ",.0f"),
               ("ours_per_second", "jaxshield, shield none / s", ",.0f"),
-              ("ratio", "plain time / jaxshield time", spread)]),
+              ("ratio", "plain time / jaxshield time",
+               lambda r: with_quartiles(r, "ratio"))]),
           "", f"Seeds per minute of a sweep (backtrack, depth 4, one region, {sweep_steps} "
           "decisions per seed):", "",
           _table(report["seeds_per_minute"], [

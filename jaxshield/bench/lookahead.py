@@ -35,7 +35,7 @@ import jax.numpy as jnp
 
 import jaxshield
 from jaxshield.args import Parser, path
-from jaxshield.bench import bracketed, machine, quartiles, script_main
+from jaxshield.bench import bracketed, machine, quartiles, script_main, with_quartiles
 from jaxshield.bench.compiled import evaluated, launches
 from jaxshield.canopy import FOLLOW, canopy_admissible, plant, renew
 from jaxshield.envs import DEFAULT_ENV, model_step, observe, spec
@@ -299,12 +299,6 @@ def lookahead_rows(depths=(4, 6, 8, 10, 12, 14), repeats: int = 30,
     return rows
 
 
-def spread(row: dict, name: str) -> str:
-    """A ratio with its quartiles over the repeats, e.g. ``1.13 (1.08–1.19)``."""
-    low, high = row[f"{name}_quartiles"]
-    return f"{row[name]:.2f} ({low:.2f}–{high:.2f})"
-
-
 def markdown(rows: list[dict]) -> str:
     lines = ["| depth | steps | µs/decision | raw µs | ratio | batch-32 µs | µs/root "
              "| batch raw µs | batch ratio | compile s (1 / 32 roots) |",
@@ -312,8 +306,8 @@ def markdown(rows: list[dict]) -> str:
     for r in rows:
         lines.append(
             f"| {r['depth']} | {r['steps']} | {r['us_per_decision']:.1f} | {r['raw_us']:.1f} "
-            f"| {spread(r, 'ratio')} | {r['batch_us']:.1f} | {r['batch_us_per_root']:.2f} "
-            f"| {r['batch_raw_us']:.1f} | {spread(r, 'batch_ratio')} "
+            f"| {with_quartiles(r, 'ratio')} | {r['batch_us']:.1f} | {r['batch_us_per_root']:.2f} "
+            f"| {r['batch_raw_us']:.1f} | {with_quartiles(r, 'batch_ratio')} "
             f"| {r['compile_s']:.2f} / {r['compile_batch_s']:.2f} |"
         )
     return "\n".join(lines)
@@ -343,9 +337,9 @@ def regrow_markdown(rows: list[dict]) -> str:
     for r in rows:
         lines.append(
             f"| {r['depth']} | {r['regrow_steps']} | {r['regrow_us']:.1f} "
-            f"| {r['regrow_raw_us']:.1f} | {spread(r, 'regrow_ratio')} "
+            f"| {r['regrow_raw_us']:.1f} | {with_quartiles(r, 'regrow_ratio')} "
             f"| {r['us_per_decision'] / r['regrow_us']:.2f} | {r['regrow_batch_us']:.1f} "
-            f"| {r['regrow_batch_raw_us']:.1f} | {spread(r, 'regrow_batch_ratio')} "
+            f"| {r['regrow_batch_raw_us']:.1f} | {with_quartiles(r, 'regrow_batch_ratio')} "
             f"| {r['batch_us'] / r['regrow_batch_us']:.2f} |"
         )
     return "\n".join(lines)
@@ -361,8 +355,8 @@ def scan_markdown(rows: list[dict]) -> str:
     for r in rows:
         lines.append(
             f"| {r['depth']} | {r['scan_us']:.1f} | {r['scan_raw_us']:.1f} "
-            f"| {spread(r, 'scan_ratio')} | {r['regrow_scan_us']:.1f} "
-            f"| {r['regrow_scan_raw_us']:.1f} | {spread(r, 'regrow_scan_ratio')} "
+            f"| {with_quartiles(r, 'scan_ratio')} | {r['regrow_scan_us']:.1f} "
+            f"| {r['regrow_scan_raw_us']:.1f} | {with_quartiles(r, 'regrow_scan_ratio')} "
             f"| {r['regrow_scan_us'] / r['scan_raw_us']:.2f} |"
         )
     return "\n".join(lines)

@@ -537,6 +537,18 @@ def plain_dqn(cfg: Config):
     return init, advance
 
 
+def _between(variant, reference, repeats: int) -> tuple[list, list, list]:
+    """``(variant seconds [repeats], reference seconds [repeats + 1], ratios [repeats])``:
+    runs ``reference, variant, reference, …, reference`` (each a chunk, :func:`_timed`),
+    each variant run's time over the mean of the two reference runs around it
+    (:func:`jaxshield.bench.bracketed`)."""
+    times, around = [], [_timed(reference)]
+    for _ in range(repeats):
+        times.append(_timed(variant))
+        around.append(_timed(reference))
+    return times, around, bracketed([times], [around[r:r + 2] for r in range(repeats)])[0]
+
+
 class _PlainChunk:
     """One compiled chunk of ``steps`` decisions of :func:`plain_dqn` for ``n_seeds``
     seeds, vmapped; each call goes on from the carry the last call returned (donated)
@@ -571,14 +583,9 @@ def bench_plain(seeds=(1, 8, 32), steps: int = 2000, repeats: int = 11,
             plain()
             if ours.clock < warm:
                 ours()
-        t_plain, t_ours = [_timed(plain)], []
-        for _ in range(repeats):
-            t_ours.append(_timed(ours))
-            t_plain.append(_timed(plain))
+        t_ours, t_plain, over = _between(ours, plain, repeats)
         # The loop's time over the plain scan's around it, inverted: above 1, ours is faster.
-        ratios = [1 / x for x in bracketed([t_ours], [t_plain[r:r + 2]
-                                                      for r in range(repeats)])[0]]
-        low, mid, high = quartiles(ratios)
+        low, mid, high = quartiles([1 / x for x in over])
         rows.append({"seeds": n, "plain_per_second": n * steps / statistics.median(t_plain),
                      "ours_per_second": n * steps / statistics.median(t_ours),
                      "ratio": mid, "ratio_quartiles": [low, high]})
@@ -597,12 +604,8 @@ def bench_learners(seeds=(1, 8, 32), steps: int = 1000, repeats: int = 7,
         first, second = [_Chunk(Config(preset=p, shield="none", invalid_regions=1,
                                        total_steps=steps * (repeats + 2)), n, steps)
                          for p in presets]
-        times, around = [], [_timed(second)]
-        for _ in range(repeats):
-            times.append(_timed(first))
-            around.append(_timed(second))
-        ratios = bracketed([times], [around[r:r + 2] for r in range(repeats)])[0]
-        low, mid, high = quartiles(ratios)
+        times, around, over = _between(first, second, repeats)
+        low, mid, high = quartiles(over)
         rows.append({"seeds": n, f"{presets[0]}_per_second": n * steps / statistics.median(times),
                      f"{presets[1]}_per_second": n * steps / statistics.median(around),
                      "ratio": mid, "ratio_quartiles": [low, high],
