@@ -128,13 +128,30 @@ def shared_and_per_action(env, params, state):
     supported environment). :func:`successors` steps with the two parts, so a state's
     shared values are computed once for all its actions, and only once when they are
     stored before the actions' loop reads them (:func:`action_free`).
+
+    ``state`` gives only the type (tree, shapes, dtypes): the cut is made once per
+    environment, parameters and state type and returned again after that (parameters
+    that cannot be hashed, arrays, are cut afresh), the same jaxpr either way.
     """
+    leaves, tree = jax.tree.flatten(state)
+    avals = tuple(jax.ShapeDtypeStruct(jnp.shape(x), jnp.result_type(x),
+                                       weak_type=jax.typeof(x).weak_type) for x in leaves)
+    try:
+        return _step_in_two(env, params, tree, avals)
+    except TypeError:  # unhashable params (arrays): the split made afresh
+        return _step_in_two.__wrapped__(env, params, tree, avals)
+
+
+@functools.cache
+def _step_in_two(env, params, tree, avals):
+    """:func:`shared_and_per_action` for states of ``tree`` with leaves ``avals``.
+    Cached: the look-ahead cuts the step at every level (47 times in the whole tree at
+    depth 12), and each cut traced the step again."""
     from jax.extend.core import ClosedJaxpr, Jaxpr, jaxpr_as_fun
 
-    leaves, tree = jax.tree.flatten(state)
     closed, out_shape = jax.make_jaxpr(
         lambda xs, a: model_step(env, params, tree.unflatten(xs), a), return_shape=True)(
-        leaves, jnp.int32(0))
+        list(avals), jnp.int32(0))
     out_tree = jax.tree.structure(out_shape)
     jaxpr = closed.jaxpr
     *state_vars, action_var = jaxpr.invars

@@ -269,3 +269,33 @@ def test_the_step_cut_in_two_is_the_step(env_id, shared_values):
                 lambda s, a=a: per_action(shared(s)[::-1], s, a)))(states)
             assert not np.array_equal(np.asarray(swapped[0].theta_dot),
                                       np.asarray(whole[0].theta_dot))
+
+
+def test_the_step_is_cut_once_per_state_type():
+    """The look-ahead cuts the step at every level: the cut is made once per environment,
+    parameters and state type (the same functions again, not a new trace of the step),
+    anew for another state type, and parameters that cannot be hashed (arrays) are cut
+    afresh each time, with the same children."""
+    from jaxshield.envs import shared_and_per_action
+
+    env, params = make_env("CartPole-v1")
+    states = spec("CartPole-v1").sample_states(env, params, jax.random.key(4), 8)
+    one = jax.tree.map(lambda x: x[0], states)
+    first = shared_and_per_action(env, params, one)
+    assert shared_and_per_action(env, params, jax.tree.map(lambda x: x[1], states)) is first
+    traced = []
+    jax.jit(lambda s: traced.append(shared_and_per_action(env, params, s)))(one)
+    assert traced[0] is first  # a tracer of the same type: the same cut
+    wide = jax.tree.map(lambda x: jnp.asarray(x, jnp.float16) if x.dtype == jnp.float32 else x,
+                        one)
+    assert shared_and_per_action(env, params, wide) is not first
+    as_arrays = params.replace(force_mag=jnp.float32(params.force_mag))
+    with pytest.raises(TypeError):
+        hash(as_arrays)
+    again = shared_and_per_action(env, as_arrays, one)
+    assert again is not first
+    for a in range(num_actions(env)):
+        got = jax.jit(jax.vmap(lambda s, a=a: again[1](again[0](s), s, a)))(states)
+        want = jax.jit(jax.vmap(lambda s, a=a: model_step(env, params, s, a)))(states)
+        for g, w in zip(jax.tree.leaves(got), jax.tree.leaves(want), strict=True):
+            np.testing.assert_array_equal(np.asarray(g), np.asarray(w))
