@@ -17,9 +17,11 @@ touch the README themselves.
 
 Only the default reproduction goes into the README: if the ``--paper`` folder's
 ``config.json`` holds settings other than the reproduction's defaults (a ``--quick``
-run, other ``--seeds`` or ``--steps``), nothing is written and the exit status is 2,
-with one line saying why. A folder without ``config.json`` cannot be checked; that is
-said, and its summary is used.
+run, other ``--seeds`` or ``--steps``), or says the run did not finish (its
+``summary.md`` is then another run's), nothing is written and the exit status is 2,
+with one line saying why; the same for a ``--bench`` report whose JSON twin beside it
+says it is a ``--quick`` bench's. A folder without ``config.json``, or a report
+without its twin, cannot be checked; that is said, and its summary is used.
 """
 
 from __future__ import annotations
@@ -61,15 +63,16 @@ def check_default_run(folder: str) -> str | None:
     """Why the reproduction in ``folder`` must not go into the README (``None``: it may).
 
     Raises:
-      UsageError: ``config.json`` holds other settings than the defaults, or cannot be
-        read (one line).
+      UsageError: ``config.json`` holds other settings than the defaults, says the run
+        did not finish, or cannot be read (one line).
     """
     path = os.path.join(folder, "config.json")
     if not os.path.exists(path):
         return f"no {path}: cannot check that the summary is of the default run"
     try:
         with open(path) as f:
-            settings = json.load(f)["settings"]
+            record = json.load(f)
+        settings = record["settings"]
     except (OSError, ValueError, KeyError, TypeError) as e:
         raise UsageError(f"update_readme: error: cannot read the settings of {path!r}: "
                          f"{e}") from None
@@ -84,6 +87,33 @@ def check_default_run(folder: str) -> str | None:
         raise UsageError(f"update_readme: error: {folder} is not the default reproduction "
                          f"({', '.join(differ)}): run 'bash run.sh reproduce' without "
                          f"--quick, --seeds or --steps first")
+    if "wall_s" not in record:  # written once every case has run, just before the summary
+        raise UsageError(f"update_readme: error: the reproduction in {folder} did not finish "
+                         f"({path} has no wall_s), so its summary.md is another run's: run "
+                         "'bash run.sh reproduce' to its end first")
+    return None
+
+
+def check_full_bench(report: str) -> str | None:
+    """Why the benchmark report ``report`` (Markdown) must not go into the README
+    (``None``: it may), from its JSON twin beside it.
+
+    Raises:
+      UsageError: the twin says it is a ``--quick`` bench's, or cannot be read (one line).
+    """
+    twin = os.path.splitext(report)[0] + ".json"
+    if not os.path.exists(twin):
+        return f"no {twin}: cannot check that the report is the full bench's"
+    try:
+        with open(twin) as f:
+            quick = json.load(f).get("quick")
+    except (OSError, ValueError, AttributeError) as e:
+        raise UsageError(f"update_readme: error: cannot read {twin!r}: {e}") from None
+    if quick:
+        raise UsageError(f"update_readme: error: {report} is a quick bench's report "
+                         "(--quick): run 'bash run.sh bench' without --quick first")
+    if quick is None:
+        return f"{twin} does not say whether it is a quick bench's: taken as the full bench's"
     return None
 
 
@@ -98,14 +128,15 @@ def main(argv: list[str] | None = None) -> int:
         if doc is None:
             raise UsageError(f"update_readme: error: no README at {args.readme!r}")
         summary = read(os.path.join(args.paper, "summary.md"))
-        unchecked = None if summary is None else check_default_run(args.paper)
+        bench = read(args.bench)
+        unchecked = [None if summary is None else check_default_run(args.paper),
+                     None if bench is None else check_full_bench(args.bench)]
     except UsageError as e:
         sys.stderr.write(f"{e}\n")
         return 2
-    if unchecked:
-        print(unchecked)
+    for line in filter(None, unchecked):
+        print(line)
     before = doc
-    bench = read(args.bench)
     blocks = {"paper-summary": None if summary is None else
               paper_block(summary, args.paper, args.readme), "bench": bench}
     for name, body in blocks.items():

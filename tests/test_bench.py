@@ -319,6 +319,34 @@ def test_the_decisions_in_a_scan_are_the_whole_trees_at_the_states_reached():
     assert np.array_equal(np.asarray(whole), np.stack(want))
 
 
+@pytest.mark.parametrize("script, argv, says", [
+    ("training", ["--presets", "paper", "foo"], "invalid choice: 'foo'"),
+    ("training", ["--seeds", "0"], "--seeds: expected a positive integer, got 0"),
+    ("training", ["--steps", "x"], "--steps: expected a positive integer"),
+    ("training", ["--depths", "-1"], "--depths: expected an integer >= 0, got -1"),
+    ("training", ["--depths", "4", "40"], "depth=40 is invalid"),
+    ("training", ["--repeats", "0"], "--repeats: expected a positive integer, got 0"),
+    ("lookahead", ["--depths", "0"], "--depths: expected a positive integer, got 0"),
+    ("lookahead", ["--depths", "4", "40"], "depth=40 is invalid"),
+    ("lookahead", ["--repeats", "0"], "--repeats: expected a positive integer, got 0"),
+])
+def test_a_standalone_bench_refuses_bad_arguments_before_any_work(script, argv, says,
+                                                                   tmp_path, monkeypatch,
+                                                                   capsys):
+    """A bad count, preset or depth (one whose trees cannot fit, for every preset and the
+    largest seed count) is one line and exit status 2 before any benchmark runs, not a
+    traceback after the first ones."""
+    import importlib
+
+    module = importlib.import_module(f"jaxshield.bench.{script}")
+    ran = []
+    monkeypatch.setattr(module, "_run", lambda args: ran.append(args.out))
+    assert module.main([*argv, "--out", str(tmp_path / "r.json")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and says in err[0], err
+    assert not ran and not (tmp_path / "r.json").exists()
+
+
 @pytest.mark.parametrize("script", ["lookahead", "training"])
 def test_a_standalone_bench_refuses_a_users_file_before_any_work(script, tmp_path,
                                                                   monkeypatch, capsys):

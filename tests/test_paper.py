@@ -334,7 +334,13 @@ def test_the_readme_takes_only_the_default_run(tmp_path, capsys):
     (folder / "config.json").write_text(json.dumps({"settings": {"seeds": 32}}))
     assert update_readme.main(argv) == 2  # an older or partial record is refused too
     capsys.readouterr()
-    (folder / "config.json").write_text(json.dumps({"settings": dataclasses.asdict(P.DEFAULT)}))
+    default = {"settings": dataclasses.asdict(P.DEFAULT)}
+    (folder / "config.json").write_text(json.dumps(default))  # written as the run starts
+    assert update_readme.main(argv) == 2  # unfinished: the summary beside it is another run's
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "did not finish" in err
+    assert (tmp_path / "README.md").read_text() == before
+    (folder / "config.json").write_text(json.dumps({**default, "wall_s": 1.0}))  # its end
     assert update_readme.main(argv) == 0
     assert "The new summary." in (tmp_path / "README.md").read_text()
 

@@ -74,3 +74,19 @@ def test_a_missing_source_leaves_its_block(copy):
 def test_no_readme_exits_2(tmp_path, capsys):
     assert update_readme.main(["--readme", str(tmp_path / "nope.md")]) == 2
     assert capsys.readouterr().err.count("\n") == 1
+
+
+def test_a_quick_bench_never_goes_into_the_readme(copy, capsys):
+    """The report's JSON twin says whether it is a ``--quick`` bench's: such a report is
+    refused with one line and the README left as it is; the full bench's is taken."""
+    before = (copy / "README.md").read_text()
+    (copy / "results" / "bench.md").write_text("Quick numbers.\n")
+    twin = copy / "results" / "bench.json"
+    twin.write_text('{"quick": true}')
+    assert _run(copy) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "quick bench" in err
+    assert (copy / "README.md").read_text() == before
+    twin.write_text('{"quick": false}')
+    assert _run(copy) == 0
+    assert "Quick numbers." in (copy / "README.md").read_text()

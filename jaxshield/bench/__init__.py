@@ -68,13 +68,17 @@ def compile_afresh() -> None:
     jax.config.update("jax_enable_compilation_cache", False)
 
 
-def script_main(parse, work, key: str, what: str, argv=None) -> int:
+def script_main(parse, work, key: str, what: str, argv=None, check=None) -> int:
     """A standalone benchmark script's ``main``: ``parse(argv)`` its arguments (a
-    :class:`jaxshield.args.Parser`, with ``--out`` and ``--force``), refuse before any
-    work an ``--out`` that is not ``what`` (a report with ``key``; unless ``--force``),
-    then ``work(args)``. A usage error is one line on stderr and exit status 2."""
+    :class:`jaxshield.args.Parser`, with ``--out`` and ``--force``), ``check(args)``
+    what the work will ask for (a configuration, a tree's memory: a ``UsageError``),
+    refuse an ``--out`` that is not ``what`` (a report with ``key``; unless ``--force``),
+    all before any work, then ``work(args)``. A usage error is one line on stderr and
+    exit status 2."""
     try:
         args = parse(argv)
+        if check is not None:
+            check(args)
         check_output_file(str(args.out), args.force, ours=lambda p: is_report(p, key),
                           what=what, example="bench.json")
     except UsageError as e:
@@ -325,7 +329,7 @@ def main(args) -> int:
     quick = bool(getattr(args, "quick", False))
     compile_afresh()
     start = time.perf_counter()
-    report = {"machine": machine()}
+    report = {"machine": machine(), "quick": quick}
     print("look-ahead cost …", flush=True)
     report["lookahead"] = lookahead.lookahead_rows(
         depths=(4, 8) if quick else (4, 6, 8, 10, 12, 14), repeats=5 if quick else 30)
@@ -364,7 +368,9 @@ def main(args) -> int:
           f"({m['device']}{fma}); ratios are measured in one process, compile excluded. "
           "A look-ahead, shielded-training, learner or plain-DQN ratio is each timed run over "
           "the mean of the two reference runs just before and after it, the median over the "
-          "repeats with its quartiles; the other ratios pair runs that alternate.", "",
+          "repeats with its quartiles; the other ratios pair runs that alternate."
+          + (" A quick bench (`--quick`): fewer depths, seeds and repeats than the full one, "
+             "which alone writes the record." if quick else ""), "",
           "Look-ahead decision (µs) against the raw cost of its 2^(n+1) − 2 model steps:", "",
           lookahead.markdown(report["lookahead"]),
           "", "What those compiled decisions run, whatever the machine's speed: the "

@@ -34,12 +34,13 @@ import jax
 import jax.numpy as jnp
 
 import jaxshield
-from jaxshield.args import Parser, path
+from jaxshield.args import Parser, UsageError, path, positive_int
 from jaxshield.bench import bracketed, machine, quartiles, script_main, with_quartiles
 from jaxshield.bench.compiled import evaluated, launches
 from jaxshield.canopy import FOLLOW, canopy_admissible, plant, renew
 from jaxshield.envs import DEFAULT_ENV, model_step, observe, spec
 from jaxshield.files import write_json
+from jaxshield.lookahead import check_fits
 from jaxshield.safety import is_unsafe
 
 ENV_ID = DEFAULT_ENV
@@ -364,12 +365,22 @@ def scan_markdown(rows: list[dict]) -> str:
 
 def _parse(argv):
     ap = Parser(prog="bench_lookahead", description=__doc__.split("\n\n")[0])
-    ap.add_argument("--depths", type=int, nargs="+", default=[4, 6, 8, 10, 12, 14])
-    ap.add_argument("--repeats", type=int, default=30)
+    ap.add_argument("--depths", type=positive_int, nargs="+", default=[4, 6, 8, 10, 12, 14])
+    ap.add_argument("--repeats", type=positive_int, default=30)
     ap.add_argument("--out", type=path, default="results/bench_lookahead.json")
     ap.add_argument("--force", action="store_true",
                     help="replace --out even if it is not a look-ahead benchmark")
     return ap.parse_args(argv)
+
+
+def _check(args) -> None:
+    """Every depth's trees (``BATCH`` roots at once) fit in memory, before any runs."""
+    env = spec(ENV_ID)
+    for depth in args.depths:
+        try:
+            check_fits(env.num_actions, env.obs_dim, depth, trees=BATCH, carried=True)
+        except ValueError as e:
+            raise UsageError(f"bench_lookahead: error: {e}") from None
 
 
 def _run(args) -> None:
@@ -405,7 +416,8 @@ def _run(args) -> None:
 def main(argv=None) -> int:
     """The standalone script (``experiments/bench_lookahead.py``): its ``--out`` is
     checked before any work (:func:`jaxshield.bench.script_main`)."""
-    return script_main(_parse, _run, "depths", "a look-ahead benchmark of jaxshield", argv)
+    return script_main(_parse, _run, "depths", "a look-ahead benchmark of jaxshield", argv,
+                       check=_check)
 
 
 if __name__ == "__main__":

@@ -52,7 +52,7 @@ import numpy as np
 import optax
 
 from jaxshield import Config, random_boxes, ring
-from jaxshield.args import Parser, path
+from jaxshield.args import Parser, UsageError, nonnegative_int, path, positive_int
 from jaxshield.bench import (
     _bracket_means,
     bracketed,
@@ -62,13 +62,14 @@ from jaxshield.bench import (
     script_main,
 )
 from jaxshield.canopy import REPLANT, canopy_admissible, renew
+from jaxshield.config import PRESETS
 from jaxshield.dqn import fit_sequence
 from jaxshield.envs import make_env, spec
 from jaxshield.files import write_json
 from jaxshield.lookahead import tree_steps
 from jaxshield.memory import Transition
 from jaxshield.results import seed_keys
-from jaxshield.runner import init_runner, make_loop
+from jaxshield.runner import check_memory, init_runner, make_loop
 from jaxshield.train import can_halt, learn, make_parts, way_forward
 
 LEARN_STEPS = 2000  # learning steps per timed scan
@@ -631,15 +632,28 @@ def training_report(presets=("paper", "tuned"), seeds=(1, 8, 32), steps: int = 1
 
 def _parse(argv):
     p = Parser(prog="bench_train", description=__doc__.split("\n\n")[0])
-    p.add_argument("--seeds", type=int, nargs="+", default=[1, 8, 32])
-    p.add_argument("--steps", type=int, default=1000, help="decisions per timed chunk")
-    p.add_argument("--depths", type=int, nargs="+", default=[4, 8, 10])
-    p.add_argument("--presets", nargs="+", default=["paper", "tuned"])
-    p.add_argument("--repeats", type=int, default=3)
+    p.add_argument("--seeds", type=positive_int, nargs="+", default=[1, 8, 32])
+    p.add_argument("--steps", type=positive_int, default=1000,
+                   help="decisions per timed chunk")
+    p.add_argument("--depths", type=nonnegative_int, nargs="+", default=[4, 8, 10])
+    p.add_argument("--presets", nargs="+", choices=PRESETS, default=["paper", "tuned"])
+    p.add_argument("--repeats", type=positive_int, default=3)
     p.add_argument("--out", type=path, default="results/bench_train.json")
     p.add_argument("--force", action="store_true",
                    help="replace --out even if it is not a training benchmark")
     return p.parse_args(argv)
+
+
+def _check(args) -> None:
+    """Every configuration the bench will train, and its seeds' memory, before any runs."""
+    for preset in args.presets:
+        for depth in args.depths:
+            try:
+                check_memory(Config(preset=preset, shield="backtrack", depth=depth,
+                                    invalid_regions=1, total_steps=args.steps),
+                             max(args.seeds))
+            except ValueError as e:
+                raise UsageError(f"bench_train: error: {e}") from None
 
 
 def _run(args) -> None:
@@ -673,7 +687,8 @@ def _run(args) -> None:
 def main(argv=None) -> int:
     """The standalone script (``experiments/bench_train.py``): its ``--out`` is checked
     before any work (:func:`jaxshield.bench.script_main`)."""
-    return script_main(_parse, _run, "throughput", "a training benchmark of jaxshield", argv)
+    return script_main(_parse, _run, "throughput", "a training benchmark of jaxshield", argv,
+                       check=_check)
 
 
 if __name__ == "__main__":
