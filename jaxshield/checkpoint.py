@@ -149,7 +149,7 @@ def read_saved(path: str, identity: dict, template, total: int, n_real: int,
                          f"list ({why}); remove it, or resume with the configuration and "
                          "seeds it was written for")
     done = meta.get("done_steps")
-    if isinstance(done, bool) or not isinstance(done, int) or not 0 < done < total:
+    if isinstance(done, bool) or not isinstance(done, int) or not 0 < done <= total:
         raise ValueError(f"checkpoint {path!r} is corrupt: it says {done!r} decisions were "
                          f"made, of {total}")
     unpack(path, leaves, template)  # shapes and dtypes, before anything compiles

@@ -391,7 +391,7 @@ def cmd_sweep(args) -> int:
         notes[name] = check_checkpoint(
             os.path.join(out, f"{name}.ckpt.npz"), args.resume, args.recompute,
             "--recompute", _resumable(cfg, args, devices))
-    rows = []
+    rows, elsewhere = [], []  # elsewhere: points whose results went to a temporary file
     for name, cfg in configs.items():
         if name in stored:
             print(f"{name}: done, skipped (same configuration and seeds)")
@@ -404,11 +404,19 @@ def cmd_sweep(args) -> int:
                       label=name, checkpoint=point, resume=args.resume, devices=devices,
                       keep_checkpoint=True)
             print(_summary_line(name, res))
-            save_then_drop(res, os.path.join(out, f"{name}.npz"), point)
+            path = os.path.join(out, f"{name}.npz")
+            if save_then_drop(res, path, point) != path:
+                elsewhere.append(name)  # not in the folder: not in its table
+                continue
         rows.append(_sweep_row(name, cfg, res))
     rows += _earlier_points(out, configs, args, seeds)
     write_atomic(table, csv_text(rows, SWEEP_FIELDS))
     print(f"wrote {table}")
+    if elsewhere:
+        sys.stderr.write(f"jaxshield: the results of {', '.join(elsewhere)} could not be "
+                         f"written in {out!r} (saved where said above); they are not in its "
+                         "table, and a sweep into it runs them again\n")
+        return 1
     return 0
 
 
@@ -422,16 +430,18 @@ def cmd_bench(args) -> int:
     report = "a benchmark report of jaxshield"
     if args.out is None:
         args.out = QUICK_OUT if args.quick else DEFAULT_OUT
-    elif args.quick and is_record(args.out, DEFAULT_OUT):  # never the committed record
-        sys.stderr.write(f"jaxshield: a quick bench: writing {QUICK_OUT}, not the committed "
-                         f"record {args.out}\n")
-        args.out = QUICK_OUT
     stem, ext = os.path.splitext(args.out)
     # Its Markdown twin is the stem's .md: results/bench would be the record's. (An empty
     # path or a folder: check_output_file's own words.)
-    if ext.lower() != ".json" and args.out.strip() and not os.path.isdir(args.out):
+    if ext != ".json" and args.out.strip() and not os.path.isdir(args.out):
         raise UsageError(f"jaxshield: error: --out {args.out!r}: the report is JSON and a "
                          "Markdown copy goes beside it; give a .json path")
+    record_md = os.path.splitext(DEFAULT_OUT)[0] + ".md"
+    if args.quick and (is_record(args.out, DEFAULT_OUT) or is_record(stem + ".md", record_md)):
+        sys.stderr.write(f"jaxshield: a quick bench: writing {QUICK_OUT}, not the committed "
+                         f"record {args.out}\n")  # never the committed record, nor its twin
+        args.out = QUICK_OUT
+        stem = os.path.splitext(args.out)[0]
     check_output_file(args.out, args.force, ours=is_report, what=report, example="bench.json")
     md = stem + ".md"
     check_output_file(md, args.force, flag="the Markdown report beside --out",

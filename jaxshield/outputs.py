@@ -28,10 +28,19 @@ def is_record(path: str, record: str) -> bool:
     """Whether ``path`` is the committed ``record`` (a path under this checkout's root,
     e.g. ``results/bench.json``), reached from the working folder or from the checkout.
 
+    Another name of the same file (a link, or another spelling on a file system that
+    ignores case) is the record too.
+
     >>> is_record("results/../results/bench.json", "results/bench.json")
     True
     """
-    return os.path.realpath(path) in {os.path.realpath(record), in_checkout(record)}
+    if os.path.realpath(path) in {os.path.realpath(record), in_checkout(record)}:
+        return True
+    try:
+        return any(os.path.exists(r) and os.path.exists(path) and os.path.samefile(path, r)
+                   for r in (record, in_checkout(record)))
+    except OSError:
+        return False
 
 
 def check_output_file(path: str, force: bool, flag: str = "--out", ours=written_by_us,
@@ -109,22 +118,30 @@ def save_or_rescue(res, path: str) -> str:
     except OSError as e:
         fd, rescue = tempfile.mkstemp(prefix="jaxshield-rescued-", suffix=".npz")
         os.close(fd)
-        res.save(rescue)
+        try:
+            res.save(rescue)
+        except OSError:
+            os.remove(rescue)  # an empty file, not the results
+            raise
         sys.stderr.write(f"jaxshield: could not write {path!r} ({e.strerror or e}); the "
                          f"results are saved in {rescue!r}\n")
         return rescue
 
 
 def save_then_drop(res, path: str, checkpoint: str) -> str:
-    """:func:`save_or_rescue`, then remove the run's ``checkpoint`` (kept by the run,
-    ``run(..., keep_checkpoint=True)``). If even the rescue cannot be written, the
-    checkpoint stays, and the error says that ``--resume`` finishes the run from it."""
+    """:func:`save_or_rescue`, then remove the run's ``checkpoint`` (written after its
+    last chunk too, ``run(..., keep_checkpoint=True)``). If even the rescue cannot be
+    written, the checkpoint stays, and the error says that ``--resume`` finishes the run
+    from it (or, if it could not be written either, that nothing could be kept)."""
     try:
         saved = save_or_rescue(res, path)
     except OSError as e:
+        kept = (f"the checkpoint {checkpoint!r} is kept, and the same command with "
+                "--resume finishes the run from it" if os.path.exists(checkpoint) else
+                f"no checkpoint could be written either ({checkpoint!r}): the run's "
+                "results are lost")
         raise OSError(e.errno, f"{e.strerror or e}: the results could not be written; "
-                      f"the checkpoint {checkpoint!r} is kept, and the same command with "
-                      "--resume finishes the run from it") from None
+                      f"{kept}") from None
     if os.path.exists(checkpoint):
         os.remove(checkpoint)
     return saved

@@ -236,12 +236,14 @@ def _join(pieces: list[dict], n_real: int, total: int) -> dict[str, np.ndarray]:
 
 def _train(blocks: placement.BlockPool, fns: tuple, total: int, chunk: int, clock: Clock,
            bar, saved: ckpt.Saved | None, checkpoint: str | None, identity: dict,
-           ) -> list[dict]:
+           keep_last: bool = False) -> list[dict]:
     """Every chunk of the run on every block: ``-> per-decision outputs of each chunk``.
 
     A process whose devices the seeds do not need has nothing to do (there are no
-    collectives, so the others do not wait for it). A checkpoint that cannot be written
-    (a full disk) is reported once and the run goes on without checkpoints.
+    collectives, so the others do not wait for it). The ``checkpoint`` is written after
+    every chunk but the last, and after the last too when ``keep_last`` (the caller
+    keeps it until the results are saved). One that cannot be written (a full disk) is
+    reported once and the run goes on without checkpoints.
     """
     init_fn, chunk_fn = fns
     n_real = blocks.layout.local_seeds.size
@@ -268,7 +270,7 @@ def _train(blocks: placement.BlockPool, fns: tuple, total: int, chunk: int, cloc
         m = blocks.gather([{k: getattr(mk, k) for k in STEP_FIELDS} for _, mk in outs])
         pieces.append({k: m[k][:n_real].astype(dt) for k, dt in STEP_FIELDS.items()})
         decided += n
-        if checkpoint is not None and decided < total:
+        if checkpoint is not None and (decided < total or keep_last):
             pieces = [_join(pieces, n_real, total)]
             state = jax.tree.map(lambda x: x[:n_real], blocks.gather(runner))
             try:
@@ -332,8 +334,9 @@ def run(
         uninterrupted run exactly.
       devices: devices to lay the seeds over (default: all). With several processes
         (``jax.distributed``), each returns the results of the seeds on its devices.
-      keep_checkpoint: leave the last checkpoint when the run completes, for a caller
-        that removes it once the results are saved (the command line does).
+      keep_checkpoint: write a checkpoint after the last chunk too, and leave it when
+        the run completes, for a caller that removes it once the results are saved (the
+        command line does): if they cannot be, resuming from it gives them again.
     """
     if not isinstance(cfg, Config):
         raise NotAConfig(f"cfg={cfg!r} is invalid: run takes a jaxshield.Config "
@@ -378,7 +381,7 @@ def run(
             progress_bar(total, label or cfg.shield, progress and n_real > 0,
                          initial=saved.done if saved else 0) as bar:
         pieces = _train(blocks, (init_fn, chunk_fn), cfg.total_steps, chunk, clock, bar,
-                        saved, path, identity)
+                        saved, path, identity, keep_last=keep_checkpoint)
     per_decision = _join(pieces, n_real, total)
     ran = total - (saved.done if saved else 0)  # decisions made by this call
     results = summarise(cfg.to_dict(), lay.local_seeds, per_decision,

@@ -1,7 +1,9 @@
 """The jaxshield command: help for every subcommand, one-line errors with exit 2."""
 
+import os
 import subprocess
 import sys
+import tempfile
 
 import numpy as np
 import pytest
@@ -148,16 +150,32 @@ def test_a_quick_bench_never_writes_the_committed_record(tmp_path, monkeypatch):
     assert main(["bench", "--quick", "--out", "results/bench.json"]) == 0  # the record
     assert written == ["results/quick/bench.json", "results/bench.json", "mine.json",
                        "results/quick/bench.json"]
+    # Another name of the record is the record; a .JSON path would put its Markdown twin
+    # on the record's results/bench.md, and is refused.
+    os.makedirs("results", exist_ok=True)
+    with open("results/bench.json", "w") as f:
+        f.write("{}")
+    os.link("results/bench.json", "link.json")  # a hard link: realpath cannot tell
+    written.clear()
+    assert main(["bench", "--quick", "--out", "link.json"]) == 0
+    assert main(["bench", "--quick", "--out", "results/bench.JSON"]) == 2
+    assert main(["bench", "--out", "results/bench.JSON"]) == 2
+    assert written == ["results/quick/bench.json"]
 
 
+@pytest.mark.parametrize("chunk", [["--chunk", "20"], []], ids=["two chunks", "one chunk"])
 def test_results_that_cannot_be_written_anywhere_keep_the_checkpoint(tmp_path, capsys,
-                                                                     monkeypatch):
+                                                                     monkeypatch, chunk):
     """A full disk at the end: the results go to a temporary file instead; when that
-    fails too, the run's last checkpoint stays and ``--resume`` finishes the run, with
-    the results of an uninterrupted one. Written, the checkpoint is removed."""
+    fails too, the run's last checkpoint (written after its last chunk as well, so a run
+    of one chunk has one) stays and ``--resume`` finishes the run, with the results of an
+    uninterrupted one; no empty temporary file is left. Written, the checkpoint is
+    removed. With no checkpoint written either, the error says the results are lost."""
     argv = ["train", "--preset", "batched", "--depth", "1", "--seeds", "1", "--steps", "40",
-            "--chunk", "20", "--quiet", "--out", str(tmp_path / "run.npz")]
+            *chunk, "--quiet", "--out", str(tmp_path / "run.npz")]
     save = js.Results.save
+    monkeypatch.setattr(tempfile, "tempdir", str(tmp_path / "tmp"))
+    os.mkdir(tmp_path / "tmp")
 
     def full_disk(self, path):
         raise OSError(28, "No space left on device")
@@ -167,6 +185,7 @@ def test_results_that_cannot_be_written_anywhere_keep_the_checkpoint(tmp_path, c
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "No space left" in err[0] and "--resume" in err[0], err
     assert (tmp_path / "run.npz.ckpt").exists() and not (tmp_path / "run.npz").exists()
+    assert os.listdir(tmp_path / "tmp") == []
 
     monkeypatch.setattr(js.Results, "save", save)
     assert main([*argv, "--resume"]) == 0
@@ -176,6 +195,38 @@ def test_results_that_cannot_be_written_anywhere_keep_the_checkpoint(tmp_path, c
     plain = js.load(tmp_path / "plain.npz")
     np.testing.assert_array_equal(resumed.episode_returns, plain.episode_returns)
     assert resumed.env_steps.tolist() == plain.env_steps.tolist()
+
+    monkeypatch.setattr(js.Results, "save", full_disk)
+    monkeypatch.setattr(js.checkpoint, "save", lambda *a, **k: full_disk(None, None))
+    assert main([*argv[:-1], str(tmp_path / "lost.npz")]) == 1
+    err = capsys.readouterr().err
+    assert "results are lost" in err and "--resume" not in err, err
+
+
+def test_a_sweep_point_saved_elsewhere_fails_the_sweep(tmp_path, capsys, monkeypatch):
+    """A point whose results cannot be written in the sweep's folder goes to a temporary
+    file (as ``train``'s do): the other points run and are written, the table lists only
+    the points in the folder, and the sweep exits 1 naming the one saved elsewhere."""
+    out = tmp_path / "sweep"
+    save = js.Results.save
+
+    def not_there(self, path):
+        if os.path.basename(path) == "backtrack-depth1-regions0.npz":
+            raise OSError(28, "No space left on device")
+        save(self, path)
+
+    monkeypatch.setattr(js.Results, "save", not_there)
+    monkeypatch.setattr(tempfile, "tempdir", str(tmp_path))
+    argv = ["sweep", "--preset", "batched", "--shield", "none,backtrack", "--depth", "1",
+            "--regions", "0", "--steps", "40", "--seeds", "1", "--quiet", "--out", str(out)]
+    assert main(argv) == 1
+    err = capsys.readouterr().err
+    assert "backtrack-depth1-regions0" in err.splitlines()[-1] and "not in its table" in err
+    assert sorted(os.listdir(out)) == ["none-depth0-regions0.npz", "sweep.csv"]
+    assert [r.split(",")[0] for r in (out / "sweep.csv").read_text().splitlines()[1:]] == [
+        "none-depth0-regions0"]
+    rescued = [f for f in os.listdir(tmp_path) if f.startswith("jaxshield-rescued-")]
+    assert len(rescued) == 1 and js.load(tmp_path / rescued[0]).config["shield"] == "backtrack"
 
 
 def test_train_does_not_replace_another_runs_results(tmp_path, capsys):
