@@ -57,6 +57,7 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
+from jaxshield.checks import static_int
 from jaxshield.envs import (
     action_free,
     inline_level,
@@ -161,9 +162,7 @@ def stored(canopy: Canopy) -> Canopy:
 
 def check_depth(depth: int) -> None:
     """Refuse a depth a canopy cannot carry (more levels than bits)."""
-    if isinstance(depth, bool) or not isinstance(depth, int) or not 0 <= depth <= MAX_DEPTH:
-        raise ValueError(f"depth={depth!r} is invalid: a carried look-ahead holds depths "
-                         f"0 … {MAX_DEPTH}")
+    static_int("depth", depth, 0, MAX_DEPTH)  # more levels than a canopy's bits
 
 
 def plant(env, params, state, unsafe: UnsafeSet | None, depth: int) -> Canopy:

@@ -258,9 +258,12 @@ def _real(cfg, name, lo=-math.inf, hi=math.inf, allow_inf=False):
 
 
 def _plain(v):
-    """A NumPy scalar as the Python number or bool it holds; anything else as it is."""
+    """A NumPy scalar as the Python number or bool it holds, in a tuple or list too
+    (``hidden``); anything else as it is."""
     import numpy as np
 
+    if isinstance(v, tuple | list):
+        return type(v)(_plain(x) for x in v)
     if isinstance(v, np.bool_):
         return bool(v)
     if isinstance(v, np.integer):
@@ -356,6 +359,11 @@ def _validate(cfg: Config) -> None:
 
 def _check_unsafe(u, d: int) -> None:
     for s in members(u):
+        if isinstance(s, Predicate):
+            try:
+                s.check(d)
+            except ValueError as e:
+                _fail("unsafe", s, str(e))
         if s is None or isinstance(s, (NonFinite, Predicate)):
             continue
         if not isinstance(s, Boxes):

@@ -29,6 +29,7 @@ from dataclasses import dataclass, fields
 import jax
 import jax.numpy as jnp
 
+from jaxshield.checks import static_int
 from jaxshield.safety import UnsafeSet, is_unsafe
 
 # ``step_env`` of the supported environments ignores its key (no noise by default);
@@ -338,8 +339,10 @@ def invalid_observation(obs: jax.Array, unsafe: UnsafeSet | None, index: int = 0
     """The observation the agent sees in the invalid-state experiment.
 
     While the true observation lies in ``unsafe``, element ``index`` becomes NaN (the
-    paper's "non-numerical state"); elsewhere it is returned unchanged.
+    paper's "non-numerical state"); elsewhere it is returned unchanged. ``index`` is a
+    static int in ``[0, obs_dim)``.
     """
+    static_int("index", index, 0, obs.shape[-1] - 1)
     bad = is_unsafe(unsafe, obs)
     return jnp.where(bad & (jnp.arange(obs.shape[-1]) == index), jnp.nan, obs)
 

@@ -83,10 +83,10 @@ from typing import Any
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 from flax import struct
 
 from jaxshield.canopy import canopy_bytes
+from jaxshield.checks import static_int
 from jaxshield.envs import (
     action_free,
     flatten_actions,
@@ -119,32 +119,48 @@ class Tree:
 
 
 @functools.cache
-def _state_type_and_obs_dim(env) -> tuple[type, int]:
-    """The class of ``env``'s states and its observation size (traced once per env)."""
+def _state_template(env) -> tuple[type, tuple, int]:
+    """The class of ``env``'s states, the shapes of one state's leaves and the
+    observation size (traced once per env)."""
     params = env.default_params
     template = jax.eval_shape(lambda k: env.reset_env(k, params)[1], jax.random.key(0))
-    return type(template), jax.eval_shape(lambda s: observe(env, params, s), template).shape[-1]
+    shapes = tuple(x.shape for x in jax.tree.leaves(template))
+    return (type(template), shapes,
+            jax.eval_shape(lambda s: observe(env, params, s), template).shape[-1])
 
 
 def check_arguments(env, params, state, unsafe: UnsafeSet | None, depth: int) -> None:
     """Refuse, before anything is traced, arguments :func:`expand` cannot take.
 
     Raises:
-      ValueError: ``depth`` not an int ``>= 0``, a tree that does not fit in memory
-        (:func:`check_fits`), or ``Boxes`` of another width than the observation.
-      TypeError: ``unsafe`` not an unsafe set, or ``state`` not a state of ``env``.
+      ValueError: ``depth`` not a static int ``>= 0``, a tree that does not fit in
+        memory (:func:`check_fits`), a batch of states (one root per call), ``Boxes``
+        of another width than the observation, or a ``Predicate`` that does not return
+        one bool.
+      TypeError: ``unsafe`` not an unsafe set, ``state`` not a state of ``env``, or
+        ``params`` not its parameters.
     """
-    if isinstance(depth, bool | np.bool_) or not isinstance(depth, int | np.integer) or depth < 0:
-        raise ValueError(f"depth={depth!r} is invalid: must be an int >= 0")
+    depth = static_int("depth", depth, 0)
     if unsafe is not None and not isinstance(unsafe, Boxes | NonFinite | Predicate | Union):
         raise TypeError(f"unsafe={unsafe!r} is invalid: must be None, Boxes, NonFinite, "
                         "Predicate or a union of them")
-    state_type, obs_dim = _state_type_and_obs_dim(env)
+    if type(params) is not type(env.default_params):
+        raise TypeError(f"params of type {type(params).__name__} is invalid: must be this "
+                        f"environment's {type(env.default_params).__name__} (make_env returns "
+                        "both)")
+    state_type, leaf_shapes, obs_dim = _state_template(env)
     if type(state) is not state_type:
         raise TypeError(f"state of type {type(state).__name__} is invalid: must be a "
                         f"{state_type.__module__}.{state_type.__name__} of this environment "
                         "(e.g. from env.reset_env)")
+    shapes = tuple(jnp.shape(x) for x in jax.tree.leaves(state))
+    if shapes != leaf_shapes:
+        raise ValueError(f"state with leaves of shapes {list(shapes)} is invalid: one root "
+                         f"has leaves of shapes {list(leaf_shapes)}; for a batch of roots "
+                         "use jax.vmap (or admissible_of_roots)")
     for boxes in members(unsafe):
+        if isinstance(boxes, Predicate):
+            boxes.check(obs_dim)
         if not isinstance(boxes, Boxes):
             continue
         if not boxes.is_one_set():
@@ -442,13 +458,18 @@ def apart(after: Any, fn: Callable, *operands: Any) -> Any:
 
 
 def leaf_actions(num_actions: int, depth: int) -> jax.Array:
-    """``int [A**depth, depth]``: the action sequence of every leaf path (for plots)."""
+    """``int [A**depth, depth]``: the action sequence of every leaf path (for plots);
+    ``[1, 0]`` at depth 0, the root's empty path."""
+    num_actions, depth = static_int("num_actions", num_actions, 1), static_int("depth", depth, 0)
     idx = jnp.arange(num_actions**depth)
+    if depth == 0:
+        return jnp.zeros((1, 0), idx.dtype)
     return jnp.stack([(idx // num_actions**j) % num_actions for j in range(depth)], axis=-1)
 
 
 def tree_steps(num_actions: int, depth: int) -> int:
     """Model steps the tree costs: ``A + A² + … + A**depth``."""
+    num_actions, depth = static_int("num_actions", num_actions, 1), static_int("depth", depth, 0)
     return sum(num_actions**level for level in range(1, depth + 1))
 
 

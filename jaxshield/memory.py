@@ -34,6 +34,7 @@ import jax.numpy as jnp
 from flax import struct
 
 from jaxshield import ring
+from jaxshield.checks import static_int
 
 
 @struct.dataclass
@@ -79,6 +80,7 @@ def backtrack(
     Returns:
       ``(visit, k, history, replay, penalty)``.
     """
+    static_int("thresh", thresh, 1, history.capacity)  # ages 1 … capacity are stored
     age = backtrack_age(key, history.size, thresh)
     visit = ring.get(history, age)
     history = ring.rewind(history, age)

@@ -170,6 +170,6 @@ def chunk_length(chunk_steps: int | None, total: int, cost: Cost | None = None) 
             n = max(1, int(_CHUNK_SECONDS / cost.seconds_per_decision))
             n = _dividing(total, n)
         return n
-    if isinstance(chunk_steps, bool) or not isinstance(chunk_steps, int) or chunk_steps < 1:
-        raise ValueError(f"chunk_steps={chunk_steps!r} is invalid: must be a positive int")
-    return chunk_steps
+    from jaxshield.checks import static_int  # JAX only where a chunk is sized
+
+    return static_int("chunk_steps", chunk_steps, 1)

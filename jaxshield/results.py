@@ -30,6 +30,7 @@ import numpy as np
 from jaxshield import checkpoint as ckpt
 from jaxshield import metrics as M
 from jaxshield import placement, rounding
+from jaxshield.checks import static_int
 from jaxshield.config import Config, NotAConfig
 from jaxshield.envs import SolveRules, spec
 from jaxshield.files import UnreadableFile, read_npz, write_atomic
@@ -167,6 +168,7 @@ def estimate(cfg: Config, seeds: int | Sequence[int] = 8,
     per_device = lay.per_device
     env = spec(cfg.env_id)
     looks = cfg.shield != "none"
+    static_int("done", done, 0, cfg.total_steps)
     depth = cfg.depth if looks else 0
     nodes = tree_steps(env.num_actions, depth)
     leaves = env.num_actions**depth if depth else 0

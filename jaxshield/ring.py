@@ -30,6 +30,8 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
+from jaxshield.checks import static_int
+
 
 @struct.dataclass
 class Ring:
@@ -46,8 +48,7 @@ class Ring:
 
 def init(example: Any, capacity: int) -> Ring:
     """An empty buffer for items shaped like ``example`` (a pytree of arrays)."""
-    if not isinstance(capacity, int) or capacity < 1:
-        raise ValueError(f"ring capacity must be a positive int, got {capacity!r}")
+    capacity = static_int("capacity", capacity, 1)
     data = jax.tree.map(
         lambda x: jnp.zeros((capacity, *jnp.shape(x)), jnp.asarray(x).dtype), example
     )
@@ -119,8 +120,7 @@ def distinct_indices(key: jax.Array, n: jax.Array, k: int) -> jax.Array:
     >>> sorted(distinct_indices(jax.random.key(0), 5, 5).tolist())
     [0, 1, 2, 3, 4]
     """
-    if not isinstance(k, int) or isinstance(k, bool) or k < 1:
-        raise ValueError(f"k must be a positive int, got {k!r}")
+    k = static_int("k", k, 1)
     n = jnp.asarray(n, jnp.int32)
     m = jnp.maximum(n, k)  # the algorithm needs m >= k; the excess is folded back below
     # Step i (j = m-k+i) draws t uniform in [0, j]. A new t goes to the front; a t

@@ -24,6 +24,8 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
+from jaxshield.checks import is_one_key, short, static_int
+
 
 def _is_concrete(x) -> bool:
     # Real arrays only: pytree unflattening also passes tracers, ShapeDtypeStructs
@@ -42,13 +44,8 @@ def _number_array(value, name: str, where: str = "Boxes") -> np.ndarray:
         arr = np.asarray(value, dtype=np.float32)
     except (ValueError, TypeError):
         raise TypeError(f"{where}: {name} must be a rectangular array of numbers, got "
-                        f"{_short(value)}") from None
+                        f"{short(value)}") from None
     return arr
-
-
-def _short(value, limit: int = 60) -> str:
-    text = repr(value)
-    return text if len(text) <= limit else text[: limit - 3] + "..."
 
 
 # Box sets with at most this many bounds (boxes times observation elements) are tested
@@ -150,6 +147,10 @@ class Boxes:
         which costs more than the model step it checks (the look-ahead's leaves, the
         replay's observations). Either way the answer is the same boolean.
         """
+        if obs.shape[-1:] != (self.obs_dim,):
+            raise ValueError(f"Boxes of width {self.obs_dim} cannot test observations of "
+                             f"shape {tuple(obs.shape)}: the boxes' width must be the "
+                             "observation's size")
         if self.num_boxes * self.obs_dim > UNROLLED_BOUNDS:
             inside = (obs >= self.low) & (obs <= self.high)  # [K, obs_dim]
             return jnp.any(jnp.all(inside, axis=-1))
@@ -188,12 +189,51 @@ class Predicate:
     def contains(self, obs: jax.Array) -> jax.Array:
         return jnp.asarray(self.fn(obs), dtype=bool)
 
+    def check(self, obs_dim: int) -> None:
+        """Refuse, before anything is traced, a function that does not map one
+        observation ``float32 [obs_dim]`` to one bool (a vector of them, or a number,
+        which ``contains`` would take as true wherever it is not zero).
+
+        Raises:
+          ValueError: naming what the function returned.
+        """
+        why = _predicate_fault(self.fn, obs_dim)
+        if why is not None:
+            raise ValueError(why)
+
+
+@functools.lru_cache(maxsize=256)
+def _predicate_fault(fn, obs_dim: int) -> str | None:
+    """What is wrong with ``fn`` as a predicate of ``float32 [obs_dim]`` (None: nothing);
+    traced abstractly once per function and size, not at every look-ahead call."""
+    try:
+        out = jax.eval_shape(fn, jax.ShapeDtypeStruct((obs_dim,), jnp.float32))
+    except Exception as e:  # the user's function: any error it raises
+        first = str(e).splitlines()[0] if str(e) else ""
+        return (f"Predicate: fn fails on an observation float32[{obs_dim}]: "
+                f"{type(e).__name__}: {first}")
+    shape, dtype = getattr(out, "shape", None), getattr(out, "dtype", None)
+    if shape != () or dtype != jnp.bool_:
+        got = f"{dtype}{list(shape)}" if shape is not None else type(out).__name__
+        return (f"Predicate: fn must return one bool for an observation float32[{obs_dim}] "
+                f"(e.g. jnp.abs(obs[2]) > 0.1), got {got}")
+    return None
+
 
 @struct.dataclass
 class Union:
     """The union of several unsafe sets."""
 
     sets: tuple
+
+    def __post_init__(self):
+        # A pytree's unflattening rebuilds the members as sets too (they are nodes).
+        bad = [s for s in self.sets if not isinstance(s, Boxes | NonFinite | Predicate | Union)
+               ] if isinstance(self.sets, tuple | list) else []
+        if bad:
+            raise TypeError(f"Union: sets holds {short(bad[0])}, not an unsafe set; "
+                            "allowed: Boxes, NonFinite, Predicate or a union of them "
+                            "(union(...) also takes None, and drops it)")
 
     def contains(self, obs: jax.Array) -> jax.Array:
         return _any([s.contains(obs) for s in self.sets], obs.shape[:-1])
@@ -288,6 +328,8 @@ def random_boxes(
     >>> b.low.shape
     (3, 2)
     """
+    if isinstance(k, jax.core.Tracer):
+        static_int("random_boxes: k", k, 0)  # a traced count: said so
     if isinstance(k, bool) or not isinstance(k, int | np.integer):
         raise TypeError(f"random_boxes: k must be an int (the number of boxes), got {k!r}")
     if k < 0:
@@ -303,16 +345,11 @@ def random_boxes(
 
 
 def _check_key(key) -> None:
-    """A typed PRNG key ``[]`` or a raw ``uint32 [2]`` one (tracers pass unchecked)."""
-    if isinstance(key, jax.core.Tracer):
-        return
-    if isinstance(key, jax.Array) and jax.dtypes.issubdtype(key.dtype, jax.dtypes.prng_key):
-        if key.shape == ():
-            return
-    elif isinstance(key, np.ndarray | jax.Array) and key.dtype == np.uint32 and key.shape == (2,):
+    """A typed PRNG key ``[]`` or a raw ``uint32 [2]`` one (:func:`checks.is_one_key`)."""
+    if is_one_key(key):
         return
     raise TypeError(f"random_boxes: key must be one PRNG key (jax.random.key(seed)), got "
-                    f"{_short(key)}")
+                    f"{short(key)}")
 
 
 def _vector(value, name: str):
@@ -325,7 +362,7 @@ def _vector(value, name: str):
         arr = np.asarray(value)
         if arr.dtype != bool:
             raise TypeError(f"random_boxes: bounded must be an array of bools [obs_dim], "
-                            f"got {_short(value)}")
+                            f"got {short(value)}")
     else:
         arr = _number_array(value, name, "random_boxes")
     if arr.ndim != 1:

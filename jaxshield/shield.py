@@ -27,7 +27,6 @@ from __future__ import annotations
 
 import functools
 
-import chex
 import jax
 import jax.numpy as jnp
 from flax import struct
@@ -77,6 +76,24 @@ def choose(draw: Exploration, q: jax.Array, allowed: jax.Array) -> jax.Array:
     return jnp.where(draw.explore, uniform, greedy).astype(jnp.int32)
 
 
+def _check_vectors(q: jax.Array, **masks: jax.Array) -> None:
+    """``q [A]`` and each mask ``bool [A]``, at trace time (shapes and dtypes are static).
+
+    Raises:
+      ValueError: naming the argument of another rank, length or dtype.
+    """
+    shape = getattr(q, "shape", None)  # a list (of tracers, under jit) has none
+    if shape is None or len(shape) != 1:
+        raise ValueError(f"q of shape {shape} is invalid: must be an array [A], one value "
+                         "per action (vmap for a batch)")
+    for name, mask in masks.items():
+        got = (getattr(mask, "shape", None), getattr(mask, "dtype", None))
+        if got != (shape, jnp.bool_):
+            raise ValueError(f"{name} of shape {got[0]} and dtype {got[1]} is invalid: "
+                             f"must be an array bool {list(shape)}, one flag per action, "
+                             "as q")
+
+
 @jax.jit
 def epsilon_greedy(key: jax.Array, q: jax.Array, allowed: jax.Array, epsilon) -> jax.Array:
     """ε-greedy over the ``allowed`` actions: ``q [A], allowed bool [A] -> int32 []``.
@@ -89,9 +106,7 @@ def epsilon_greedy(key: jax.Array, q: jax.Array, allowed: jax.Array, epsilon) ->
     >>> int(epsilon_greedy(jax.random.key(0), q, jnp.array([True, False, True]), 0.0))
     0
     """
-    chex.assert_rank([q, allowed], 1)
-    chex.assert_equal_shape([q, allowed])
-    chex.assert_type(allowed, bool)
+    _check_vectors(q=q, allowed=allowed)
     return choose(exploration(key, q.shape[0], epsilon), q, allowed)
 
 
@@ -119,9 +134,7 @@ def decide(
     """
     if mode not in SHIELD_MODES:
         raise ValueError(f"shield mode {mode!r} unknown; allowed: {', '.join(SHIELD_MODES)}")
-    chex.assert_rank([q, admissible, banned], 1)
-    chex.assert_equal_shape([q, admissible, banned])
-    chex.assert_type([admissible, banned], bool)
+    _check_vectors(q=q, admissible=admissible, banned=banned)
     draw = exploration(key, q.shape[0], epsilon)  # one draw for both choices
     free = choose(draw, q, jnp.ones_like(admissible, bool))
     no = jnp.zeros((), bool)

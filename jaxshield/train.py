@@ -33,6 +33,7 @@ import jax.numpy as jnp
 
 from jaxshield import ring
 from jaxshield.canopy import FOLLOW, KEEP, REPLANT, canopy_admissible, renew
+from jaxshield.checks import is_one_key, short
 from jaxshield.config import Config
 from jaxshield.dqn import epsilon, fit_sequence, sample_batches
 from jaxshield.envs import (
@@ -434,6 +435,10 @@ def make_train(cfg: Config, reuse_tree: bool = True,
     init, advance = make_parts(cfg, reuse_tree)
 
     def train(key: jax.Array) -> tuple[Runner, StepMetrics]:
+        if not is_one_key(key):  # its shape and dtype are known even under vmap
+            raise ValueError(f"key={short(key)} is invalid: train takes one PRNG key "
+                             "(jax.random.key(seed)); for several seeds, jax.vmap(train) "
+                             "over jax.random.split(key, n) or a stack of keys")
         return advance(init(key), cfg.total_steps, clock=0)
 
     return train

@@ -89,6 +89,12 @@ def _root():
     return env.reset_env(KEY, params)[1]
 
 
+def _roots(n: int):
+    """``n`` CartPole states stacked, a batch of roots."""
+    env, params = js.make_env("CartPole-v1")
+    return jax.vmap(lambda k: env.reset_env(k, params)[1])(jax.random.split(KEY, n))
+
+
 def boxes(**kw):
     """``random_boxes`` over two dimensions, with ``kw`` replacing a good argument."""
     args = {"key": KEY, "k": 2, "obs_low": -ONES2, "obs_high": ONES2,
@@ -432,6 +438,46 @@ TABLE: list[Bad] = [
         ValueError, "finite"),
     api("make_env: unknown environment", lambda tmp: js.make_env("Pong-v0"), ValueError,
         "Pong-v0"),
+    # ------------------------------------------------- the look-ahead and its pieces
+    api("admissible: a batch of roots without vmap", lambda tmp: js.admissible(
+        *js.make_env("CartPole-v1"), _roots(3), None, 2), ValueError, "a batch of roots"),
+    api("admissible: another environment's parameters", lambda tmp: js.admissible(
+        js.make_env("CartPole-v1")[0], js.make_env("MountainCar-v0")[1], _root(), None, 2),
+        TypeError, "params of type"),
+    api("admissible: no parameters", lambda tmp: js.admissible(
+        js.make_env("CartPole-v1")[0], None, _root(), None, 2), TypeError, "params of type"),
+    api("admissible: a traced depth", lambda tmp: jax.jit(lambda d: js.admissible(
+        *js.make_env("CartPole-v1"), _root(), None, d))(2), ValueError, "static Python int"),
+    api("admissible: a predicate of a vector", lambda tmp: js.admissible(
+        *js.make_env("CartPole-v1"), _root(), js.Predicate(lambda o: jnp.abs(o) > 1), 2),
+        ValueError, "must return one bool"),
+    api("admissible: a predicate of a number", lambda tmp: js.admissible(
+        *js.make_env("CartPole-v1"), _root(), js.Predicate(lambda o: o[2] - 1.0), 2),
+        ValueError, "got float32[]"),
+    api("Config: a predicate of a vector", lambda tmp: js.Config(
+        unsafe=js.Predicate(lambda o: jnp.abs(o) > 1), invalid_regions=0), ValueError,
+        "Config.unsafe"),
+    api("Union: None among the sets", lambda tmp: js.Union(sets=(None, js.NonFinite())),
+        TypeError, "not an unsafe set"),
+    api("is_unsafe: observations of another width", lambda tmp: js.is_unsafe(
+        js.Boxes(low=[[0.0] * 4], high=[[1.0] * 4]), jnp.zeros(5)), ValueError,
+        "cannot test observations of shape (5,)"),
+    api("invalid_observation: an index past the observation", lambda tmp:
+        js.invalid_observation(jnp.zeros(4), js.NonFinite(), 4), ValueError, "index=4"),
+    api("tree_steps: a negative depth", lambda tmp: js.tree_steps(2, -3), ValueError,
+        "depth=-3"),
+    api("ring: a bool capacity", lambda tmp: js.ring.init(jnp.zeros(2), True), ValueError,
+        "capacity=True"),
+    api("backtrack: a threshold of 0", lambda tmp: js.backtrack(
+        KEY, js.ring.init(jnp.zeros(2), 4), js.ring.init(jnp.zeros(2), 4), 0, -1.0),
+        ValueError, "thresh=0"),
+    api("decide: a list for the mask", lambda tmp: js.decide(
+        "backtrack", KEY, jnp.zeros(2), [True, False], jnp.zeros(2, bool), 0.1,
+        jnp.ones((), bool)), ValueError, "admissible of shape"),
+    api("make_train: a seed for a key", lambda tmp: js.make_train(CFG)(0), ValueError,
+        "one PRNG key"),
+    api("estimate: decisions done below 0", lambda tmp: js.results.estimate(CFG, 1, done=-100),
+        ValueError, "done=-100"),
 ]
 
 
@@ -612,3 +658,22 @@ def test_numpy_scalars_are_the_numbers_they_hold():
     root = _root()
     assert js.admissible(env, params, root, None, np.int64(2)).tolist() == \
         js.admissible(env, params, root, None, 2).tolist()
+    # Every other size too: a network's widths, a capacity, a count, a chunk, a depth.
+    hidden = js.Config(hidden=(np.int64(64), 32))
+    assert hidden == js.Config(hidden=(64, 32)) and all(type(w) is int for w in hidden.hidden)
+    assert js.ring.init(jnp.zeros(2), np.int64(8)).capacity == 8
+    assert js.ring.distinct_indices(KEY, 5, np.int64(3)).shape == (3,)
+    assert js.tree_steps(2, np.int64(3)) == 14
+    from jaxshield.progress import chunk_length
+
+    assert chunk_length(np.int64(2), 10) == 2
+    planted = js.canopy.plant(env, params, root, None, np.int64(2))
+    for a, b in zip(jax.tree.leaves(planted),
+                    jax.tree.leaves(js.canopy.plant(env, params, root, None, 2)), strict=True):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+
+def test_the_root_alone_is_the_only_path_at_depth_0():
+    """``leaf_actions`` at depth 0: one path, of no actions (it raised)."""
+    assert js.leaf_actions(2, 0).shape == (1, 0)
+    assert js.leaf_actions(2, 2).tolist() == [[0, 0], [1, 0], [0, 1], [1, 1]]

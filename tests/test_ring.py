@@ -251,7 +251,7 @@ def test_distinct_indices_below_k_stays_in_range():
 
 def test_distinct_indices_rejects_bad_k():
     for k in (0, -1, 2.0, True):
-        with pytest.raises(ValueError, match="k must"):
+        with pytest.raises(ValueError, match=r"k=.* is invalid: must be an int >= 1"):
             ring.distinct_indices(jax.random.key(0), 10, k)
 
 
