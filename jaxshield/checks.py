@@ -44,7 +44,7 @@ def is_one_key(key) -> bool:
     """Whether ``key`` is one PRNG key: a typed key ``[]`` (``jax.random.key``) or a raw
     ``uint32 [2]`` one (``jax.random.PRNGKey``), concrete or traced."""
     shape, dtype = getattr(key, "shape", None), getattr(key, "dtype", None)
-    if shape is None or dtype is None or isinstance(key, str | bytes):
+    if shape is None or dtype is None:
         return False
     if jax.dtypes.issubdtype(dtype, jax.dtypes.prng_key):
         return tuple(shape) == ()

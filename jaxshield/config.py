@@ -364,7 +364,8 @@ def _check_unsafe(u, d: int) -> None:
                 s.check(d)
             except ValueError as e:
                 _fail("unsafe", s, str(e))
-        if s is None or isinstance(s, (NonFinite, Predicate)):
+            continue
+        if s is None or isinstance(s, NonFinite):
             continue
         if not isinstance(s, Boxes):
             _fail("unsafe", s, "must be None, Boxes, NonFinite, Predicate or a union of them")

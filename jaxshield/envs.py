@@ -138,9 +138,10 @@ def shared_and_per_action(env, params, state):
     avals = tuple(jax.ShapeDtypeStruct(jnp.shape(x), jnp.result_type(x),
                                        weak_type=jax.typeof(x).weak_type) for x in leaves)
     try:
-        return _step_in_two(env, params, tree, avals)
+        hash(params)
     except TypeError:  # unhashable params (arrays): the split made afresh
         return _step_in_two.__wrapped__(env, params, tree, avals)
+    return _step_in_two(env, params, tree, avals)
 
 
 @functools.cache

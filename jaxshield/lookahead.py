@@ -461,9 +461,9 @@ def leaf_actions(num_actions: int, depth: int) -> jax.Array:
     """``int [A**depth, depth]``: the action sequence of every leaf path (for plots);
     ``[1, 0]`` at depth 0, the root's empty path."""
     num_actions, depth = static_int("num_actions", num_actions, 1), static_int("depth", depth, 0)
-    idx = jnp.arange(num_actions**depth)
     if depth == 0:
-        return jnp.zeros((1, 0), idx.dtype)
+        return jnp.zeros((1, 0), jnp.int32)
+    idx = jnp.arange(num_actions**depth)
     return jnp.stack([(idx // num_actions**j) % num_actions for j in range(depth)], axis=-1)
 
 
