@@ -274,6 +274,10 @@ def union(*sets: UnsafeSet | None) -> UnsafeSet:
         dims = {b.obs_dim for b in boxes}
         if len(dims) > 1:
             raise ValueError(f"union: box sets have different obs_dim {sorted(dims)}")
+        batches = {tuple(b.low.shape[:-2]) for b in boxes}
+        if len(batches) > 1:
+            raise ValueError("union: box sets have different leading (batch) axes "
+                             f"{sorted(batches)}; allowed: the same for every set")
         merged.append(
             Boxes(
                 low=jnp.concatenate([b.low for b in boxes], axis=-2),

@@ -110,7 +110,6 @@ def epsilon_greedy(key: jax.Array, q: jax.Array, allowed: jax.Array, epsilon) ->
     return choose(exploration(key, q.shape[0], epsilon), q, allowed)
 
 
-@functools.partial(jax.jit, static_argnames="mode")
 def decide(
     mode: str,
     key: jax.Array,
@@ -120,7 +119,8 @@ def decide(
     epsilon,
     can_backtrack: jax.Array,
 ) -> Decision:
-    """One shield decision (module doc). ``mode`` is static.
+    """One shield decision (module doc). ``mode`` is static (checked before it is hashed
+    as the jitted decision's static argument).
 
     Args:
       mode: one of :data:`SHIELD_MODES`.
@@ -132,8 +132,14 @@ def decide(
       can_backtrack: the history holds at least ``thresh`` states and the episode's
         backtrack budget is not spent.
     """
-    if mode not in SHIELD_MODES:
+    if not isinstance(mode, str) or mode not in SHIELD_MODES:
         raise ValueError(f"shield mode {mode!r} unknown; allowed: {', '.join(SHIELD_MODES)}")
+    return _decide(mode, key, q, admissible, banned, epsilon, can_backtrack)
+
+
+@functools.partial(jax.jit, static_argnames="mode")
+def _decide(mode, key, q, admissible, banned, epsilon, can_backtrack) -> Decision:
+    """:func:`decide`, its ``mode`` checked."""
     _check_vectors(q=q, admissible=admissible, banned=banned)
     draw = exploration(key, q.shape[0], epsilon)  # one draw for both choices
     free = choose(draw, q, jnp.ones_like(admissible, bool))

@@ -474,6 +474,12 @@ TABLE: list[Bad] = [
     api("decide: a list for the mask", lambda tmp: js.decide(
         "backtrack", KEY, jnp.zeros(2), [True, False], jnp.zeros(2, bool), 0.1,
         jnp.ones((), bool)), ValueError, "admissible of shape"),
+    api("decide: a list for the mode", lambda tmp: js.decide(
+        ["mask"], KEY, jnp.zeros(2), jnp.ones(2, bool), jnp.zeros(2, bool), 0.1,
+        jnp.ones((), bool)), ValueError, "shield mode ['mask'] unknown"),
+    api("union: box sets batched and not", lambda tmp: js.union(
+        js.Boxes.empty(4), js.Boxes(low=jnp.zeros((3, 1, 4)), high=jnp.ones((3, 1, 4)))),
+        ValueError, "leading (batch) axes"),
     api("make_train: a seed for a key", lambda tmp: js.make_train(CFG)(0), ValueError,
         "one PRNG key"),
     api("estimate: decisions done below 0", lambda tmp: js.results.estimate(CFG, 1, done=-100),
