@@ -17,8 +17,9 @@ touch the README themselves.
 
 Only the default reproduction goes into the README: if the ``--paper`` folder's
 ``config.json`` holds settings other than the reproduction's defaults (a ``--quick``
-run, other ``--seeds`` or ``--steps``), or says the run did not finish (its
-``summary.md`` is then another run's), nothing is written and the exit status is 2,
+run, other ``--seeds`` or ``--steps``), or says the run did not finish, or its
+``summary.md`` does not quote the run's time that ``config.json`` records (the summary
+is then another run's), nothing is written and the exit status is 2,
 with one line saying why; the same for a ``--bench`` report whose JSON twin beside it
 says it is a ``--quick`` bench's. A folder without ``config.json``, or a report
 without its twin, cannot be checked; that is said, and its summary is used.
@@ -59,12 +60,13 @@ def read(path: str) -> str | None:
         return f.read()
 
 
-def check_default_run(folder: str) -> str | None:
+def check_default_run(folder: str, summary: str) -> str | None:
     """Why the reproduction in ``folder`` must not go into the README (``None``: it may).
 
     Raises:
       UsageError: ``config.json`` holds other settings than the defaults, says the run
-        did not finish, or cannot be read (one line).
+        did not finish, or cannot be read, or ``summary`` (its ``summary.md``) does not
+        quote the run's time that ``config.json`` records (one line).
     """
     path = os.path.join(folder, "config.json")
     if not os.path.exists(path):
@@ -91,6 +93,16 @@ def check_default_run(folder: str) -> str | None:
         raise UsageError(f"update_readme: error: the reproduction in {folder} did not finish "
                          f"({path} has no wall_s), so its summary.md is another run's: run "
                          "'bash run.sh reproduce' to its end first")
+    # The summary is written after that record and quotes its time: one written before
+    # it (a run stopped between the two writes) is another run's.
+    if not isinstance(record["wall_s"], int | float):
+        raise UsageError(f"update_readme: error: {path!r} records wall_s="
+                         f"{record['wall_s']!r}, not a number of seconds")
+    took = f"all the cases took {record['wall_s']:.0f} s"
+    if took not in summary:
+        raise UsageError(f"update_readme: error: {folder}/summary.md does not say '{took}' "
+                         f"as {path} does, so it is another run's: run 'bash run.sh "
+                         "reproduce' to its end first")
     return None
 
 
@@ -129,7 +141,7 @@ def main(argv: list[str] | None = None) -> int:
             raise UsageError(f"update_readme: error: no README at {args.readme!r}")
         summary = read(os.path.join(args.paper, "summary.md"))
         bench = read(args.bench)
-        unchecked = [None if summary is None else check_default_run(args.paper),
+        unchecked = [None if summary is None else check_default_run(args.paper, summary),
                      None if bench is None else check_full_bench(args.bench)]
     except UsageError as e:
         sys.stderr.write(f"{e}\n")

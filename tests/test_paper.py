@@ -341,8 +341,13 @@ def test_the_readme_takes_only_the_default_run(tmp_path, capsys):
     assert err.count("\n") == 1 and "did not finish" in err
     assert (tmp_path / "README.md").read_text() == before
     (folder / "config.json").write_text(json.dumps({**default, "wall_s": 1.0}))  # its end
+    assert update_readme.main(argv) == 2  # but the summary is not the one written after it
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "all the cases took 1 s" in err
+    assert (tmp_path / "README.md").read_text() == before
+    (folder / "summary.md").write_text("# Heading\n\nThe new summary; all the cases took 1 s.\n")
     assert update_readme.main(argv) == 0
-    assert "The new summary." in (tmp_path / "README.md").read_text()
+    assert "The new summary; all the cases took 1 s." in (tmp_path / "README.md").read_text()
 
 
 # --------------------------------------------------------------------------- arguments
