@@ -79,10 +79,14 @@ def _time(fn, args, repeats):
 
 def main(argv=None) -> int:
     ap = Parser(prog="bench_learner", description=__doc__.split("\n\n")[0])
-    ap.add_argument("--seeds", type=positive_int, nargs="+", default=[1, 8, 32])
-    ap.add_argument("--calls", type=positive_int, default=64)
-    ap.add_argument("--repeats", type=positive_int, default=5)
-    ap.add_argument("--capacity", type=positive_int, default=100_000)
+    ap.add_argument("--seeds", type=positive_int, nargs="+", default=[1, 8, 32],
+                    help="seed counts, each run side by side under vmap")
+    ap.add_argument("--calls", type=positive_int, default=64,
+                    help="learning calls per seed in one timed scan")
+    ap.add_argument("--repeats", type=positive_int, default=5,
+                    help="timed runs, the best reported")
+    ap.add_argument("--capacity", type=positive_int, default=100_000,
+                    help="the replay's size, full, drawn from")
     try:
         a = ap.parse_args(argv)
     except UsageError as e:  # one line, exit status 2

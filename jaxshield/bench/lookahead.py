@@ -365,9 +365,12 @@ def scan_markdown(rows: list[dict]) -> str:
 
 def _parse(argv):
     ap = Parser(prog="bench_lookahead", description=__doc__.split("\n\n")[0])
-    ap.add_argument("--depths", type=positive_int, nargs="+", default=[4, 6, 8, 10, 12, 14])
-    ap.add_argument("--repeats", type=positive_int, default=30)
-    ap.add_argument("--out", type=path, default="results/bench_lookahead.json")
+    ap.add_argument("--depths", type=positive_int, nargs="+", default=[4, 6, 8, 10, 12, 14],
+                    help="look-ahead depths")
+    ap.add_argument("--repeats", type=positive_int, default=30,
+                    help="timed repeats of every pair")
+    ap.add_argument("--out", type=path, default="results/bench_lookahead.json",
+                    help="the report (JSON)")
     ap.add_argument("--force", action="store_true",
                     help="replace --out even if it is not a look-ahead benchmark")
     return ap.parse_args(argv)

@@ -632,13 +632,18 @@ def training_report(presets=("paper", "tuned"), seeds=(1, 8, 32), steps: int = 1
 
 def _parse(argv):
     p = Parser(prog="bench_train", description=__doc__.split("\n\n")[0])
-    p.add_argument("--seeds", type=positive_int, nargs="+", default=[1, 8, 32])
+    p.add_argument("--seeds", type=positive_int, nargs="+", default=[1, 8, 32],
+                   help="seed counts, each run side by side under vmap")
     p.add_argument("--steps", type=positive_int, default=1000,
                    help="decisions per timed chunk")
-    p.add_argument("--depths", type=nonnegative_int, nargs="+", default=[4, 8, 10])
-    p.add_argument("--presets", nargs="+", choices=PRESETS, default=["paper", "tuned"])
-    p.add_argument("--repeats", type=positive_int, default=3)
-    p.add_argument("--out", type=path, default="results/bench_train.json")
+    p.add_argument("--depths", type=nonnegative_int, nargs="+", default=[4, 8, 10],
+                   help="look-ahead depths of the shielded runs")
+    p.add_argument("--presets", nargs="+", choices=PRESETS, default=["paper", "tuned"],
+                   help="learner presets")
+    p.add_argument("--repeats", type=positive_int, default=3,
+                   help="timed rounds of every variant")
+    p.add_argument("--out", type=path, default="results/bench_train.json",
+                   help="the report (JSON)")
     p.add_argument("--force", action="store_true",
                    help="replace --out even if it is not a training benchmark")
     return p.parse_args(argv)
