@@ -170,6 +170,86 @@ def test_backtrack_really_backtracks(region_runs):
     assert (undone[done & (b > 0)] > 0).any()
 
 
+# A short history and a budget of one backtrack an episode, so that dead ends meet both
+# rules often: a backtrack needs at least ``thresh`` visits in the history, and at most
+# ``max_backtracks`` happen in an episode (then a dead end resets it).
+BUDGET = BACK1.replace(thresh=3, memory=4, max_backtracks=1)
+
+
+def test_backtracks_keep_the_threshold_and_the_budget():
+    """Every dead end's way out, replayed from the per-decision outputs alone: before an
+    episode's first backtrack its history holds its real steps so far (at most
+    ``memory``), so that dead end backtracks iff they are at least ``thresh``; once
+    ``max_backtracks`` backtracks have happened in the episode, a dead end resets it."""
+    res, steps = jaxshield.run(BUDGET, seeds=SEEDS_MANY, progress=False, keep_steps=True)
+    assert res.violations.sum() == 0
+    first = at_thresh = spent = 0
+    for s in range(SEEDS_MANY):
+        real = backs = 0
+        for t in range(BUDGET.total_steps):
+            if steps["dead_end"][s, t]:
+                assert steps["backtrack"][s, t] != steps["reset"][s, t], (s, t)
+                if backs == 0:
+                    size = min(real, BUDGET.memory)
+                    assert steps["backtrack"][s, t] == (size >= BUDGET.thresh), (s, t, size)
+                    first += 1
+                    at_thresh += size == BUDGET.thresh
+                if backs == BUDGET.max_backtracks:
+                    assert steps["reset"][s, t], (s, t)
+                    spent += 1
+            backs += int(steps["backtrack"][s, t])
+            assert backs <= BUDGET.max_backtracks, (s, t)
+            real += int(steps["action"][s, t] >= 0)
+            if steps["done"][s, t]:
+                real = backs = 0
+    # The rules were met at their edges: dead ends with exactly thresh visits, and with
+    # the budget spent.
+    assert first > 50 and at_thresh > 5 and spent > 50, (first, at_thresh, spent)
+
+
+def test_a_backtrack_returns_to_a_visit_and_bans_its_action():
+    """The history replayed on the host, one decision at a time (seeds side by side):
+    each real step pushes the state it left with the action taken and the bans it had
+    (at most ``memory`` kept), an episode's end empties it. A backtrack must land on
+    the state of a visit at least ``thresh`` from the top, drop it and every later
+    visit, and ban at that state what was banned there then plus the action taken."""
+    init, advance = make_parts(BUDGET)
+
+    def where(r):  # the state and its bans
+        return jax.tree.leaves(r.env_state), r.banned
+
+    def decide(r, _):  # one decision, and where it leads
+        r, m = advance(r, 1)
+        return r, (jax.tree.map(lambda x: x[0], m), where(r))
+
+    @jax.jit
+    def recorded(key):
+        r = init(key)
+        return where(r), jax.lax.scan(decide, r, length=BUDGET.total_steps)[1]
+
+    start, (m, (states, bans)) = jax.device_get(jax.vmap(recorded)(seed_keys(np.arange(16))))
+    backs = 0
+    for s in range(16):
+        history, state, banned = [], [x[s] for x in start[0]], start[1][s]
+        for t in range(BUDGET.total_steps):
+            state_after, banned_after = [x[s, t] for x in states], bans[s, t]
+            if m.action[s, t] >= 0:
+                history = (history + [(state, m.action[s, t], banned)])[-BUDGET.memory:]
+            if m.done[s, t]:
+                history = []
+            elif m.backtrack[s, t]:
+                backs += 1
+                ages = [age for age, (visited, _, _) in enumerate(reversed(history), 1)
+                        if all(np.array_equal(x, y) for x, y in zip(visited, state_after,
+                                                                    strict=True))]
+                assert ages and ages[0] >= BUDGET.thresh, (s, t, ages)
+                _, action, then = history[-ages[0]]
+                np.testing.assert_array_equal(banned_after, then | (np.arange(2) == action))
+                history = history[:-ages[0]]
+            state, banned = state_after, banned_after
+    assert backs > 50, backs
+
+
 def test_chunked_run_equals_one_scan(region_runs):
     res, steps = region_runs["backtrack"]  # one chunk of total_steps
     res_c, steps_c = jaxshield.run(BACK1, seeds=SEEDS_MANY, chunk_steps=500, progress=False,
