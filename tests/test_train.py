@@ -126,6 +126,17 @@ def test_shield_never_violates(region_runs, mode):
     assert (res.dead_ends == res.backtracks + res.resets).all()  # every dead end handled
 
 
+@pytest.mark.parametrize("mode", ["reset", "mask", "backtrack"])
+def test_an_intervention_is_a_real_step_the_shield_changed(region_runs, mode):
+    """A dead end is not an intervention (no allowed action to change the choice to:
+    ``mask`` takes the agent's own, the others take no step), and an intervention
+    takes a real step."""
+    res, steps = region_runs[mode]
+    assert res.interventions.sum() > 0 and res.dead_ends.sum() > 0
+    assert not (steps["intervention"] & steps["dead_end"]).any()
+    assert (steps["action"][steps["intervention"]] >= 0).all()
+
+
 def test_unshielded_violates_in_most_seeds(unshielded):
     _, _, m, _ = unshielded
     per_seed = m.violation.sum(axis=1)
