@@ -544,6 +544,36 @@ def test_published_epsilon_decays_once_per_learning_call(published_run):
     assert (m.epsilon[:20] == 1.0).all()  # nothing decays before 20 transitions
 
 
+# The modern learner's schedules, short enough to see each turn: learning from the
+# 101st transition (decision 100) every 4th decision, the target copied every 50, ε
+# linear over 120.
+SCHEDULED = Config(preset="tuned", shield="none", invalid_regions=0, total_steps=300,
+                   learning_starts=101, train_every=4, target_every=50, eps_steps=120)
+
+
+def test_the_modern_learner_keeps_its_schedules():
+    cfg = SCHEDULED
+    init, advance = make_parts(cfg)
+    chunk = jax.jit(advance, static_argnums=1)
+    r0 = init(jax.random.key(0))
+    r150, m150 = chunk(r0, 150)
+    r153, m153 = chunk(r150, 3)
+    _, m_rest = chunk(r153, cfg.total_steps - 153)
+    m = jax.tree.map(lambda *xs: np.concatenate(xs), *_host((m150, m153, m_rest)))
+    t = np.arange(cfg.total_steps)
+    # Unshielded, decision t pushes the replay's (t + 1)-th transition, then may learn.
+    due = (t + 1 >= 101) & (t % 4 == 0)
+    assert (m.loss[due] > 0).all() and (m.loss[~due] == 0).all()
+    frac = np.minimum(t.astype(np.float32) / np.float32(120), np.float32(1))
+    np.testing.assert_allclose(m.epsilon, 1 + frac * np.float32(0.01 - 1), rtol=1e-6, atol=1e-7)
+    assert (m.epsilon[120:] == m.epsilon[120]).all()  # and stays at its end
+    # The target is copied after decisions 49, 99, 149, …: after 150 decisions it is
+    # the network; three decisions later the network learned (at 152), the target not.
+    assert _tree_equal(r150.target_params, r150.params)
+    assert not _tree_equal(r153.params, r150.params)
+    assert _tree_equal(r153.target_params, r150.params)
+
+
 def test_a_lone_seed_of_the_published_learner_trains_as_it_does_beside_others():
     """One seed alone in its batch (its Adam update then computed once, unbatched:
     ``jaxshield.dqn.update_rounds_alike``) gives its row of a batch of three, every
