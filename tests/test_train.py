@@ -519,7 +519,8 @@ PUBLISHED = Config(preset="paper", shield="none", invalid_regions=0, total_steps
 
 @pytest.fixture(scope="module")
 def published_run():
-    runner, m = jax.jit(make_train(PUBLISHED))(jax.random.key(3))
+    # A seed whose first episode outlasts the 20th decision, where learning starts.
+    runner, m = jax.jit(make_train(PUBLISHED))(jax.random.key(4))
     return _host(runner), _host(m)
 
 
@@ -530,6 +531,8 @@ def test_published_learner_never_learns_on_an_episode_end_nor_before_20(publishe
     # it holds t + 1 transitions; a learning call needs 20 and an episode still going.
     due = (t + 1 >= 20) & ~m.done
     assert m.done.sum() >= 5  # several episodes ended inside the run
+    assert not m.done[:20].any()  # so the first call is at decision 19, the 20th transition
+    assert m.loss[19] > 0 and (m.loss[:19] == 0).all()
     assert int(runner.updates) == due.sum()
     assert (m.loss[~due] == 0).all() and (m.loss[due] > 0).all()
 
