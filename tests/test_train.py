@@ -187,13 +187,38 @@ def test_backtrack_really_backtracks(region_runs):
 BUDGET = BACK1.replace(thresh=3, memory=4, max_backtracks=1)
 
 
-def test_backtracks_keep_the_threshold_and_the_budget():
+@pytest.fixture(scope="module")
+def budget_run():
+    """``BUDGET`` over ``SEEDS_MANY`` seeds, one decision per scan step, recording where
+    each decision leads: ``(start, metrics [S, T], states [S, T] leaves, bans [S, T, A])``,
+    ``start`` the first state's leaves and bans."""
+    init, advance = make_parts(BUDGET)
+
+    def where(r):  # the state and its bans
+        return jax.tree.leaves(r.env_state), r.banned
+
+    def step(r, _):  # one decision, and where it leads
+        r, m = advance(r, 1)
+        return r, (jax.tree.map(lambda x: x[0], m), where(r))
+
+    @jax.jit
+    def recorded(key):
+        r = init(key)
+        return where(r), jax.lax.scan(step, r, length=BUDGET.total_steps)[1]
+
+    start, (m, (states, bans)) = jax.device_get(
+        jax.vmap(recorded)(seed_keys(np.arange(SEEDS_MANY))))
+    return start, m, states, bans
+
+
+def test_backtracks_keep_the_threshold_and_the_budget(budget_run):
     """Every dead end's way out, replayed from the per-decision outputs alone: before an
     episode's first backtrack its history holds its real steps so far (at most
     ``memory``), so that dead end backtracks iff they are at least ``thresh``; once
     ``max_backtracks`` backtracks have happened in the episode, a dead end resets it."""
-    res, steps = jaxshield.run(BUDGET, seeds=SEEDS_MANY, progress=False, keep_steps=True)
-    assert res.violations.sum() == 0
+    _, m, _, _ = budget_run
+    steps = _steps_dict(m)
+    assert steps["violation"].sum() == 0
     first = at_thresh = spent = 0
     for s in range(SEEDS_MANY):
         real = backs = 0
@@ -218,29 +243,15 @@ def test_backtracks_keep_the_threshold_and_the_budget():
     assert first > 50 and at_thresh > 5 and spent > 50, (first, at_thresh, spent)
 
 
-def test_a_backtrack_returns_to_a_visit_and_bans_its_action():
-    """The history replayed on the host, one decision at a time (seeds side by side):
-    each real step pushes the state it left with the action taken and the bans it had
-    (at most ``memory`` kept), an episode's end empties it. A backtrack must land on
-    the state of a visit at least ``thresh`` from the top, drop it and every later
-    visit, and ban at that state what was banned there then plus the action taken."""
-    init, advance = make_parts(BUDGET)
-
-    def where(r):  # the state and its bans
-        return jax.tree.leaves(r.env_state), r.banned
-
-    def decide(r, _):  # one decision, and where it leads
-        r, m = advance(r, 1)
-        return r, (jax.tree.map(lambda x: x[0], m), where(r))
-
-    @jax.jit
-    def recorded(key):
-        r = init(key)
-        return where(r), jax.lax.scan(decide, r, length=BUDGET.total_steps)[1]
-
-    start, (m, (states, bans)) = jax.device_get(jax.vmap(recorded)(seed_keys(np.arange(16))))
+def test_a_backtrack_returns_to_a_visit_and_bans_its_action(budget_run):
+    """The history replayed on the host, one decision after the other: each real step
+    pushes the state it left with the action taken and the bans it had (at most
+    ``memory`` kept), an episode's end empties it. A backtrack must land on the state of
+    a visit at least ``thresh`` from the top, drop it and every later visit, and ban at
+    that state what was banned there then plus the action taken."""
+    start, m, states, bans = budget_run
     backs = 0
-    for s in range(16):
+    for s in range(SEEDS_MANY):
         history, state, banned = [], [x[s] for x in start[0]], start[1][s]
         for t in range(BUDGET.total_steps):
             state_after, banned_after = [x[s, t] for x in states], bans[s, t]
