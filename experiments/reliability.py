@@ -297,7 +297,8 @@ def main(argv: list[str] | None = None) -> int:
     """The checks the command line asks for; exit status 0, 2 (a mistake, before
     anything runs), 1 (a check failed) or 130 (interrupted), each error in one line.
 
-    The report is written after each check, so a later failure loses none. A run with
+    The checks done are written as each ends (:func:`_measure`), so a later failure
+    loses none, and the report before stays whole until all are done. A run with
     other settings than :data:`DEFAULT` asked to write the committed record writes
     ``results/quick/reliability/`` instead; ``--only`` adds its check to a report of the
     same settings and refuses one of others (a report without settings has the defaults).
@@ -333,14 +334,21 @@ def main(argv: list[str] | None = None) -> int:
     try:
         _measure(report, args, settings, out)
     except KeyboardInterrupt:
-        sys.stderr.write(f"reliability: interrupted; the checks done are in {out}/\n")
+        sys.stderr.write(f"reliability: interrupted; {_kept(out)}\n")
         return INTERRUPTED
     except Exception as e:  # noqa: BLE001 - one line; the checks done are written
-        sys.stderr.write(f"reliability: error: {type(e).__name__}: {e}; the checks done are "
-                         f"in {out}/\n")
+        sys.stderr.write(f"reliability: error: {type(e).__name__}: {e}; {_kept(out)}\n")
         return 1
     print(_markdown(report))
     return 0
+
+
+def _kept(out: str) -> str:
+    """Where an interrupted or failed run's checks are, in words."""
+    if os.path.exists(unfinished(out)):
+        return (f"the checks done are in {unfinished(out)}, the report before in {out}/ "
+                "is as it was")
+    return f"the report in {out}/ is as it was"
 
 
 def _earlier_report(saved: str, settings: dict, only: str | None) -> dict:
@@ -363,8 +371,16 @@ def _earlier_report(saved: str, settings: dict, only: str | None) -> dict:
     return {**report, "settings": settings}
 
 
+def unfinished(out: str) -> str:
+    """Where a run of several checks keeps the ones done until all are (:func:`_measure`)."""
+    return os.path.join(out, "reliability.unfinished.json")
+
+
 def _measure(report: dict, args, settings: dict, out: str) -> None:
-    """Run the checks asked for into ``report``, writing it after each one."""
+    """Run the checks asked for into ``report``. With several, each one done is written
+    to :func:`unfinished`, and ``reliability.json`` and ``summary.md`` only once all are:
+    an interrupted or failed run leaves the report before it whole, and the checks it
+    did beside it."""
     quick = settings["quick"]
     cache = tempfile.mkdtemp(prefix="jaxshield-xla-cache-")  # compile once for all runs
     jax.config.update("jax_compilation_cache_dir", cache)
@@ -390,8 +406,12 @@ def _measure(report: dict, args, settings: dict, out: str) -> None:
                 report["corruption"] = corruption(200 if quick else None)
             report[f"{check}_seconds"] = time.perf_counter() - t0
             print(f"{check}: {report[f'{check}_seconds']:.0f} s", flush=True)
-            write_json(os.path.join(out, "reliability.json"), report, indent=1)
-            write_atomic(os.path.join(out, "summary.md"), _markdown(report))
+            if check != todo[-1]:  # the report before stays whole until all are done
+                write_json(unfinished(out), report, indent=1)
+        write_json(os.path.join(out, "reliability.json"), report, indent=1)
+        write_atomic(os.path.join(out, "summary.md"), _markdown(report))
+        if os.path.exists(unfinished(out)):
+            os.remove(unfinished(out))
     finally:
         shutil.rmtree(cache, ignore_errors=True)
 

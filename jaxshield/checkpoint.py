@@ -26,7 +26,14 @@ from typing import Any
 import jax
 import numpy as np
 
-from jaxshield.files import UnreadableFile, folder_of, holds_results, read_npz, write_atomic
+from jaxshield.files import (
+    UnreadableFile,
+    folder_of,
+    holds_results,
+    read_npz,
+    write_atomic,
+    written_by_us,
+)
 
 
 def is_key(x: Any) -> bool:
@@ -161,14 +168,31 @@ def read_saved(path: str, identity: dict, template, total: int, n_real: int,
     return Saved(path, done, leaves, {k: steps[k] for k in fields})
 
 
-def check_path(path: str) -> None:
-    """A checkpoint path must not be a folder or hold a finished run's results (the run
-    would overwrite and then remove them), and its folder must take new files."""
+def check_path(path: str, resume: bool = False, restart: bool = False) -> None:
+    """A checkpoint path must name a file, not a folder, must not hold a finished
+    run's results (the run would overwrite and then remove them), and its folder must
+    take new files. A file already there is refused unless the run is to continue it
+    (``resume``) or replace it (``restart``): a run writes its checkpoint over it and
+    removes it at the end, so a user's file or an interrupted run's checkpoint would be
+    lost. ``resume`` still refuses a file jaxshield did not write (it cannot be
+    continued)."""
+    if not path.strip() or os.path.basename(path) in ("", os.curdir, os.pardir):
+        raise ValueError(f"checkpoint={path!r} is invalid: it names no file; give a file "
+                         "path such as run.ckpt.npz")
     if os.path.isdir(path):
         raise ValueError(f"checkpoint={path!r} is invalid: it is a folder; give a file path")
     if os.path.isfile(path) and holds_results(path):
         raise ValueError(f"checkpoint={path!r} is invalid: it holds the results of a "
                          "finished run, which the run would overwrite; give another path")
+    if os.path.lexists(path) and not restart:
+        if not written_by_us(path):
+            raise ValueError(f"checkpoint={path!r} is invalid: a file jaxshield did not "
+                             "write is there, which the run would overwrite and then remove; "
+                             "give another path, or restart=True to replace it")
+        if not resume:
+            raise ValueError(f"checkpoint={path!r} is invalid: it holds an interrupted "
+                             "run's checkpoint, which the run would overwrite; pass "
+                             "resume=True to continue it or restart=True to start over")
     folder = folder_of(path)
     try:
         os.makedirs(folder, exist_ok=True)

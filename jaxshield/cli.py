@@ -265,7 +265,8 @@ def cmd_train(args) -> int:
     _say(args, note)
     _say(args, cost)
     res = run(cfg, args.seeds, chunk_steps=args.chunk, progress=not args.quiet,
-              checkpoint=ckpt, resume=args.resume, devices=devices, keep_checkpoint=True)
+              checkpoint=ckpt, resume=args.resume, devices=devices, keep_checkpoint=True,
+              restart=args.force and not args.resume)
     if res.num_seeds and save_then_drop(res, out, ckpt) != out:
         return 1
     print(_summary_line(os.path.basename(out), res))
@@ -402,7 +403,7 @@ def cmd_sweep(args) -> int:
             point = os.path.join(out, f"{name}.ckpt.npz")
             res = run(cfg, args.seeds, chunk_steps=args.chunk, progress=not args.quiet,
                       label=name, checkpoint=point, resume=args.resume, devices=devices,
-                      keep_checkpoint=True)
+                      keep_checkpoint=True, restart=args.recompute and not args.resume)
             print(_summary_line(name, res))
             path = os.path.join(out, f"{name}.npz")
             if save_then_drop(res, path, point) != path:

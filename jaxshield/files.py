@@ -40,11 +40,14 @@ def write_atomic(path: str | os.PathLike, content: Content) -> None:
     """Write ``content`` to ``path`` atomically (module doc).
 
     Args:
-      path: the destination; its folder is created if needed.
+      path: the destination; its folder is created if needed. A symbolic link is
+        written through: the file it points to is replaced, the link kept.
       content: text (written as UTF-8), bytes, or a function that writes to the binary
         file object it is given (e.g. ``lambda f: np.savez(f, **arrays)``).
     """
     path = os.fspath(path)
+    if os.path.islink(path):  # the user's link stays; its target gets the content
+        path = os.path.realpath(path)
     folder = folder_of(path)
     os.makedirs(folder, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=folder, prefix=f".{os.path.basename(path)}.",

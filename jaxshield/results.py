@@ -95,7 +95,23 @@ class Results:
         return int(self.seeds.shape[0])
 
     def save(self, path: str | os.PathLike) -> None:
-        """Write an ``.npz`` atomically (a temporary file, then a rename)."""
+        """Write an ``.npz`` atomically (a temporary file, then a rename).
+
+        Raises:
+          ValueError: ``path`` is not a path, names no file (empty, a folder's name
+            ending in a separator) or is an existing folder, in one line.
+        """
+        try:
+            path = os.fspath(path)
+        except TypeError:
+            raise ValueError(f"path={path!r} is invalid: give a file path (str or "
+                             "os.PathLike)") from None
+        if not path.strip() or os.path.basename(path) in ("", os.curdir, os.pardir):
+            raise ValueError(f"path={path!r} is invalid: it names no file; give a file path "
+                             "such as run.npz")
+        if os.path.isdir(path):
+            raise ValueError(f"path={path!r} is invalid: it is a folder; give a file path "
+                             "such as run.npz")
         arrays = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)
                   if isinstance(getattr(self, f.name), np.ndarray)}
         scalars = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)
@@ -302,6 +318,7 @@ def run(
     resume: bool = False,
     devices: Sequence[jax.Device] | None = None,
     keep_checkpoint: bool = False,
+    restart: bool = False,
 ) -> Results:
     """Train ``cfg`` for every seed at once and gather the results on the host.
 
@@ -334,6 +351,9 @@ def run(
       resume: continue from ``checkpoint`` if it exists (it must belong to the same
         config and seeds, on any number of devices); the result equals an
         uninterrupted run exactly.
+      restart: start over, writing over a file already at ``checkpoint``. Without
+        ``resume`` or ``restart`` a file there is refused (an interrupted run's
+        checkpoint, or a user's file, would be overwritten and then removed).
       devices: devices to lay the seeds over (default: all). With several processes
         (``jax.distributed``), each returns the results of the seeds on its devices.
       keep_checkpoint: write a checkpoint after the last chunk too, and leave it when
@@ -344,7 +364,8 @@ def run(
         raise NotAConfig(f"cfg={cfg!r} is invalid: run takes a jaxshield.Config "
                          f"(got {type(cfg).__name__})")
     for name, flag in (("progress", progress), ("keep_steps", keep_steps),
-                       ("resume", resume), ("keep_checkpoint", keep_checkpoint)):
+                       ("resume", resume), ("keep_checkpoint", keep_checkpoint),
+                       ("restart", restart)):
         if not isinstance(flag, bool | np.bool_):
             raise ValueError(f"{name}={flag!r} is invalid: must be True or False")
     seed_arr = resolve_seeds(seeds)
@@ -356,8 +377,11 @@ def run(
     if resume and path is None:
         raise ValueError("resume=True is invalid without checkpoint=PATH: there is nothing "
                          "to resume from")
+    if resume and restart:
+        raise ValueError("resume=True and restart=True are invalid together: continue the "
+                         "checkpoint or start over, not both")
     if path is not None:
-        ckpt.check_path(path)
+        ckpt.check_path(path, resume, restart)
     lay = placement.layout(seed_arr, devices)
     if any(d.platform == "cpu" for d, _ in lay.blocks) and rounding.contracts_multiply_add():
         warnings.warn("this process's CPU backend fuses multiplies and adds (it started "

@@ -95,9 +95,11 @@ def test_readme_quotes_the_measured_figures():
 def test_a_run_writes_where_its_settings_belong_and_keeps_each_check_it_made(
         tmp_path, monkeypatch, capsys):
     """Other settings than the defaults asked to write the committed record write
-    ``results/quick/reliability``; the report is written after each check, so a failing
-    check loses none before it; ``--only`` adds to a report of its own settings only; a
-    mistake is one line, exit status 2, before anything runs (the checks are stand-ins)."""
+    ``results/quick/reliability``; the checks done are written as each ends, beside the
+    report before, which stays whole until all are done (a failing check loses none
+    before it, and none of the earlier run's); ``--only`` adds to a report of its own
+    settings only; a mistake is one line, exit status 2, before anything runs (the
+    checks are stand-ins)."""
     monkeypatch.chdir(tmp_path)
     monkeypatch.setattr(rel, "bad_inputs", lambda: "all refused")
     monkeypatch.setattr(rel.jax.config, "update", lambda *args: None)  # this process's cache
@@ -106,13 +108,29 @@ def test_a_run_writes_where_its_settings_belong_and_keeps_each_check_it_made(
         raise OSError(28, "No space left on device")
 
     monkeypatch.setattr(rel, "zero_violations", no_space)
-    assert rel.main(["--quick"]) == 1
     quick = tmp_path / "results" / "quick" / "reliability"
-    saved = json.loads((quick / "reliability.json").read_text())
+    quick.mkdir(parents=True)
+    earlier = {"settings": {"quick": True}, "bad_inputs": "an earlier run's"}
+    (quick / "reliability.json").write_text(json.dumps(earlier))
+    assert rel.main(["--quick"]) == 1
+    saved = json.loads((quick / "reliability.unfinished.json").read_text())
     assert saved["bad_inputs"] == "all refused" and "violations" not in saved
     assert saved["settings"]["quick"] is True
-    assert "No space left" in capsys.readouterr().err
+    assert json.loads((quick / "reliability.json").read_text()) == earlier  # whole
+    err = capsys.readouterr().err
+    assert "No space left" in err and "reliability.unfinished.json" in err
     assert not (tmp_path / "results" / "reliability").exists()
+    monkeypatch.setattr(rel, "zero_violations", lambda *a, **k: [])
+    monkeypatch.setattr(rel, "kill_and_resume", lambda d: {"same": True})
+    monkeypatch.setattr(rel, "corruption", lambda n: {"wrong": 0})
+    monkeypatch.setattr(rel, "_markdown", lambda report: "summary")
+    assert rel.main(["--quick"]) == 0  # all done: the report replaced, nothing beside it
+    assert json.loads((quick / "reliability.json").read_text())["corruption"] == {"wrong": 0}
+    assert not (quick / "reliability.unfinished.json").exists()
+    monkeypatch.undo()
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.setattr(rel, "bad_inputs", lambda: "all refused")
+    monkeypatch.setattr(rel.jax.config, "update", lambda *args: None)
 
     assert rel.main(["--only", "bad-inputs"]) == 0  # the defaults: the record itself
     assert (tmp_path / "results" / "reliability" / "reliability.json").exists()

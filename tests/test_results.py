@@ -96,6 +96,22 @@ def test_a_failed_save_leaves_no_partial_file(two_seeds, tmp_path, monkeypatch):
     assert sorted(os.listdir(tmp_path)) == ["good.npz"]  # temporaries removed
 
 
+def test_a_save_through_a_link_writes_the_file_it_points_to(two_seeds, tmp_path):
+    """The user's symbolic link stays a link; the file it names gets the results (a
+    rename onto the link would have replaced the link and left its file as it was)."""
+    res, _ = two_seeds
+    store = tmp_path / "store"
+    store.mkdir()
+    (store / "run.npz").write_bytes(b"an older file")
+    link = tmp_path / "run.npz"
+    link.symlink_to(store / "run.npz")
+    res.save(link)
+    assert link.is_symlink() and os.readlink(link) == os.fspath(store / "run.npz")
+    _assert_results_equal(load(store / "run.npz"), res)
+    assert sorted(os.listdir(store)) == ["run.npz"] and sorted(os.listdir(tmp_path)) == [
+        "run.npz", "store"]
+
+
 def test_episodes_table_rows_agree_with_the_arrays(two_seeds):
     res, _ = two_seeds
     rows = res.episodes_table()

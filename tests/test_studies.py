@@ -112,7 +112,7 @@ def test_a_run_other_than_the_default_never_writes_the_record(name, tmp_path, mo
     written = []
     study = STUDIES[name]
     monkeypatch.setitem(STUDIES, name, dataclasses.replace(
-        study, run=lambda out, s: written.append(out) or {"text": ""}))
+        study, run=lambda out, s, force: written.append(out) or {"text": ""}))
     record = os.path.join("results", name)
     assert main(name, ["--quick"]) == 0
     assert main(name, ["--steps", "7"]) == 0
@@ -150,14 +150,78 @@ def test_a_failure_or_an_interrupt_during_a_study_ends_in_one_line(capsys, monke
                                                                    tmp_path):
     for error, status in ((OSError(28, "No space left on device"), 1),
                           (KeyboardInterrupt(), 130)):
-        def failing(out, s, error=error):
+        def failing(out, s, force, error=error):
             raise error
         monkeypatch.setitem(STUDIES, "compare_modes", dataclasses.replace(
             STUDIES["compare_modes"], run=failing))
         assert main("compare_modes", ["--quick", "--out", os.fspath(tmp_path)]) == status
         err = capsys.readouterr().err
-        assert err.count("\n") == 1 and f"in {tmp_path}/" in err, err
+        assert err.count("\n") == 1 and f"{tmp_path}/ is as it was" in err, err
+        assert f"in {cases.unfinished_folder(os.fspath(tmp_path))}/" in err, err
         assert status == 130 or "No space left" in err
+
+
+TWO_MODES = compare_modes.Settings(seeds=1, steps=200, modes=("none", "mask"))
+
+
+def test_an_interrupted_study_leaves_the_results_before_it_whole(monkeypatch, tmp_path):
+    """A study writes into a folder beside ``--out`` and moves its files in only when all
+    are written: interrupted after its first case, ``--out`` keeps the earlier run's
+    files byte for byte, and the first case's rows wait beside it; the next run that
+    finishes replaces both."""
+    out = os.fspath(tmp_path / "modes")
+    compare_modes.run(out, TWO_MODES, progress=False)
+    before = {n: (tmp_path / "modes" / n).read_bytes() for n in os.listdir(out)}
+    assert sorted(before) == ["compare_modes.png", "config.json", "episodes.csv",
+                              "seeds.csv", "summary.md"]
+    assert not os.path.exists(cases.unfinished_folder(out))
+    (tmp_path / "first.csv").write_bytes(before["seeds.csv"])
+    real, calls = cases.run, []
+
+    def interrupted_second(*args, **kw):
+        calls.append(args[0])
+        if len(calls) == 2:
+            raise KeyboardInterrupt
+        return real(*args, **kw)
+
+    monkeypatch.setattr(cases, "run", interrupted_second)
+    with pytest.raises(KeyboardInterrupt):
+        compare_modes.run(out, TWO_MODES, progress=False)
+    assert {n: (tmp_path / "modes" / n).read_bytes() for n in os.listdir(out)} == before
+    waiting = cases.unfinished_folder(out)
+    assert [r["mode"] for r in read_csv(os.path.join(waiting, "seeds.csv"))] == ["none"]
+    monkeypatch.setattr(cases, "run", real)
+    again = compare_modes.run(out, TWO_MODES, progress=False)
+    assert again["out"] == out and not os.path.exists(waiting)
+    timings = ("us_per_decision", "wall_time_s", "compile_time_s")
+    untimed = lambda rows: [{k: v for k, v in r.items() if k not in timings}  # noqa: E731
+                            for r in rows]
+    assert untimed(read_csv(os.path.join(out, "seeds.csv"))) == untimed(
+        read_csv(os.fspath(tmp_path / "first.csv")))
+
+
+def test_a_folder_of_another_study_or_other_settings_is_refused(capsys, tmp_path):
+    """A study's folder is replaced only by the same study with the same settings (or
+    ``--force``): another study's results, or this one's with other seeds, are refused
+    before anything runs, in one line naming what differs."""
+    timeline = STUDIES["backtrack_timeline"]
+    theirs, ours = os.fspath(tmp_path / "theirs"), os.fspath(tmp_path / "ours")
+    cases.write_config(theirs, timeline.quick, timeline.cases(timeline.quick))
+    q = STUDIES["compare_modes"].quick
+    cases.write_config(ours, q, compare_modes.cases(q))
+    with pytest.raises(ValueError, match="results of the backtrack_timeline study"):
+        compare_modes.run(theirs, q)
+    with pytest.raises(ValueError, match="seeds 3 there, 2 asked"):
+        compare_modes.run(ours, dataclasses.replace(q, seeds=2))
+    capsys.readouterr()
+    for out, why in ((theirs, "backtrack_timeline study"), (ours, "seeds 3 there, 2 asked")):
+        assert main("compare_modes", ["--quick", "--seeds", "2", "--out", out]) == 2
+        err = capsys.readouterr().err
+        assert err.count("\n") == 1 and why in err, err
+    assert sorted(os.listdir(ours)) == ["config.json"]  # nothing ran
+    cases.check_output_folder(ours, "compare_modes", q)  # the same settings: replaced
+    cases.check_output_folder(ours, "compare_modes", dataclasses.replace(q, seeds=2),
+                              force=True)
 
 
 def test_a_case_that_cannot_fit_its_seeds_is_refused_before_anything_runs(capsys):

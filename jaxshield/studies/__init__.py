@@ -3,7 +3,12 @@ that writes a folder of results.
 
 A study runs its configurations (*cases*) through :func:`jaxshield.run` on the same
 seeds, so a seed's random regions are the same in every case, and writes to its own
-folder, as each piece is ready (a later failure loses nothing already computed):
+folder, as each piece is ready (a later failure loses nothing already computed). The
+pieces go to a hidden folder beside the output folder and are moved into it once all
+are written, so a run that fails or is interrupted leaves the folder's earlier results
+whole (:func:`~jaxshield.studies.cases.writes_folder`). A folder that holds another
+study's results, or this study's of other settings, is refused before anything runs
+(``--force`` replaces the latter). A study writes:
 
 - tidy CSV: ``seeds.csv``, one row per (case, seed) with the per-seed totals (and, for
   CartPole, the environment steps lost to backtracks and resets, defined below), and

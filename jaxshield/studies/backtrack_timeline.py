@@ -29,8 +29,8 @@ from jaxshield.studies.cases import (
     PRESET,
     Case,
     base_config,
-    study_output,
     write_config,
+    writes_folder,
 )
 from jaxshield.studies.figures import plt
 from jaxshield.studies.tables import column, markdown, read_csv, write_csv
@@ -215,9 +215,9 @@ def timeline_rows(rec: dict, seed: int, i: int, a: int, b: int, events: list[dic
 # --------------------------------------------------------------------------- the study
 
 
+@writes_folder("backtrack_timeline", DEFAULT)
 def run(out: str, s: Settings = DEFAULT, progress: bool = True) -> dict:
     """One shielded episode, with each dead end, restored state and ban drawn."""
-    out = study_output("backtrack_timeline", out, s, DEFAULT, progress)
     cfg, seeds = timeline_case(s), list(range(s.seeds))
     env = spec(cfg.env_id)
     write_config(out, s, cases(s))

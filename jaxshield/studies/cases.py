@@ -28,10 +28,12 @@ before anything runs (:func:`check_output_folder`).
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import math
 import os
 import queue
+import shutil
 from collections.abc import Iterator, Sequence
 from concurrent.futures import ThreadPoolExecutor, as_completed
 
@@ -135,12 +137,38 @@ def is_study_folder(out: str) -> bool:
     study wrote: its settings and its cases)."""
     if not os.path.isdir(out) or not os.listdir(out):
         return not os.path.exists(out) or os.path.isdir(out)
+    return folder_record(out) is not None
+
+
+def folder_record(out: str) -> dict | None:
+    """The ``config.json`` a study wrote in ``out`` (None: none there, or not a study's)."""
     try:
         with open(os.path.join(out, "config.json")) as f:
             record = json.load(f)
     except (OSError, ValueError):
-        return False
-    return isinstance(record, dict) and {"settings", "cases"} <= set(record)
+        return None
+    ok = (isinstance(record, dict) and {"settings", "cases"} <= set(record)
+          and isinstance(record["settings"], dict))
+    return record if ok else None
+
+
+def study_named(settings: dict) -> str | None:
+    """The study whose settings have exactly the fields of ``settings`` (a
+    ``config.json``'s; each study's fields are its own). None: no study's."""
+    from jaxshield.studies import STUDIES
+
+    for name, study in sorted(STUDIES.items()):
+        if set(settings) == {f.name for f in dataclasses.fields(study.settings)}:
+            return name
+    return None
+
+
+def settings_difference(have: dict, want: object) -> str | None:
+    """The settings in which a folder's ``config.json`` (``have``) differs from the
+    settings asked for, ``"name X there, Y asked"`` (None: none)."""
+    want = json.loads(json.dumps(dataclasses.asdict(want)))
+    diff = [k for k in want if have.get(k) != want[k]]
+    return "; ".join(f"{k} {have.get(k)!r} there, {want[k]!r} asked" for k in diff) or None
 
 
 def another_record(out: str, name: str | None) -> str | None:
@@ -159,11 +187,14 @@ def another_record(out: str, name: str | None) -> str | None:
     return None
 
 
-def check_output_folder(out: str, name: str | None = None) -> None:
+def check_output_folder(out: str, name: str | None = None, settings: object = None,
+                        force: bool = False) -> None:
     """Refuse, before anything runs, a folder a study would write its files into that
     holds files no study wrote (a study replaces its own files, never a user's), or,
     for study ``name``, another study's committed record (:func:`another_record`: its
-    ``config.json`` is a study's too).
+    ``config.json`` is a study's too), another study's results, or (with ``settings``,
+    unless ``force``) this study's results of other settings: the run would replace
+    them.
 
     Raises:
       ValueError: naming the folder.
@@ -183,15 +214,74 @@ def check_output_folder(out: str, name: str | None = None) -> None:
             "a folder whose config.json no study wrote")
         raise ValueError(f"out={out!r} is invalid: it is {what}; give a new or empty "
                          "folder, or one a study wrote")
+    unfinished = unfinished_folder(out)
+    if os.path.lexists(unfinished) and not os.path.isdir(unfinished):
+        raise ValueError(f"out={out!r} is invalid: {unfinished!r}, where a study writes "
+                         "its files until they are all written, is a file; move it away")
+    record = folder_record(out) if os.path.isdir(out) else None
+    if record is None or name is None:
+        return
+    there = study_named(record["settings"])
+    if there != name:
+        raise ValueError(f"out={out!r} is invalid: it holds the results of "
+                         f"{'the ' + there if there else 'another'} study, which this run "
+                         "would replace; give another folder")
+    why = None if settings is None or force else settings_difference(record["settings"],
+                                                                      settings)
+    if why is not None:
+        raise ValueError(f"out={out!r} is invalid: it holds a run of this study with other "
+                         f"settings ({why}), which this run would replace; give another "
+                         "folder, or force=True (--force) to replace it")
 
 
 def study_output(name: str, out: str, settings: object, default: object,
-                 progress: bool = True) -> str:
+                 progress: bool = True, force: bool = False) -> str:
     """The folder a study's ``run`` writes: :func:`output_folder`, checked
     (:func:`check_output_folder`) before anything runs."""
     out = output_folder(name, out, settings, default, progress)
-    check_output_folder(out, name)
+    check_output_folder(out, name, settings, force)
     return out
+
+
+def unfinished_folder(out: str) -> str:
+    """Where a study writes its files until every one is written (:func:`writes_folder`):
+    a hidden folder beside ``out``, on the same file system.
+
+    >>> unfinished_folder("results/paper"), unfinished_folder("runs/a/")
+    ('results/.paper.unfinished', 'runs/.a.unfinished')
+    """
+    head, tail = os.path.split(os.path.normpath(out))
+    return os.path.join(head, f".{tail}.unfinished")
+
+
+def writes_folder(name: str, default: object):
+    """A study's ``run(out, settings, progress=True, force=False)`` from its body
+    ``body(folder, settings, progress) -> dict``.
+
+    The folder is checked first (:func:`study_output`; a ``ValueError`` before anything
+    runs); the body writes every file into :func:`unfinished_folder`, and only once it
+    returns are they moved into ``out``, one rename each. A run that fails or is
+    interrupted leaves ``out`` as it was (the record of the run before stays whole) and
+    what it had done in the unfinished folder, which the next run replaces. The result's
+    ``"out"`` is ``out``.
+    """
+    def wrap(body):
+        @functools.wraps(body)
+        def run(out: str, s: object = default, progress: bool = True,
+                force: bool = False) -> dict:
+            out = study_output(name, out, s, default, progress, force)
+            work = unfinished_folder(out)
+            if os.path.isdir(work):
+                shutil.rmtree(work)
+            os.makedirs(work)
+            result = body(work, s, progress)
+            os.makedirs(out, exist_ok=True)
+            for entry in sorted(os.listdir(work)):
+                os.replace(os.path.join(work, entry), os.path.join(out, entry))
+            os.rmdir(work)
+            return {**result, "out": out}
+        return run
+    return wrap
 
 
 def write_config(out: str, settings: object, cases: list[Case]) -> None:

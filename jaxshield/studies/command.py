@@ -5,12 +5,14 @@
 ``--seeds N`` / ``--steps N`` replace the number of seeds and the decisions per seed of
 either. A mistake (a value that is not a positive integer, settings that no
 configuration accepts, a case whose trees do not fit in memory, a folder that cannot be
-written, that holds files no study wrote or that is another study's record) ends in one
-line on stderr and exit status 2, before anything runs; a non-default run asked to
+written, that holds files no study wrote, another study's results or record, or this
+study's results of other settings without ``--force``) ends in one line on stderr and
+exit status 2, before anything runs; a non-default run asked to
 write the committed record writes ``results/quick/<study>/``
 (:func:`jaxshield.studies.cases.output_folder`). A failure
-or an interrupt during the run ends in one line too (exit status 1 or 130), the files
-written so far kept. ``--cpu-devices N`` splits the CPU into ``N``
+or an interrupt during the run ends in one line too (exit status 1 or 130): the output
+folder is as it was, the files written so far kept beside it
+(:func:`jaxshield.studies.cases.writes_folder`). ``--cpu-devices N`` splits the CPU into ``N``
 devices (default: one per core, when JAX has not started yet) and the study runs ``N``
 of its cases at once, each on one device (:func:`jaxshield.studies.cases.run_each`).
 
@@ -42,7 +44,7 @@ from jaxshield.args import (
 )
 from jaxshield.interrupts import INTERRUPTED
 from jaxshield.runner import check_memory
-from jaxshield.studies.cases import check_output_folder, output_folder
+from jaxshield.studies.cases import check_output_folder, output_folder, unfinished_folder
 
 if TYPE_CHECKING:
     from jaxshield.studies import Study
@@ -59,6 +61,9 @@ def parser(study: Study, prog: str | None = None) -> Parser:
     p.add_argument("--out", type=path, default=f"results/{study.name}", help="output folder")
     p.add_argument("--quick", action="store_true",
                    help=f"tiny run: {q.seeds} seeds × {q.steps} decisions")
+    p.add_argument("--force", action="store_true",
+                   help="replace the results of this study's run with other settings in "
+                        "--out (default: stop with an error naming the difference)")
     p.add_argument("--cpu-devices", type=positive_int, metavar="N", default=None,
                    help="split the CPU into N devices and run N cases at once, each on a "
                         "device with all its seeds (the same results; default: one device "
@@ -80,8 +85,8 @@ STUDY_OPTIONS = {"total_steps": "--steps", "out": "--out"}
 def main(study: Study, argv: list[str] | None = None, prog: str | None = None) -> int:
     """Run ``study`` as its command line says; print its summary. Exit status 0; 2 for a
     usage error (one line, before any run); 1 for an error during the runs and
-    :data:`~jaxshield.interrupts.INTERRUPTED` for Ctrl-C (one line: what was done stays
-    in the output folder)."""
+    :data:`~jaxshield.interrupts.INTERRUPTED` for Ctrl-C (one line: the output folder is as
+    it was, what was done beside it)."""
     prog = prog or study.name
     try:
         args = parser(study, prog).parse_args(argv)
@@ -89,7 +94,7 @@ def main(study: Study, argv: list[str] | None = None, prog: str | None = None) -
         out = output_folder(study.name, args.out, s, study.default)
         try:
             check_cases(study.cases(s), s.seeds)  # built and checked before any run
-            check_output_folder(out, study.name)
+            check_output_folder(out, study.name, s, args.force)
         except ValueError as e:  # a case's configuration (--steps is the user's), --out
             raise UsageError(f"{prog}: error: {in_options(str(e), STUDY_OPTIONS)}") from None
         # One device per core unless asked, if JAX has not started yet.
@@ -99,13 +104,14 @@ def main(study: Study, argv: list[str] | None = None, prog: str | None = None) -
         sys.stderr.write(f"{e}\n")
         return 2
     start = time.perf_counter()
+    kept = (f"what was done is in {unfinished_folder(out)}/, {out}/ is as it was")
     try:
-        result = study.run(out, s)
+        result = study.run(out, s, force=args.force)
     except KeyboardInterrupt:
-        sys.stderr.write(f"{prog}: interrupted; what was done is in {out}/\n")
+        sys.stderr.write(f"{prog}: interrupted; {kept}\n")
         return INTERRUPTED
     except (OSError, ValueError) as e:  # one line; the files written so far stay
-        sys.stderr.write(f"{prog}: error: {e}; what was done is in {out}/\n")
+        sys.stderr.write(f"{prog}: error: {e}; {kept}\n")
         return 1
     print(result["text"])
     print(f"wrote {result.get('out', out)}/ in {time.perf_counter() - start:.0f} s")

@@ -34,7 +34,7 @@ from jaxshield.studies.cases import (
     events,
     lost_share,
     run_cases,
-    study_output,
+    writes_folder,
 )
 from jaxshield.studies.figures import plt
 from jaxshield.studies.tables import (
@@ -73,9 +73,9 @@ def cases(s: Settings) -> list[Case]:
     return [({"mode": m}, base_config(s.steps, shield=m, depth=s.depth)) for m in s.modes]
 
 
+@writes_folder("compare_modes", DEFAULT)
 def run(out: str, s: Settings = DEFAULT, progress: bool = True) -> dict:
     """Every shield mode on the same seeds and the same random regions."""
-    out = study_output("compare_modes", out, s, DEFAULT, progress)
     run_cases(out, s, cases(s), progress)
     return report(out, s)
 

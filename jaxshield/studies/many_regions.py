@@ -27,7 +27,7 @@ from jaxshield.studies.cases import (
     base_config,
     events,
     run_cases,
-    study_output,
+    writes_folder,
 )
 from jaxshield.studies.figures import MODE_COLOURS, plt
 from jaxshield.studies.tables import column, fmt, markdown, read_csv, select
@@ -60,9 +60,9 @@ def cases(s: Settings) -> list[Case]:
             for k in s.regions for sh in s.shields]
 
 
+@writes_folder("many_regions", DEFAULT)
 def run(out: str, s: Settings = DEFAULT, progress: bool = True) -> dict:
     """``k`` random invalid regions per seed, without and with the shield."""
-    out = study_output("many_regions", out, s, DEFAULT, progress)
     run_cases(out, s, cases(s), progress)
     return report(out, s)
 

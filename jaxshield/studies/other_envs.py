@@ -27,7 +27,7 @@ from jaxshield.studies.cases import (
     base_config,
     events,
     run_cases,
-    study_output,
+    writes_folder,
 )
 from jaxshield.studies.figures import plt
 from jaxshield.studies.tables import column, fmt, markdown, median, read_csv, select
@@ -59,9 +59,9 @@ def cases(s: Settings) -> list[Case]:
             for e in s.envs for sh in s.shields]
 
 
+@writes_folder("other_envs", DEFAULT)
 def run(out: str, s: Settings = DEFAULT, progress: bool = True) -> dict:
     """The shield's guarantee and cost on Acrobot and MountainCar (same code path)."""
-    out = study_output("other_envs", out, s, DEFAULT, progress)
     run_cases(out, s, cases(s), progress, steps_lost=False)
     return report(out, s)
 

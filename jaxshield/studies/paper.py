@@ -14,7 +14,9 @@ Seven cases with the ``paper`` preset and ``on_violation="halt"``, on the same s
 The depths (``Settings.shallow_depth``, ``Settings.deep_depth``) are part of the
 shielded cases' names, so CSV, JSON, tables and figures name them alike.
 :func:`run` writes, as each piece is ready (so a later failure loses nothing already
-computed):
+computed), into a folder beside ``out`` whose files are moved into ``out`` once all are
+written (:func:`jaxshield.studies.cases.writes_folder`: an interrupted run leaves the
+record before it whole):
 
 - ``<case>.npz`` per case (a :class:`~jaxshield.Results`),
 - ``episodes.csv`` (tidy: case, seed, episode, score, …) and ``config.json``,
@@ -56,7 +58,7 @@ from jaxshield.studies.cases import (
     cases_at_once,
     in_order,
     run_each,
-    study_output,
+    writes_folder,
 )
 from jaxshield.studies.cases import output_folder as study_folder
 from jaxshield.studies.figures import SEED_RULE, paper_figure, shown_seed
@@ -390,11 +392,11 @@ def draw(out: str, table: dict[str, PerSeed], seeds: list[int], s: Settings,
     return figs
 
 
+@writes_folder("paper", DEFAULT)
 def run(out: str, s: Settings = DEFAULT, progress: bool = True) -> dict:
     """Run the seven cases and write every output file (see module doc) to ``out``, or
     to :func:`output_folder`'s ``results/quick/paper`` for a non-default run asked to
     write the committed record."""
-    out = study_output("paper", out, s, DEFAULT, progress)
     os.makedirs(out, exist_ok=True)
     configs, seeds = cases(s), list(range(s.seeds))
     env = spec(next(iter(configs.values())).env_id)

@@ -33,7 +33,7 @@ from jaxshield.studies.cases import (
     events,
     lost_share,
     run_cases,
-    study_output,
+    writes_folder,
 )
 from jaxshield.studies.figures import plt
 from jaxshield.studies.tables import column, fmt, markdown, read_csv, select, share
@@ -70,9 +70,9 @@ def cases(s: Settings) -> list[Case]:
     return depth + grid
 
 
+@writes_folder("sweep_depth", DEFAULT)
 def run(out: str, s: Settings = DEFAULT, progress: bool = True) -> dict:
     """Look-ahead depth ``n`` (cost against ``2**(n+1)``), then memory × thresh."""
-    out = study_output("sweep_depth", out, s, DEFAULT, progress)
     run_cases(out, s, cases(s), progress)
     return report(out, s)
 
