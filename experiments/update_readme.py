@@ -53,11 +53,33 @@ def paper_block(summary: str, paper: str, readme: str) -> str:
     return f"![Figure 6]({rel}/fig6.png)\n\n![Figure 7]({rel}/fig7.png)\n\n{body}"
 
 
-def read(path: str) -> str | None:
+def read(path: str, what: str) -> str | None:
+    """The text of ``what`` at ``path`` (None: no file there).
+
+    Raises:
+      UsageError: a folder, or a file that cannot be read as text (one line).
+    """
     if not os.path.exists(path):
         return None
-    with open(path) as f:
-        return f.read()
+    if os.path.isdir(path):
+        raise UsageError(f"update_readme: error: {what} {path!r} is a folder; give a file")
+    try:
+        with open(path, encoding="utf-8") as f:
+            return f.read()
+    except (OSError, UnicodeDecodeError) as e:
+        raise UsageError(f"update_readme: error: cannot read {what} {path!r}: {e}") from None
+
+
+def check_source(path: str, text: str, readme: str) -> None:
+    """A block's source must be another file than the README and hold no block marker:
+    either would write the README (or pieces of it) into itself.
+
+    Raises:
+      UsageError: naming the file (one line).
+    """
+    if os.path.samefile(path, readme) or "<!-- " in text and ":begin -->" in text:
+        raise UsageError(f"update_readme: error: {path!r} is the README or holds its "
+                         "block markers; give the results file the block is made from")
 
 
 def check_default_run(folder: str, summary: str) -> str | None:
@@ -136,11 +158,18 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--bench", default="results/bench.md", help="the benchmark report")
     try:
         args = p.parse_args(argv)
-        doc = read(args.readme)
+        doc = read(args.readme, "the README")
         if doc is None:
             raise UsageError(f"update_readme: error: no README at {args.readme!r}")
-        summary = read(os.path.join(args.paper, "summary.md"))
-        bench = read(args.bench)
+        if args.paper and not os.path.isdir(args.paper) and os.path.exists(args.paper):
+            raise UsageError(f"update_readme: error: --paper {args.paper!r} is a file; give "
+                             "the reproduction's folder")
+        summary_path = os.path.join(args.paper, "summary.md")
+        summary = read(summary_path, "the summary")
+        bench = read(args.bench, "the benchmark report")
+        for path, text in ((summary_path, summary), (args.bench, bench)):
+            if text is not None:
+                check_source(path, text, args.readme)
         unchecked = [None if summary is None else check_default_run(args.paper, summary),
                      None if bench is None else check_full_bench(args.bench)]
     except UsageError as e:

@@ -14,7 +14,14 @@ import sys
 import tempfile
 
 from jaxshield.args import UsageError, writable_folder
-from jaxshield.files import UnreadableFile, folder_of, holds_results, read_npz, written_by_us
+from jaxshield.files import (
+    UnreadableFile,
+    folder_of,
+    holds_results,
+    read_npz,
+    write_atomic,
+    written_by_us,
+)
 
 
 def in_checkout(record: str) -> str:
@@ -125,6 +132,27 @@ def save_or_rescue(res, path: str) -> str:
             raise
         sys.stderr.write(f"jaxshield: could not write {path!r} ({e.strerror or e}); the "
                          f"results are saved in {rescue!r}\n")
+        return rescue
+
+
+def write_or_rescue(path: str, content, suffix: str) -> str:
+    """:func:`jaxshield.files.write_atomic` of ``content`` to ``path``; if that fails,
+    to a fresh file (ending in ``suffix``) in the temporary folder instead, said in one
+    line on stderr, so that a measurement of minutes is not lost to a full disk or a
+    folder gone read-only. Returns where it was written."""
+    try:
+        write_atomic(path, content)
+        return path
+    except OSError as e:
+        fd, rescue = tempfile.mkstemp(prefix="jaxshield-rescued-", suffix=suffix)
+        os.close(fd)
+        try:
+            write_atomic(rescue, content)
+        except OSError:
+            os.remove(rescue)
+            raise e from None
+        sys.stderr.write(f"jaxshield: could not write {path!r} ({e.strerror or e}); it is "
+                         f"saved in {rescue!r}\n")
         return rescue
 
 

@@ -474,3 +474,44 @@ def test_the_plain_dqn_scan_learns_on_its_schedule_from_learning_starts():
     params, target = carry[0], carry[1]
     assert not same(params, start) and not same(target, start)
     assert not same(params, target)  # moved on after the copy
+
+
+def test_a_report_that_cannot_be_written_is_rescued(monkeypatch, tmp_path, capsys):
+    """Minutes of measurement are not lost to a full disk at the end: the report goes
+    to the temporary folder, said in one line, and a benchmark script then exits 1."""
+    import argparse
+    import os
+
+    from jaxshield import outputs
+    from jaxshield.bench import script_main
+
+    real = outputs.write_atomic
+
+    def full_disk(path, content):
+        if os.fspath(path).startswith(os.fspath(tmp_path)):
+            raise OSError(28, "No space left on device")
+        real(path, content)
+
+    monkeypatch.setattr(outputs, "write_atomic", full_disk)
+    where = outputs.write_or_rescue(os.fspath(tmp_path / "b.json"), '{"a": 1}', ".json")
+    try:
+        assert where.endswith(".json") and not where.startswith(os.fspath(tmp_path))
+        assert open(where).read() == '{"a": 1}'
+        err = capsys.readouterr().err
+        assert err.count("\n") == 1 and "No space left" in err and where in err
+    finally:
+        os.remove(where)
+    rescued = []
+
+    def work(args):
+        rescued.append(outputs.write_or_rescue(str(args.out), "{}", ".json"))
+        return rescued[-1]
+
+    args = argparse.Namespace(out=tmp_path / "x.json", force=False)
+    try:
+        assert script_main(lambda argv: args, work, "depths", "a report") == 1
+    finally:
+        os.remove(rescued[0])
+    monkeypatch.setattr(outputs, "write_atomic", real)
+    assert script_main(lambda argv: args, work, "depths", "a report") == 0
+    assert (tmp_path / "x.json").read_text() == "{}"

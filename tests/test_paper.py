@@ -348,6 +348,21 @@ def test_the_readme_takes_only_the_default_run(tmp_path, capsys):
     (folder / "summary.md").write_text("# Heading\n\nThe new summary; all the cases took 1 s.\n")
     assert update_readme.main(argv) == 0
     assert "The new summary; all the cases took 1 s." in (tmp_path / "README.md").read_text()
+    # The README (or a file holding its markers) as a block's source, a folder as a
+    # file, a file as the folder: one line each, the README as it was.
+    capsys.readouterr()
+    before = (tmp_path / "README.md").read_text()
+    readme = ["--readme", str(tmp_path / "README.md")]
+    (tmp_path / "copy.md").write_text(before)
+    for bad, why in ((["--bench", str(tmp_path / "README.md")], "is the README"),
+                     (["--bench", str(tmp_path / "copy.md")], "block markers"),
+                     (["--bench", str(folder)], "is a folder"),
+                     (["--paper", str(folder / "summary.md")], "is a file"),
+                     (["--readme", str(folder)], "is a folder")):
+        assert update_readme.main([*readme, "--paper", str(folder), *bad]) == 2, bad
+        err = capsys.readouterr().err
+        assert err.count("\n") == 1 and why in err, (bad, err)
+        assert (tmp_path / "README.md").read_text() == before
 
 
 # --------------------------------------------------------------------------- arguments

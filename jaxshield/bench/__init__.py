@@ -37,8 +37,7 @@ import jax
 from jaxshield import rounding
 from jaxshield.args import UsageError
 from jaxshield.config import Config
-from jaxshield.files import write_atomic, write_json
-from jaxshield.outputs import check_output_file
+from jaxshield.outputs import check_output_file, write_or_rescue
 from jaxshield.results import run
 
 DEFAULT_OUT = "results/bench.json"
@@ -73,8 +72,10 @@ def script_main(parse, work, key: str, what: str, argv=None, check=None) -> int:
     :class:`jaxshield.args.Parser`, with ``--out`` and ``--force``), ``check(args)``
     what the work will ask for (a configuration, a tree's memory: a ``UsageError``),
     refuse an ``--out`` that is not ``what`` (a report with ``key``; unless ``--force``),
-    all before any work, then ``work(args)``. A usage error is one line on stderr and
-    exit status 2."""
+    all before any work, then ``work(args)``, which returns where it wrote its report
+    (:func:`jaxshield.outputs.write_or_rescue`). A usage error is one line on stderr and
+    exit status 2; a report written to the temporary folder instead, or nowhere, exit
+    status 1 (one line)."""
     try:
         args = parse(argv)
         if check is not None:
@@ -85,8 +86,12 @@ def script_main(parse, work, key: str, what: str, argv=None, check=None) -> int:
         sys.stderr.write(f"{e}\n")
         return 2
     compile_afresh()
-    work(args)
-    return 0
+    try:
+        where = work(args)
+    except OSError as e:  # the report and its rescue both unwritable: one line
+        sys.stderr.write(f"jaxshield: error: {e}\n")
+        return 1
+    return 0 if where == str(args.out) else 1  # rescued elsewhere: said, and not 0
 
 
 def bracketed(variants: list[list[float]], baseline: list[list[float]]) -> list[list[float]]:
@@ -443,10 +448,9 @@ def main(args) -> int:
               ("devices", "devices", "d"), ("decisions_per_second", "decisions / s", ",.0f"),
               ("speedup", "speed-up", ".2f"), ("compile_s", "compile s", ".1f")]),
           *_cores_markdown(report["cores"])]
-    out = args.out
-    write_json(out, report, indent=2, default=float)
-    md_path = os.path.splitext(out)[0] + ".md"
-    write_atomic(md_path, "\n".join(md) + "\n")
+    out = write_or_rescue(args.out, json.dumps(report, indent=2, default=float), ".json")
+    md_path = write_or_rescue(os.path.splitext(args.out)[0] + ".md", "\n".join(md) + "\n",
+                              ".md")
     print("\n".join(md))
     print(f"\nwrote {out} and {md_path} in {report['wall_s']:.0f} s")
-    return 0
+    return 0 if out == args.out else 1  # rescued elsewhere: said, and not 0

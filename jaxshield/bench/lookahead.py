@@ -26,6 +26,7 @@ raw steps' (:mod:`jaxshield.bench.compiled`; the ``kernels`` and ``trig`` keys).
 
 from __future__ import annotations
 
+import json
 import os
 import statistics
 import time
@@ -39,8 +40,8 @@ from jaxshield.bench import bracketed, machine, quartiles, script_main, with_qua
 from jaxshield.bench.compiled import evaluated, launches
 from jaxshield.canopy import FOLLOW, canopy_admissible, plant, renew
 from jaxshield.envs import DEFAULT_ENV, model_step, observe, spec
-from jaxshield.files import write_json
 from jaxshield.lookahead import check_fits
+from jaxshield.outputs import write_or_rescue
 from jaxshield.safety import is_unsafe
 
 ENV_ID = DEFAULT_ENV
@@ -386,7 +387,7 @@ def _check(args) -> None:
             raise UsageError(f"bench_lookahead: error: {e}") from None
 
 
-def _run(args) -> None:
+def _run(args) -> str:
     rows = lookahead_rows(args.depths, args.repeats)
     result = {
         "env": ENV_ID,
@@ -396,7 +397,7 @@ def _run(args) -> None:
         "depths": {str(r["depth"]): r for r in rows},
         "targets": _targets(rows),
     }
-    write_json(str(args.out), result, indent=2)
+    where = write_or_rescue(str(args.out), json.dumps(result, indent=2), ".json")
 
     m = result["machine"]
     print(f"look-ahead benchmark, {ENV_ID}, jax {m['jax']}, {m['device']}, "
@@ -413,7 +414,8 @@ def _run(args) -> None:
     print(scan_markdown(rows))
     for name, t in result["targets"].items():
         print(f"target {name}: {t['got']:.2f} (limit {t['max']}) {'met' if t['met'] else 'MISSED'}")
-    print(f"\nwritten to {args.out}")
+    print(f"\nwritten to {where}")
+    return where
 
 
 def main(argv=None) -> int:

@@ -40,6 +40,7 @@ sample). All run as a ``lax.scan`` of many calls so that dispatch is not timed.
 
 from __future__ import annotations
 
+import json
 import math
 import os
 import platform
@@ -65,9 +66,9 @@ from jaxshield.canopy import REPLANT, canopy_admissible, renew
 from jaxshield.config import PRESETS
 from jaxshield.dqn import fit_sequence
 from jaxshield.envs import make_env, spec
-from jaxshield.files import write_json
 from jaxshield.lookahead import tree_steps
 from jaxshield.memory import Transition
+from jaxshield.outputs import write_or_rescue
 from jaxshield.results import seed_keys
 from jaxshield.runner import check_memory, init_runner, make_loop
 from jaxshield.train import can_halt, learn, make_parts, way_forward
@@ -661,7 +662,7 @@ def _check(args) -> None:
                 raise UsageError(f"bench_train: error: {e}") from None
 
 
-def _run(args) -> None:
+def _run(args) -> str:
     start = time.perf_counter()
     rows, learn = training_report(args.presets, args.seeds, args.steps, args.depths,
                                   args.repeats)
@@ -684,9 +685,10 @@ def _run(args) -> None:
         "learn": learn,
         "markdown": table,
     }
-    write_json(args.out, out, indent=2, allow_nan=False)
     print(table)
-    print(f"\nwrote {args.out} in {time.perf_counter() - start:.0f} s")
+    where = write_or_rescue(args.out, json.dumps(out, indent=2, allow_nan=False), ".json")
+    print(f"\nwrote {where} in {time.perf_counter() - start:.0f} s")
+    return where
 
 
 def main(argv=None) -> int:
