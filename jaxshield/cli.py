@@ -13,8 +13,10 @@ traceback.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import os
 import sys
+from collections.abc import Iterator
 
 import numpy as np
 
@@ -37,7 +39,15 @@ from jaxshield.args import (
 from jaxshield.bench import DEFAULT_OUT, QUICK_OUT, is_report
 from jaxshield.config import PRESETS, VIOLATION_MODES, Config
 from jaxshield.envs import SUPPORTED_ENVS
-from jaxshield.files import UnreadableFile, csv_text, read_npz, write_atomic
+from jaxshield.files import (
+    Busy,
+    UnreadableFile,
+    csv_text,
+    drop_leftovers,
+    read_npz,
+    sole_writer,
+    write_atomic,
+)
 from jaxshield.interrupts import INTERRUPTED, run_program
 from jaxshield.outputs import (
     check_checkpoint,
@@ -244,6 +254,19 @@ def another_run(path: str, cfg: Config, seeds) -> str | None:
     return stored_difference(res, cfg, seeds)
 
 
+@contextlib.contextmanager
+def sole(what: str, lock: str) -> Iterator[None]:
+    """:func:`jaxshield.files.sole_writer` for a command: another run writing ``what``
+    is a :class:`UsageError` (one line, exit status 2) before any work."""
+    stack = contextlib.ExitStack()
+    try:
+        stack.enter_context(sole_writer(lock, repr(what)))
+    except Busy as e:
+        raise UsageError(f"jaxshield: error: {e}") from None
+    with stack:
+        yield
+
+
 def cmd_train(args) -> int:
     from jaxshield.results import run
 
@@ -251,26 +274,29 @@ def cmd_train(args) -> int:
     devices, process = start_jax(args)  # (a configuration does not start JAX's backend)
     cost = _cost_line(cfg, args.seeds, devices)  # a tree too large: refused, no folder made
     out = check_output_file(_per_process(args.out, process), args.force)
-    ckpt = out + ".ckpt"
-    note = check_checkpoint(ckpt, args.resume, args.force, "--force",
-                            _resumable(cfg, args, devices))
-    # Resuming this very run (its checkpoint checked above) finishes what was started;
-    # a process with no seeds (they fill other processes' devices) writes nothing.
-    seeds = _local_seeds(args, devices)
-    finishing = args.resume and os.path.exists(ckpt)
-    why = None if args.force or finishing or not seeds else another_run(out, cfg, seeds)
-    if why is not None:
-        raise UsageError(f"jaxshield: error: --out {out!r} holds another run ({why}); "
-                         "choose another path or pass --force to replace it")
-    _say(args, note)
-    _say(args, cost)
-    res = run(cfg, args.seeds, chunk_steps=args.chunk, progress=not args.quiet,
-              checkpoint=ckpt, resume=args.resume, devices=devices, keep_checkpoint=True,
-              restart=args.force and not args.resume)
-    if res.num_seeds and save_then_drop(res, out, ckpt) != out:
-        return 1
-    print(_summary_line(os.path.basename(out), res))
-    return 0
+    with sole(out, out + ".lock"):  # no other run writes --out meanwhile
+        drop_leftovers(out)
+        drop_leftovers(out + ".ckpt")
+        ckpt = out + ".ckpt"
+        note = check_checkpoint(ckpt, args.resume, args.force, "--force",
+                                _resumable(cfg, args, devices))
+        # Resuming this very run (its checkpoint checked above) finishes what was started;
+        # a process with no seeds (they fill other processes' devices) writes nothing.
+        seeds = _local_seeds(args, devices)
+        finishing = args.resume and os.path.exists(ckpt)
+        why = None if args.force or finishing or not seeds else another_run(out, cfg, seeds)
+        if why is not None:
+            raise UsageError(f"jaxshield: error: --out {out!r} holds another run ({why}); "
+                             "choose another path or pass --force to replace it")
+        _say(args, note)
+        _say(args, cost)
+        res = run(cfg, args.seeds, chunk_steps=args.chunk, progress=not args.quiet,
+                  checkpoint=ckpt, resume=args.resume, devices=devices, keep_checkpoint=True,
+                  restart=args.force and not args.resume)
+        if res.num_seeds and save_then_drop(res, out, ckpt) != out:
+            return 1
+        print(_summary_line(os.path.basename(out), res))
+        return 0
 
 
 def sweep_name(shield: str, depth: int, regions: int) -> str:
@@ -353,8 +379,6 @@ def _earlier_points(out: str, configs: dict, args, seeds) -> list[dict]:
 
 
 def cmd_sweep(args) -> int:
-    from jaxshield.results import load, run
-
     configs = _sweep_grid(args)  # checked before joining other processes
     devices, process = start_jax(args)  # (a configuration does not start JAX's backend)
     # Every point's tree and replay checked against memory before the folder is made.
@@ -364,6 +388,17 @@ def cmd_sweep(args) -> int:
         print(_summary_line(_per_process(args.out, process, folder=True), None))
         return 0
     out = writable_folder(_per_process(args.out, process, folder=True))
+    with sole(out, os.path.join(out, ".sweep.lock")):  # no other sweep writes it meanwhile
+        return _sweep_into(out, args, configs, costs, devices, seeds)
+
+
+def _sweep_into(out: str, args, configs: dict, costs: dict, devices, seeds) -> int:
+    """:func:`cmd_sweep` once it holds the folder ``out``."""
+    from jaxshield.results import load, run
+
+    for name in [*configs, "sweep"]:
+        drop_leftovers(os.path.join(out, f"{name}.{'csv' if name == 'sweep' else 'npz'}"))
+        drop_leftovers(os.path.join(out, f"{name}.ckpt.npz"))
     table = check_output_file(os.path.join(out, "sweep.csv"), args.recompute,
                               flag="the sweep table", ours=_is_sweep_table,
                               what="a sweep table of jaxshield", force_flag="--recompute",

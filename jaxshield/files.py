@@ -15,12 +15,13 @@ partial file under the final name, and concurrent writers never share a temporar
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import io
 import json
 import os
 import tempfile
-from collections.abc import Callable, Iterable, Sequence
+from collections.abc import Callable, Iterable, Iterator, Sequence
 from typing import IO, Any
 
 Content = str | bytes | Callable[[IO[bytes]], None]
@@ -66,6 +67,62 @@ def write_atomic(path: str | os.PathLike, content: Content) -> None:
         if os.path.exists(tmp):
             os.remove(tmp)
         raise
+
+
+class Busy(ValueError):
+    """Another process holds the lock of the output it would write (:func:`sole_writer`)."""
+
+
+@contextlib.contextmanager
+def sole_writer(lock: str | os.PathLike, what: str) -> Iterator[None]:
+    """Hold the lock file ``lock`` while the body runs: the one run writing ``what``.
+
+    A second run asking for the same lock meanwhile gets :class:`Busy` at once (a
+    ``ValueError`` naming ``what``), where it would have written over the first one's
+    results and removed its checkpoint. The lock is the operating system's
+    (``flock``), held by the open file: it ends with the process however that ends, so
+    a killed run never leaves a stale lock. The file is removed when the body ends.
+
+    >>> import tempfile
+    >>> lock = os.path.join(tempfile.mkdtemp(), "run.npz.lock")
+    >>> with sole_writer(lock, "run.npz"):
+    ...     try:
+    ...         with sole_writer(lock, "run.npz"):
+    ...             pass
+    ...     except Busy as e:
+    ...         print(str(e).split(";")[0])
+    run.npz is being written by another run
+    """
+    import fcntl
+
+    lock = os.fspath(lock)
+    os.makedirs(folder_of(lock), exist_ok=True)
+    fd = os.open(lock, os.O_RDWR | os.O_CREAT, 0o666)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except OSError:
+        os.close(fd)
+        raise Busy(f"{what} is being written by another run; wait for it to end, or "
+                   "choose another path") from None
+    try:
+        yield
+    finally:
+        with contextlib.suppress(OSError):
+            os.remove(lock)
+        os.close(fd)
+
+
+def drop_leftovers(path: str | os.PathLike) -> None:
+    """Remove the temporary files of :func:`write_atomic` for ``path`` that a writer
+    killed mid-write left behind (``.<name>.<random>.partial``, possibly large). Only
+    while holding ``path``'s :func:`sole_writer` lock: no other run writes it then."""
+    path = os.fspath(path)
+    folder, name = folder_of(path), os.path.basename(path)
+    with contextlib.suppress(OSError):
+        for entry in os.listdir(folder):
+            if entry.startswith(f".{name}.") and entry.endswith(".partial"):
+                with contextlib.suppress(OSError):
+                    os.remove(os.path.join(folder, entry))
 
 
 def _umask() -> int:

@@ -314,3 +314,36 @@ def test_an_out_path_under_a_quoted_tilde_goes_home(tmp_path, monkeypatch):
                  "40", "--chunk", "20", "--quiet", "--out", "~/runs/x.npz"]) == 0
     assert js.results.load(home / "runs" / "x.npz").config["depth"] == 1
     assert list(work.iterdir()) == []
+
+
+def test_a_second_run_into_the_same_output_is_refused_while_the_first_runs(tmp_path, capsys):
+    """Two runs started into one ``--out`` wrote over each other's results and removed
+    each other's checkpoint; while one holds its output's lock (here this test holds
+    it, as a running ``train``, ``sweep`` or study would), another is refused in one
+    line before any work. Once it is free, a run removes the temporary files a writer
+    killed mid-write left beside its files."""
+    from jaxshield.files import sole_writer
+    from jaxshield.studies import main as study_main
+
+    out = tmp_path / "r.npz"
+    train = ["train", "--preset", "batched", "--depth", "1", "--steps", "40", "--seeds",
+             "1", "--quiet", "--out", os.fspath(out)]
+    sweep_dir = tmp_path / "sweep"
+    sweep_dir.mkdir()
+    sweep = ["sweep", "--preset", "batched", "--shield", "backtrack", "--depth", "1",
+             "--steps", "40", "--seeds", "1", "--quiet", "--out", os.fspath(sweep_dir)]
+    study = os.fspath(tmp_path / "modes")
+    held = (f"{out}.lock", sweep_dir / ".sweep.lock", tmp_path / ".modes.unfinished.lock")
+    for lock, run in zip(held, (lambda: main(train), lambda: main(sweep),
+                                lambda: study_main("compare_modes",
+                                                   ["--quick", "--out", study])), strict=True):
+        with sole_writer(lock, "it"):
+            assert run() == 2
+            err = capsys.readouterr().err
+            assert err.count("\n") == 1 and "is being written by another run" in err, err
+    assert sorted(os.listdir(tmp_path)) == ["modes", "sweep"]  # (the study's checked folder)
+    assert os.listdir(sweep_dir) == os.listdir(study) == []  # nothing written
+    left = tmp_path / ".r.npz.ckpt.k1ll3d.partial"
+    left.write_bytes(b"half a checkpoint")
+    assert main(train) == 0
+    assert sorted(os.listdir(tmp_path)) == ["modes", "r.npz", "sweep"]

@@ -41,7 +41,7 @@ import jax
 import numpy as np
 
 from jaxshield.config import Config
-from jaxshield.files import write_json
+from jaxshield.files import sole_writer, write_json
 from jaxshield.outputs import in_checkout, is_record
 from jaxshield.results import EPISODE_COLUMNS, Results, estimate, run
 from jaxshield.studies.tables import column, fmt, median, median_iqr, read_csv, write_csv
@@ -262,8 +262,10 @@ def writes_folder(name: str, default: object):
     runs); the body writes every file into :func:`unfinished_folder`, and only once it
     returns are they moved into ``out``, one rename each. A run that fails or is
     interrupted leaves ``out`` as it was (the record of the run before stays whole) and
-    what it had done in the unfinished folder, which the next run replaces. The result's
-    ``"out"`` is ``out``.
+    what it had done in the unfinished folder, which the next run replaces. While it
+    runs it holds a lock beside them (:func:`jaxshield.files.sole_writer`): a second run
+    into ``out`` meanwhile is refused (:class:`~jaxshield.files.Busy`, a ``ValueError``)
+    before it runs anything. The result's ``"out"`` is ``out``.
     """
     def wrap(body):
         @functools.wraps(body)
@@ -271,14 +273,15 @@ def writes_folder(name: str, default: object):
                 force: bool = False) -> dict:
             out = study_output(name, out, s, default, progress, force)
             work = unfinished_folder(out)
-            if os.path.isdir(work):
-                shutil.rmtree(work)
-            os.makedirs(work)
-            result = body(work, s, progress)
-            os.makedirs(out, exist_ok=True)
-            for entry in sorted(os.listdir(work)):
-                os.replace(os.path.join(work, entry), os.path.join(out, entry))
-            os.rmdir(work)
+            with sole_writer(work + ".lock", repr(out)):  # the one run writing out
+                if os.path.isdir(work):
+                    shutil.rmtree(work)
+                os.makedirs(work)
+                result = body(work, s, progress)
+                os.makedirs(out, exist_ok=True)
+                for entry in sorted(os.listdir(work)):
+                    os.replace(os.path.join(work, entry), os.path.join(out, entry))
+                os.rmdir(work)
             return {**result, "out": out}
         return run
     return wrap

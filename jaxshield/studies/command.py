@@ -42,6 +42,7 @@ from jaxshield.args import (
     split_cpu,
     writable_folder,
 )
+from jaxshield.files import Busy
 from jaxshield.interrupts import INTERRUPTED
 from jaxshield.runner import check_memory
 from jaxshield.studies.cases import check_output_folder, output_folder, unfinished_folder
@@ -107,6 +108,9 @@ def main(study: Study, argv: list[str] | None = None, prog: str | None = None) -
     kept = (f"what was done is in {unfinished_folder(out)}/, {out}/ is as it was")
     try:
         result = study.run(out, s, force=args.force)
+    except Busy as e:  # another run writes --out: nothing ran
+        sys.stderr.write(f"{prog}: error: {e}\n")
+        return 2
     except KeyboardInterrupt:
         sys.stderr.write(f"{prog}: interrupted; {kept}\n")
         return INTERRUPTED
