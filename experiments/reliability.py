@@ -312,7 +312,7 @@ def main(argv: list[str] | None = None) -> int:
                    help="kill-and-resume runs (each killed twice)")
     p.add_argument("--out", type=path, default="results/reliability", help="output folder")
     p.add_argument("--only", choices=("bad-inputs", "violations", "kills", "corruption"),
-                   help="one check only")
+                   help="one check only (default: every check)")
     p.add_argument("--quick", action="store_true", help="small versions of every check")
     try:
         args = p.parse_args(argv)

@@ -100,16 +100,18 @@ def _add_config_args(p: argparse.ArgumentParser, many: bool = False) -> None:
     p.add_argument("--quiet", action="store_true", help="no cost estimate, no progress bar")
     p.add_argument("--cpu-devices", type=positive_int, metavar="N",
                    help="split the CPU into N devices (about a core each) and lay the seeds "
-                        "over them: faster long runs, compiled once, the same results")
+                        "over them: faster long runs, compiled once, the same results "
+                        "(default: one device)")
     g = p.add_argument_group(
         "several hosts", "start the same command on every host; each writes its own seeds' "
         "results (train: a .processN suffix on --out; sweep: a processN/ subfolder)")
     g.add_argument("--coordinator", metavar="HOST:PORT", type=host_port,
-                   help="address of process 0 (jax.distributed.initialize)")
+                   help="address of process 0 (jax.distributed.initialize; default: none, "
+                        "one process)")
     g.add_argument("--num-processes", type=positive_int, metavar="N",
-                   help="number of processes in all")
+                   help="number of processes in all (default: 1)")
     g.add_argument("--process-id", type=nonnegative_int, metavar="I",
-                   help="this process, 0 … N-1")
+                   help="this process, 0 … N-1 (default: 0)")
     g.add_argument("--join-timeout", type=positive_seconds, default=300.0, metavar="S",
                    help="seconds to wait for the coordinator and the other processes")
 
@@ -513,7 +515,11 @@ def parser() -> argparse.ArgumentParser:
                         "the difference)")
     sub.add_parser("reproduce", help="reproduce the paper's figures (see --help)",
                    add_help=False)
-    b = sub.add_parser("bench", help="benchmarks: look-ahead cost, training speed, scaling")
+    b = sub.add_parser("bench", help="benchmarks: look-ahead cost, training speed, scaling",
+                       description="Measure the look-ahead against its raw model steps, "
+                                   "shielded against unshielded training, the learners, "
+                                   "the loop against a plain DQN and the scaling over "
+                                   "devices, as ratios in one process (the README's Speed).")
     b.add_argument("--out", type=path, help="results JSON, Markdown beside it (default: "
                    f"{DEFAULT_OUT}; with --quick {QUICK_OUT}, never the committed record)")
     b.add_argument("--quick", action="store_true", help="fewer depths, seeds and repeats")

@@ -88,9 +88,10 @@ PRESET_HYPER: dict[str, Hyper] = {
         learn_on_terminal=False, kernel_init="glorot_uniform", optimizer="keras_adam",
         adam_eps=1e-7,
     ),
-    # The published network and schedule with one optax Adam step on a batch of 20 per
-    # decision (sampled with replacement, learning on every decision): a cheaper learner
-    # of the same size, used by the studies.
+    # The published layer sizes and schedule (learning rate, discount, replay, ε decay)
+    # with one optax Adam step on a batch of 20 per decision (sampled with replacement,
+    # learning on every decision, Flax's initialiser, the MSE of the taken action): a
+    # cheaper learner of the same size, used by the studies.
     "batched": Hyper(
         hidden=(36, 36), lr=1e-3, lr_end=1e-3, gamma=0.95, buffer_size=100_000,
         batch_size=20, learning_starts=20, train_every=1, target_every=0, double=False,

@@ -58,7 +58,7 @@ EVENTS_NOTE = ("Dead ends, backtracks and resets: the total over all seeds, with
                "of seeds that had any.")
 
 
-# The studies' learner: the published network and schedule with one batch step per
+# The studies' learner: the published layer sizes and schedule with one batch step per
 # decision (the ``batched`` preset), several times cheaper than the published sequence
 # of 20 single-sample steps; the studies are about the shield, not the learner.
 PRESET = "batched"
