@@ -45,6 +45,13 @@ class Hyper:
     mean squared error over every action output with the untaken ones fitted to their
     own values (Keras's ``mse`` on ``y = Q(s)`` with ``y[a]`` = target), i.e.
     ``(Q(s, a) - target)² / A``.
+
+    A preset's values (``PRESET_HYPER``) with a config's overrides, from
+    :meth:`Config.hyper`:
+
+    >>> h = Config(preset="tuned", lr=1e-3).hyper()
+    >>> h.hidden, h.lr, h.double, h.target_every
+    ((64, 64), 0.001, True, 200)
     """
 
     hidden: tuple[int, ...]  # hidden layer widths of the MLP
@@ -132,6 +139,13 @@ class Config:
     published learner (``preset="paper"``) shielded by ``backtrack`` at depth 4, one
     random invalid region per seed, violations ending the episode. The unshielded
     baseline is ``shield="none"``; nothing unsafe at all is ``invalid_regions=0``.
+
+    >>> cfg = Config(preset="batched", depth=4, total_steps=40)
+    >>> cfg.hyper().batch_size, cfg.replace(shield="none").shield, cfg.to_dict()["depth"]
+    (20, 'none', 4)
+    >>> Config(thresh=40)
+    Traceback (most recent call last):
+    ValueError: Config.thresh=40 is invalid: must be <= memory (32)
     """
 
     preset: str = "paper"

@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import functools
 from dataclasses import dataclass, fields
+from typing import TYPE_CHECKING
 
 import jax
 import jax.numpy as jnp
@@ -32,12 +33,15 @@ import jax.numpy as jnp
 from jaxshield.checks import static_int
 from jaxshield.safety import UnsafeSet, is_unsafe
 
+if TYPE_CHECKING:
+    from gymnax.environments.environment import Environment, EnvParams
+
 # ``step_env`` of the supported environments ignores its key (no noise by default);
 # a fixed one keeps the model a pure function of (state, action).
 _MODEL_SEED = 0
 
 
-def make_env(env_id: str):
+def make_env(env_id: str) -> tuple[Environment, EnvParams]:
     """Build a supported gymnax environment (one per id per process).
 
     The same ``(env, params)`` objects are returned on every call for an id, so that
@@ -47,10 +51,18 @@ def make_env(env_id: str):
       env_id: one of :data:`SUPPORTED_ENVS`.
 
     Returns:
-      ``(env, env_params)`` as gymnax makes them.
+      ``(env, env_params)`` as gymnax makes them: ``A = env.num_actions`` discrete
+      actions ``0 … A-1``; an ``EnvState`` of scalar leaves (``[]`` each; ``vmap`` for
+      ``[N]``), whose observation is float32 ``[obs_dim]`` (:func:`observe`; both sizes
+      in :func:`spec`).
 
     Raises:
       ValueError: unknown id, or an environment without a discrete action space.
+
+    >>> env, params = make_env("CartPole-v1")
+    >>> obs, state = env.reset_env(jax.random.key(0), params)
+    >>> env.num_actions, obs.shape, state.theta.shape, make_env("CartPole-v1")[0] is env
+    (2, (4,), (), True)
     """
     if not isinstance(env_id, str) or env_id not in SUPPORTED_ENVS:
         import gymnax
@@ -337,11 +349,19 @@ def is_truncated(env, params, state) -> jax.Array:
 
 
 def invalid_observation(obs: jax.Array, unsafe: UnsafeSet | None, index: int = 0) -> jax.Array:
-    """The observation the agent sees in the invalid-state experiment.
+    """The observation the agent sees in the invalid-state experiment: ``obs [obs_dim]
+    -> [obs_dim]``.
 
     While the true observation lies in ``unsafe``, element ``index`` becomes NaN (the
     paper's "non-numerical state"); elsewhere it is returned unchanged. ``index`` is a
     static int in ``[0, obs_dim)``.
+
+    >>> from jaxshield import Boxes
+    >>> far_right = Boxes(low=[[1.0, -jnp.inf]], high=[[jnp.inf, jnp.inf]])
+    >>> invalid_observation(jnp.array([2.0, 0.5]), far_right, index=1).tolist()
+    [2.0, nan]
+    >>> invalid_observation(jnp.array([0.0, 0.5]), far_right, index=1).tolist()
+    [0.0, 0.5]
     """
     static_int("index", index, 0, obs.shape[-1] - 1)
     bad = is_unsafe(unsafe, obs)

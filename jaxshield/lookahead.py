@@ -79,7 +79,7 @@ from __future__ import annotations
 import functools
 import os
 from collections.abc import Callable
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import jax
 import jax.numpy as jnp
@@ -100,14 +100,27 @@ from jaxshield.envs import (
 from jaxshield.safety import Boxes, NonFinite, Predicate, Union, UnsafeSet, members
 from jaxshield.seedwise import with_rows
 
+if TYPE_CHECKING:
+    from gymnax.environments.environment import Environment, EnvParams, EnvState
+
 
 @struct.dataclass
 class Tree:
     """The look-ahead tree from one root (levels ``1 … depth``; see the module doc).
 
-    ``obs[l-1]``, ``unsafe[l-1]``, ``terminated[l-1]`` and ``alive[l-1]`` describe level
-    ``l`` with ``A**l`` nodes; ``alive`` = reached with neither an unsafe state nor a
-    natural end on the way (the node itself included).
+    ``obs[l-1]`` (``[A**l, obs_dim]``), ``unsafe[l-1]``, ``terminated[l-1]`` and
+    ``alive[l-1]`` (``bool [A**l]``) describe level ``l`` with ``A**l`` nodes, node ``i``
+    the path whose actions are the base-``A`` digits of ``i``; ``alive`` = reached with
+    neither an unsafe state nor a natural end on the way (the node itself included).
+    ``safe`` is ``bool [A**depth]``, one flag per leaf path, and ``admissible`` ``bool
+    [A]``.
+
+    >>> import jax
+    >>> from jaxshield import make_env
+    >>> env, params = make_env("CartPole-v1")
+    >>> tree = expand(env, params, env.reset_env(jax.random.key(0), params)[1], None, depth=3)
+    >>> [o.shape for o in tree.obs], tree.safe.shape, tree.admissible.shape
+    ([(2, 4), (4, 4), (8, 4)], (8,), (2,))
     """
 
     obs: tuple  # level l: [A**l, obs_dim]
@@ -172,7 +185,8 @@ def check_arguments(env, params, state, unsafe: UnsafeSet | None, depth: int) ->
     check_fits(num_actions(env), obs_dim, depth)
 
 
-def expand(env, params, state, unsafe: UnsafeSet | None, depth: int) -> Tree:
+def expand(env: Environment, params: EnvParams, state: EnvState, unsafe: UnsafeSet | None,
+           depth: int) -> Tree:
     """Grow the full look-ahead tree of ``depth`` levels from ``state``.
 
     Jitted inside (``env`` and ``depth`` static), so an eager call compiles once per
@@ -186,8 +200,19 @@ def expand(env, params, state, unsafe: UnsafeSet | None, depth: int) -> Tree:
       depth: look-ahead depth ``n >= 0`` (static).
 
     Returns:
-      A :class:`Tree`; for ``depth = 0`` its levels are empty and every action is
-      admissible.
+      A :class:`Tree`: level ``l`` holds ``A**l`` nodes (``obs [A**l, obs_dim]``, flags
+      ``bool [A**l]``), ``safe`` is ``bool [A**depth]`` and ``admissible`` ``bool [A]``;
+      for ``depth = 0`` its levels are empty and every action is admissible.
+
+    With the pole's angular velocity above 0.2 unsafe, a first push left (action 0)
+    spins the pole past it at once; leaf ``i`` is the path ``(i % 2, i // 2)``:
+
+    >>> import jax
+    >>> from jaxshield import Predicate, make_env
+    >>> env, params = make_env("CartPole-v1")
+    >>> _, state = env.reset_env(jax.random.key(0), params)
+    >>> expand(env, params, state, Predicate(lambda obs: obs[3] > 0.2), depth=2).safe.tolist()
+    [False, True, False, True]
     """
     check_arguments(env, params, state, unsafe, depth)
     return _expand(env, params, state, unsafe, int(depth))
@@ -256,7 +281,8 @@ def reduce_safe(num_actions: int, unsafe: list, ended: list) -> jax.Array:
     return ok
 
 
-def admissible(env, params, state, unsafe: UnsafeSet | None, depth: int) -> jax.Array:
+def admissible(env: Environment, params: EnvParams, state: EnvState,
+               unsafe: UnsafeSet | None, depth: int) -> jax.Array:
     """``bool [A]``: action ``a`` starts some ``depth``-step path that avoids ``unsafe``.
 
     A pure function of traced ``state``/``unsafe`` with static ``env``/``depth``, jitted
@@ -264,7 +290,16 @@ def admissible(env, params, state, unsafe: UnsafeSet | None, depth: int) -> jax.
     under ``jax.jit`` or ``jax.vmap`` over states (and unsafe sets) it is inlined;
     under ``vmap`` the roots' trees are grown as one (:func:`admissible_of_roots`). It
     computes the mask alone: each level stores only its states and two flags. Its
-    arguments are checked first (:func:`check_arguments`).
+    arguments are checked first (:func:`check_arguments`). ``state`` is one root (its
+    leaves unbatched); ``vmap`` over ``[R, ...]`` roots gives ``bool [R, A]``.
+
+    >>> import jax
+    >>> from jaxshield import Predicate, make_env
+    >>> env, params = make_env("CartPole-v1")
+    >>> _, state = env.reset_env(jax.random.key(0), params)  # the pole turning at -0.003
+    >>> spinning = Predicate(lambda obs: obs[3] > 0.2)  # its angular velocity above 0.2
+    >>> admissible(env, params, state, spinning, depth=4).tolist()  # a push left: 0.28
+    [False, True]
     """
     check_arguments(env, params, state, unsafe, depth)
     return _admissible(env, params, state, unsafe, int(depth))
@@ -458,8 +493,15 @@ def apart(after: Any, fn: Callable, *operands: Any) -> Any:
 
 
 def leaf_actions(num_actions: int, depth: int) -> jax.Array:
-    """``int [A**depth, depth]``: the action sequence of every leaf path (for plots);
-    ``[1, 0]`` at depth 0, the root's empty path."""
+    """``int [A**depth, depth]``: the action sequence of every leaf path (for plots),
+    row ``i`` the actions of leaf ``i`` (first action ``i % A``); ``[1, 0]`` at depth 0,
+    the root's empty path.
+
+    >>> leaf_actions(2, 2).tolist()
+    [[0, 0], [1, 0], [0, 1], [1, 1]]
+    >>> leaf_actions(2, 0).shape
+    (1, 0)
+    """
     num_actions, depth = static_int("num_actions", num_actions, 1), static_int("depth", depth, 0)
     if depth == 0:
         return jnp.zeros((1, 0), jnp.int32)
@@ -468,7 +510,11 @@ def leaf_actions(num_actions: int, depth: int) -> jax.Array:
 
 
 def tree_steps(num_actions: int, depth: int) -> int:
-    """Model steps the tree costs: ``A + A² + … + A**depth``."""
+    """Model steps the tree costs: ``A + A² + … + A**depth`` (0 at depth 0).
+
+    >>> tree_steps(2, 4), tree_steps(3, 2), tree_steps(2, 0)
+    (30, 12, 0)
+    """
     num_actions, depth = static_int("num_actions", num_actions, 1), static_int("depth", depth, 0)
     return sum(num_actions**level for level in range(1, depth + 1))
 

@@ -61,7 +61,42 @@ TOTAL_FIELDS = ("violations", "backtracks", "resets", "dead_ends", "intervention
 
 @dataclass(frozen=True)
 class Results:
-    """What a run returns (host NumPy arrays; ``S`` seeds, ``E`` episodes)."""
+    """What a run returns (host NumPy arrays; ``S`` seeds, ``E`` episodes).
+
+    ``E`` is the most episodes any seed finished; a seed's rows are NaN after its last
+    finished episode (an episode still running at the end is not counted).
+
+    Fields:
+      config: ``Config.to_dict()`` of the run.
+      seeds: int ``[S]``.
+      episode_returns: float ``[S, E]``, each episode's score (the return of the
+        surviving trajectory).
+      episode_lengths: float ``[S, E]``, its real steps (undone ones too).
+      episode_violations, episode_backtracks, episode_resets, episode_dead_ends,
+        episode_interventions: float ``[S, E]``, its events.
+      violations, backtracks, resets, dead_ends, interventions: int ``[S]``, totals
+        over all decisions.
+      halted: bool ``[S]``.
+      halted_at_episode: float ``[S]``, the 1-based episode of the halt, NaN if none.
+      halted_at_step: float ``[S]``, the 0-based decision of the halt, NaN if none.
+      solved_at, solved_at_mean195, solved_at_mean475: float ``[S]``, the 1-based
+        episode by which CartPole's rule held (the paper's: a score ``>= 190`` twice;
+        a 100-episode mean ``>= 195``; ``>= 475``), NaN if never (always, for other
+        environments).
+      episodes, env_steps: int ``[S]``, finished episodes and real environment steps.
+      wall_time, compile_time: float seconds, the whole run (compile included) and
+        its compiling.
+      steps_per_second: float, decisions per second over all seeds, compile excluded.
+
+    :func:`run` returns one; :func:`summarise` builds one from per-decision arrays:
+
+    >>> from jaxshield.runner import STEP_FIELDS
+    >>> steps = {k: np.zeros((2, 6), dt) for k, dt in STEP_FIELDS.items()}  # 2 seeds, 6 steps
+    >>> steps["done"][0, [2, 5]] = steps["done"][1, 3] = True  # 2 and 1 episodes end
+    >>> res = summarise(Config().to_dict(), np.arange(2), steps, 1.0, 0.5, 12.0)
+    >>> res.episode_lengths.tolist(), res.episodes.tolist(), res.violations.shape
+    ([[0.0, 0.0], [0.0, nan]], [2, 1], (2,))
+    """
 
     config: dict  # Config.to_dict() of the run
     seeds: np.ndarray  # int [S]
@@ -137,9 +172,23 @@ class Results:
 def load(path: str | os.PathLike) -> Results:
     """Read a :class:`Results` written by :meth:`Results.save`.
 
+    Returns:
+      The :class:`Results` as saved: the same fields, per-episode arrays ``[S, E]`` and
+      per-seed arrays ``[S]`` with their dtypes, ``config`` as a dict.
+
     Raises:
       FileNotFoundError: no file at ``path``.
       ValueError: the file is not a results file of this package (one line).
+
+    >>> import os, tempfile
+    >>> from jaxshield.runner import STEP_FIELDS
+    >>> steps = {k: np.zeros((1, 5), dt) for k, dt in STEP_FIELDS.items()}  # 1 seed, 5 steps
+    >>> res = summarise(Config().to_dict(), np.arange(1), steps, 1.0, 0.5, 10.0)
+    >>> with tempfile.TemporaryDirectory() as folder:
+    ...     res.save(os.path.join(folder, "results.npz"))
+    ...     back = load(os.path.join(folder, "results.npz"))
+    >>> back.seeds.tolist(), back.episode_returns.shape, back.wall_time, back.config == res.config
+    ([0], (1, 0), 1.0, True)
     """
     meta, arrays = read_npz(path, "results file")
     names = {f.name for f in dataclasses.fields(Results)}
@@ -359,6 +408,11 @@ def run(
       keep_checkpoint: write a checkpoint after the last chunk too, and leave it when
         the run completes, for a caller that removes it once the results are saved (the
         command line does): if they cannot be, resuming from it gives them again.
+
+    >>> cfg = Config(preset="batched", shield="none", invalid_regions=0, total_steps=40)
+    >>> res, steps = run(cfg, seeds=[7], progress=False, keep_steps=True)
+    >>> res.seeds.tolist(), steps["action"].shape, res.env_steps.tolist()
+    ([7], (1, 40), [40])
     """
     if not isinstance(cfg, Config):
         raise NotAConfig(f"cfg={cfg!r} is invalid: run takes a jaxshield.Config "

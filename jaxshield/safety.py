@@ -68,11 +68,25 @@ class Boxes:
     """``K`` closed axis-aligned boxes; ``obs`` is unsafe if it lies in any of them.
 
     Args:
-      low: ``[K, obs_dim]`` lower corners (``-inf`` = unbounded below).
-      high: ``[K, obs_dim]`` upper corners (``+inf`` = unbounded above).
+      low: ``[K, obs_dim]`` lower corners (``-inf`` = unbounded below); ``[..., K,
+        obs_dim]`` for a batch of box sets (e.g. one per seed). Nested lists of numbers
+        are taken as float32 arrays.
+      high: ``[K, obs_dim]`` (or ``[..., K, obs_dim]``) upper corners (``+inf`` =
+        unbounded above).
 
     Raises:
-      ValueError: shapes differ or are not 2-D, a bound is NaN, or ``low > high``.
+      ValueError: ``low`` or ``high`` has fewer than 2 dimensions, their shapes differ,
+        a bound is NaN, or ``low > high`` somewhere.
+      TypeError: a bound is a string, not a rectangular array of numbers, or of a dtype
+        other than integers and floats.
+
+    Bounds are checked when they are concrete arrays (not under ``jit``/``vmap``).
+
+    >>> boxes = Boxes(low=[[0.1, -jnp.inf], [-0.2, -1.0]], high=[[0.2, jnp.inf], [-0.1, 1.0]])
+    >>> boxes.num_boxes, boxes.obs_dim, boxes.low.shape
+    (2, 2, (2, 2))
+    >>> bool(boxes.contains(jnp.array([0.15, 9.0]))), bool(boxes.contains(jnp.array([0.0, 0.0])))
+    (True, False)
     """
 
     low: jax.Array  # [K, obs_dim]
@@ -169,7 +183,12 @@ class Boxes:
 
 @struct.dataclass
 class NonFinite:
-    """Unsafe where any observation element is NaN or infinite."""
+    """Unsafe where any observation element is NaN or infinite: ``contains(obs [...,
+    obs_dim]) -> bool [...]``. It has no fields (nothing to batch).
+
+    >>> NonFinite().contains(jnp.array([[0.0, jnp.nan], [1.0, 2.0], [-jnp.inf, 0.0]])).tolist()
+    [True, False, True]
+    """
 
     def contains(self, obs: jax.Array) -> jax.Array:
         return _any([~jnp.isfinite(obs[..., j]) for j in range(obs.shape[-1])],
@@ -178,7 +197,15 @@ class NonFinite:
 
 @struct.dataclass
 class Predicate:
-    """A user's ``jnp`` predicate ``fn(obs [obs_dim]) -> bool []`` as an unsafe set."""
+    """A user's ``jnp`` predicate ``fn(obs [obs_dim]) -> bool []`` as an unsafe set.
+
+    ``fn`` is static (not a pytree leaf): a pure ``jnp`` function of one observation
+    that returns one bool (:meth:`check`).
+
+    >>> tilted = Predicate(lambda obs: jnp.abs(obs[2]) > 0.1)  # CartPole's pole angle
+    >>> bool(tilted.contains(jnp.array([0.0, 0.0, -0.2, 0.0])))
+    True
+    """
 
     fn: Callable[[jax.Array], jax.Array] = struct.field(pytree_node=False)
 
@@ -222,7 +249,17 @@ def _predicate_fault(fn, obs_dim: int) -> str | None:
 
 @struct.dataclass
 class Union:
-    """The union of several unsafe sets."""
+    """The union of several unsafe sets: ``contains(obs [obs_dim]) -> bool []``, true
+    when any member's is.
+
+    ``sets`` is a tuple of unsafe sets (:class:`Boxes`, :class:`NonFinite`,
+    :class:`Predicate` or unions); :func:`union` builds one, with the box sets merged.
+
+    >>> far = Predicate(lambda obs: jnp.abs(obs[0]) > 2.0)
+    >>> u = Union(sets=(NonFinite(), far))
+    >>> [bool(u.contains(jnp.array(o))) for o in ([3.0, 0.0], [0.0, jnp.nan], [0.0, 0.0])]
+    [True, True, False]
+    """
 
     sets: tuple
 
@@ -257,7 +294,22 @@ def members(unsafe: UnsafeSet | None) -> list:
 def union(*sets: UnsafeSet | None) -> UnsafeSet:
     """Combine unsafe sets; box sets are merged into one ``Boxes`` (stacked rows).
 
-    ``None`` entries are skipped. With nothing left, an empty ``Union`` is returned.
+    Box sets ``[K_1, obs_dim]``, ``[K_2, obs_dim]``, … become one ``[K_1 + K_2 + …,
+    obs_dim]`` (batched ones ``[..., K, obs_dim]`` need the same leading axes), placed
+    first; unions among ``sets`` are opened one level. ``None`` entries are skipped. A
+    single set left is returned as it is; with nothing left, an empty ``Union`` is
+    returned.
+
+    Raises:
+      TypeError: an entry that is no unsafe set (nor ``None``).
+      ValueError: box sets of different ``obs_dim`` or leading (batch) axes.
+
+    >>> a = Boxes(low=jnp.zeros((1, 4)), high=jnp.ones((1, 4)))
+    >>> union(a, None, a).low.shape
+    (2, 4)
+    >>> u = union(NonFinite(), a, a)
+    >>> [type(s).__name__ for s in u.sets], u.sets[0].low.shape
+    (['Boxes', 'NonFinite'], (2, 4))
     """
     flat = []
     for s in sets:
@@ -289,7 +341,13 @@ def union(*sets: UnsafeSet | None) -> UnsafeSet:
 
 
 def is_unsafe(unsafe: UnsafeSet | None, obs: jax.Array) -> jax.Array:
-    """``obs [obs_dim] -> bool []``; ``None`` is the empty set."""
+    """``obs [obs_dim] -> bool []``: ``obs`` lies in ``unsafe``; ``None`` is the empty
+    set.
+
+    >>> nan = jnp.full(4, jnp.nan)
+    >>> bool(is_unsafe(None, nan)), bool(is_unsafe(NonFinite(), nan))
+    (False, True)
+    """
     if unsafe is None:
         return jnp.zeros((), bool)
     return unsafe.contains(obs)

@@ -36,14 +36,23 @@ SHIELD_MODES = ("none", "mask", "reset", "backtrack")
 
 @struct.dataclass
 class Decision:
-    """What one decision does (all scalars)."""
+    """What one decision does: every field a scalar ``[]`` (``action`` int32, the others
+    bool); under ``vmap`` over ``S`` seeds, ``[S]``. Exactly one of ``step``,
+    ``backtrack`` and ``reset`` is true.
 
-    action: jax.Array  # int32, the action for the real step (when ``step``)
-    step: jax.Array  # bool, take a real environment step
-    backtrack: jax.Array  # bool, return to a visited state
-    reset: jax.Array  # bool, revert to an initial state
-    dead_end: jax.Array  # bool, no allowed action
-    intervention: jax.Array  # bool, the shield changed the agent's choice
+    >>> import jax, jax.numpy as jnp
+    >>> d = decide("mask", jax.random.key(0), jnp.array([1.0, 2.0]), admissible=jnp.zeros(2, bool),
+    ...            banned=jnp.zeros(2, bool), epsilon=0.0, can_backtrack=False)
+    >>> int(d.action), bool(d.step), bool(d.dead_end), bool(d.intervention)  # greedy anyway
+    (1, True, True, False)
+    """
+
+    action: jax.Array  # int32 [], the action for the real step (when ``step``)
+    step: jax.Array  # bool [], take a real environment step
+    backtrack: jax.Array  # bool [], return to a visited state
+    reset: jax.Array  # bool [], revert to an initial state
+    dead_end: jax.Array  # bool [], no allowed action
+    intervention: jax.Array  # bool [], the shield changed the agent's choice
 
 
 @struct.dataclass
@@ -116,8 +125,8 @@ def decide(
     q: jax.Array,
     admissible: jax.Array,
     banned: jax.Array,
-    epsilon,
-    can_backtrack: jax.Array,
+    epsilon: float | jax.Array,
+    can_backtrack: bool | jax.Array,
 ) -> Decision:
     """One shield decision (module doc). ``mode`` is static (checked before it is hashed
     as the jitted decision's static argument).
@@ -128,9 +137,25 @@ def decide(
       q: ``[A]`` Q-values of the current observation.
       admissible: ``bool [A]`` from the look-ahead (ignored by ``"none"``).
       banned: ``bool [A]`` actions banned at this state by earlier backtracks.
-      epsilon: exploration rate.
-      can_backtrack: the history holds at least ``thresh`` states and the episode's
-        backtrack budget is not spent.
+      epsilon: ``float []`` exploration rate.
+      can_backtrack: ``bool []``: the history holds at least ``thresh`` states and the
+        episode's backtrack budget is not spent.
+
+    Returns:
+      A :class:`Decision` of scalars.
+
+    Raises:
+      ValueError: an unknown ``mode``, or ``q``, ``admissible`` or ``banned`` not of
+        shape ``[A]`` (the masks bool).
+
+    A dead end (every admissible action banned) with a history to return to:
+
+    >>> import jax, jax.numpy as jnp
+    >>> d = decide("backtrack", jax.random.key(0), jnp.array([1.0, 2.0]),
+    ...            admissible=jnp.array([False, True]), banned=jnp.array([False, True]),
+    ...            epsilon=0.1, can_backtrack=True)
+    >>> bool(d.dead_end), bool(d.backtrack), bool(d.step), bool(d.reset)
+    (True, True, False, False)
     """
     if not isinstance(mode, str) or mode not in SHIELD_MODES:
         raise ValueError(f"shield mode {mode!r} unknown; allowed: {', '.join(SHIELD_MODES)}")

@@ -428,6 +428,16 @@ def make_train(cfg: Config, reuse_tree: bool = True,
     it, and ``vmap`` it over a batch of keys for many seeds. ``reuse_tree``: carry the
     look-ahead from one decision to the next (the default) or grow it whole at every
     decision; the two runs are bit-identical (:func:`jaxshield.runner.make_loop`).
+
+    ``key`` is one PRNG key; every ``metrics`` field is ``[cfg.total_steps]`` (``[S,
+    total_steps]`` under ``vmap`` over ``S`` keys). Traced without compiling or
+    training, the shapes alone:
+
+    >>> import jax
+    >>> train = make_train(Config(preset="batched", depth=4, total_steps=40))
+    >>> runner, metrics = jax.eval_shape(train, jax.random.key(0))
+    >>> metrics.action.shape, metrics.violation.dtype, runner.history.capacity
+    ((40,), dtype('bool'), 32)
     """
     if not isinstance(cfg, Config):
         raise TypeError(f"cfg={cfg!r} is invalid: make_train takes a jaxshield.Config "
