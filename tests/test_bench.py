@@ -340,7 +340,7 @@ def test_a_standalone_bench_refuses_bad_arguments_before_any_work(script, argv, 
 
     module = importlib.import_module(f"jaxshield.bench.{script}")
     ran = []
-    monkeypatch.setattr(module, "_run", lambda args: ran.append(args.out))
+    monkeypatch.setattr(module, "_run", lambda args: ran.append(args.out) or str(args.out))
     assert module.main([*argv, "--out", str(tmp_path / "r.json")]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and says in err[0], err
@@ -359,7 +359,7 @@ def test_a_standalone_bench_refuses_a_users_file_before_any_work(script, tmp_pat
 
     module = importlib.import_module(f"jaxshield.bench.{script}")
     ran, afresh = [], []
-    monkeypatch.setattr(module, "_run", lambda args: ran.append(args.out))
+    monkeypatch.setattr(module, "_run", lambda args: ran.append(args.out) or str(args.out))
     # A run compiles afresh, whatever cache the environment names (not timed loads).
     monkeypatch.setattr(bench, "compile_afresh", lambda: afresh.append(len(ran)))
     notes = tmp_path / "notes.json"
