@@ -201,6 +201,18 @@ def test_the_depth_table_comes_from_the_csv_and_the_npz(quick_run):
         assert r["µs / decision"] == f"{npz['us_per_decision']:.0f}"
 
 
+def test_the_depth_lines_say_when_no_seed_solved(quick_run):
+    """Each depth line compares the shallow and the deep case's solve episodes; where no
+    seed of either solved, it says so (not "the same solve episode on every seed")."""
+    md = (quick_run / "summary.md").read_text()
+    solved = {r["case"]: r["solved"] for r in tables(md)[1 + 2 * len(C.CLAIMS)]}
+    for v, label in (("valid", "All states valid"), ("invalid", "One invalid region")):
+        (line,) = [x for x in md.splitlines() if x.startswith(f"- **{label}**")]
+        none = solved[NAMES[f"proposed_{v}"]] == solved[NAMES[f"deep_{v}"]] == "0%"
+        assert ("no seed solved at either depth" in line) == none, line
+        assert none or "solve episode" in line, line
+
+
 def test_with_nothing_unsafe_the_shield_changes_nothing(quick_run):
     rows = csv_rows(quick_run)
     score = {c: [(e["seed"], e["episode"], e["score"]) for e in rows if e["case"] == c]

@@ -368,7 +368,9 @@ def depth_section(n: dict[str, str], rows: dict[str, dict], timings: dict[str, d
                   f"{int(dp['backtracks'].sum())}, resets {int(sh['resets'].sum())} → "
                   f"{int(dp['resets'].sum())}")
         differ = "differing" if t["p"] < ALPHA else "not differing"
-        same = ("the same solve episode on every seed" if t["identical"] else
+        unsolved = sh["fraction_solved"] == 0 and dp["fraction_solved"] == 0
+        same = ("no seed solved at either depth" if unsolved else
+                "the same solve episode on every seed" if t["identical"] else
                 f"solve episodes {differ} significantly "
                 f"(median {num(sh['solved']['median'])} → {num(dp['solved']['median'])}, "
                 f"{p_is(t['p'])})")
