@@ -30,6 +30,7 @@ import _thread
 import os
 import sys
 import threading
+import time
 from collections.abc import Callable
 from typing import NoReturn
 
@@ -48,22 +49,35 @@ def heed_swallowed() -> None:
     printed as ``Exception ignored`` and dropped.
 
     Installs a ``sys.unraisablehook`` that delivers such an interrupt to the main thread
-    again a moment later (``_thread.interrupt_main``, from a timer: raised in the hook,
-    it would be dropped too; delivered while the main thread is in such code again, it
-    comes back here) and passes every other report to the hook before it. Calling it
-    again changes nothing."""
+    again a moment later (``_thread.interrupt_main``, from a thread of its own that
+    waits until the hook has returned: raised in the hook, it would be dropped too, and
+    the hook itself waits for that thread to start, as long as the machine makes it;
+    delivered while the main thread is in such code again, it comes back here) and
+    passes every other report to the hook before it. Calling it again changes
+    nothing."""
     previous = sys.unraisablehook
     if getattr(previous, "delivers_interrupts", False):
         return
+    # True while the hook runs, where the interrupt would be lost again. Cleared by one
+    # store, the hook's last statement: no call after it, where Python could raise.
+    inside = [False]
+
+    def again() -> None:
+        time.sleep(_AGAIN_S)
+        while inside[0]:
+            time.sleep(_AGAIN_S)
+        _thread.interrupt_main()
 
     def deliver(unraisable) -> None:
-        if unraisable.exc_type is not None and issubclass(unraisable.exc_type,
-                                                          KeyboardInterrupt):
-            again = threading.Timer(_AGAIN_S, _thread.interrupt_main)
-            again.daemon = True
-            again.start()
-        else:
+        if unraisable.exc_type is None or not issubclass(unraisable.exc_type,
+                                                         KeyboardInterrupt):
             previous(unraisable)
+            return
+        inside[0] = True
+        try:
+            threading.Thread(target=again, daemon=True).start()
+        finally:
+            inside[0] = False
 
     deliver.delivers_interrupts = True
     sys.unraisablehook = deliver

@@ -39,10 +39,17 @@ gc.callbacks.append(interrupt_in_gc)
 """
 
 
-def test_interrupt_dropped_in_a_gc_callback_is_delivered_again():
-    out = _python("""
+@pytest.mark.parametrize("again_s", [None, 0.0])
+def test_interrupt_dropped_in_a_gc_callback_is_delivered_again(again_s):
+    """Delivered again a moment later, or at once (``again_s = 0``: as on a machine so
+    busy that the hook is still running when the moment has passed, where it used to be
+    dropped a second time, and the program went on)."""
+    delay = "" if again_s is None else f"jaxshield.interrupts._AGAIN_S = {again_s}"
+    out = _python(f"""
         import gc, time
         import jaxshield  # installs the hook
+        import jaxshield.interrupts
+        {delay}
     """, _INTERRUPT_IN_GC.format(n=1), """
         try:
             gc.collect()
