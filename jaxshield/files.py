@@ -81,7 +81,9 @@ def sole_writer(lock: str | os.PathLike, what: str) -> Iterator[None]:
     ``ValueError`` naming ``what``), where it would have written over the first one's
     results and removed its checkpoint. The lock is the operating system's
     (``flock``), held by the open file: it ends with the process however that ends, so
-    a killed run never leaves a stale lock. The file is removed when the body ends.
+    a killed run never leaves a stale lock. The file is removed when the body ends; a
+    run that locked it just as the run before removed it locks the file now at the path
+    instead, so two runs never hold locks on two files of the same name.
 
     >>> import tempfile
     >>> lock = os.path.join(tempfile.mkdtemp(), "run.npz.lock")
@@ -97,19 +99,35 @@ def sole_writer(lock: str | os.PathLike, what: str) -> Iterator[None]:
 
     lock = os.fspath(lock)
     os.makedirs(folder_of(lock), exist_ok=True)
-    fd = os.open(lock, os.O_RDWR | os.O_CREAT, 0o666)
-    try:
-        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-    except OSError:
+    while True:
+        fd = os.open(lock, os.O_RDWR | os.O_CREAT, 0o666)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
+            os.close(fd)
+            raise Busy(f"{what} is being written by another run; wait for it to end, or "
+                       "choose another path") from None
+        if _same_file(fd, lock):
+            break
+        # The run before removed the file between our open and our lock: ours locks a
+        # file no other run can find. Lock the one at the path now.
         os.close(fd)
-        raise Busy(f"{what} is being written by another run; wait for it to end, or "
-                   "choose another path") from None
     try:
         yield
     finally:
         with contextlib.suppress(OSError):
             os.remove(lock)
         os.close(fd)
+
+
+def _same_file(fd: int, path: str) -> bool:
+    """Whether the open file ``fd`` is the file at ``path`` (not one removed since)."""
+    try:
+        here = os.stat(path)
+    except FileNotFoundError:
+        return False
+    mine = os.fstat(fd)
+    return (here.st_dev, here.st_ino) == (mine.st_dev, mine.st_ino)
 
 
 def drop_leftovers(path: str | os.PathLike) -> None:

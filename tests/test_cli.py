@@ -316,6 +316,35 @@ def test_an_out_path_under_a_quoted_tilde_goes_home(tmp_path, monkeypatch):
     assert list(work.iterdir()) == []
 
 
+def test_a_lock_taken_as_the_run_before_removes_it_is_the_one_at_the_path(tmp_path,
+                                                                          monkeypatch):
+    """The run before removes its lock file when it ends. A run that opened that file
+    just before (and locks it once it is free) would hold a lock on a file no one else
+    can find, and a third run would lock a new file of the same name: two writers.
+    Here the file is removed between the open and the lock: the run locks the file at
+    the path, and another run is refused."""
+    import fcntl
+
+    from jaxshield.files import Busy, sole_writer
+
+    lock = tmp_path / "r.npz.lock"
+    real_flock, removed = fcntl.flock, []
+
+    def flock_after_removal(fd, how):
+        if not removed:  # the run before ends now: its file goes
+            removed.append(True)
+            os.remove(lock)
+        return real_flock(fd, how)
+
+    monkeypatch.setattr(fcntl, "flock", flock_after_removal)
+    with sole_writer(lock, "r.npz"):
+        assert lock.exists()
+        with pytest.raises(Busy, match="r.npz is being written by another run"):
+            with sole_writer(lock, "r.npz"):
+                pass
+    assert removed and not lock.exists()
+
+
 def test_a_second_run_into_the_same_output_is_refused_while_the_first_runs(tmp_path, capsys):
     """Two runs started into one ``--out`` wrote over each other's results and removed
     each other's checkpoint; while one holds its output's lock (here this test holds
