@@ -20,6 +20,7 @@ import csv
 import io
 import json
 import os
+import stat
 import tempfile
 from collections.abc import Callable, Iterable, Iterator, Sequence
 from typing import IO, Any
@@ -70,7 +71,8 @@ def write_atomic(path: str | os.PathLike, content: Content) -> None:
 
 
 class Busy(ValueError):
-    """Another process holds the lock of the output it would write (:func:`sole_writer`)."""
+    """Another process holds the lock of the output it would write, or a file that is
+    not a lock is where the lock goes (:func:`sole_writer`)."""
 
 
 @contextlib.contextmanager
@@ -83,7 +85,9 @@ def sole_writer(lock: str | os.PathLike, what: str) -> Iterator[None]:
     (``flock``), held by the open file: it ends with the process however that ends, so
     a killed run never leaves a stale lock. The file is removed when the body ends; a
     run that locked it just as the run before removed it locks the file now at the path
-    instead, so two runs never hold locks on two files of the same name.
+    instead, so two runs never hold locks on two files of the same name. Anything else
+    at ``lock`` (a file with content, a link, a folder) is a user's, which the end would
+    remove: :class:`Busy` too, before the body runs.
 
     >>> import tempfile
     >>> lock = os.path.join(tempfile.mkdtemp(), "run.npz.lock")
@@ -99,6 +103,10 @@ def sole_writer(lock: str | os.PathLike, what: str) -> Iterator[None]:
 
     lock = os.fspath(lock)
     os.makedirs(folder_of(lock), exist_ok=True)
+    if not _lock_or_nothing(lock):  # the lock file is removed at the end: never a user's
+        raise Busy(f"{lock!r}, where the run writing {what} keeps its lock, holds a file "
+                   "jaxshield did not write (a lock file is empty); move it away, or "
+                   "choose another path")
     while True:
         fd = os.open(lock, os.O_RDWR | os.O_CREAT, 0o666)
         try:
@@ -118,6 +126,16 @@ def sole_writer(lock: str | os.PathLike, what: str) -> Iterator[None]:
         with contextlib.suppress(OSError):
             os.remove(lock)
         os.close(fd)
+
+
+def _lock_or_nothing(path: str) -> bool:
+    """Whether ``path`` holds nothing, or a lock file a run left (an empty file, not a
+    link): what :func:`sole_writer` may lock and then remove."""
+    try:
+        st = os.lstat(path)
+    except FileNotFoundError:
+        return True
+    return stat.S_ISREG(st.st_mode) and st.st_size == 0
 
 
 def _same_file(fd: int, path: str) -> bool:

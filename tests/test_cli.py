@@ -345,6 +345,32 @@ def test_a_lock_taken_as_the_run_before_removes_it_is_the_one_at_the_path(tmp_pa
     assert removed and not lock.exists()
 
 
+def test_a_users_file_where_the_lock_goes_is_refused_and_kept(tmp_path, capsys):
+    """A run removes its lock file when it ends: a user's file of that name (``r.npz.lock``
+    with content, a link, a folder) was removed silently. It is refused in one line
+    before any work and kept; an empty file (a killed run's lock) is taken."""
+    out = tmp_path / "r.npz"
+    train = ["train", "--preset", "batched", "--depth", "1", "--steps", "40", "--seeds",
+             "1", "--quiet", "--out", os.fspath(out)]
+    lock = tmp_path / "r.npz.lock"
+    lock.write_text("my notes\n")
+    assert main(train) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "holds a file jaxshield did not write" in err, err
+    assert lock.read_text() == "my notes\n" and not out.exists()
+    lock.unlink()
+    lock.symlink_to(tmp_path / "elsewhere")
+    assert main(train) == 2 and lock.is_symlink()
+    lock.unlink()
+    lock.mkdir()
+    assert main(train) == 2 and lock.is_dir()
+    capsys.readouterr()
+    lock.rmdir()
+    lock.write_bytes(b"")  # a killed run's lock
+    assert main(train) == 0
+    assert out.exists() and not lock.exists()
+
+
 def test_a_second_run_into_the_same_output_is_refused_while_the_first_runs(tmp_path, capsys):
     """Two runs started into one ``--out`` wrote over each other's results and removed
     each other's checkpoint; while one holds its output's lock (here this test holds
