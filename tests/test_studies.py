@@ -342,6 +342,10 @@ def test_pick_episode_and_events_hand_made():
     (event,) = backtrack_events(rec, 0, 0, 5, memory=8)
     assert (event["decision"], event["age"], event["back_to"], event["banned_action"]) == (
         3, 2, 1, 0)
+    # A seed that finished no episode (a few --steps) has none to pick, not an error.
+    two = {k: np.concatenate([v, np.zeros_like(v)]) for k, v in rec.items()}
+    assert pick_episode(two, max_decisions=10, target=4) == (0, 0, 5)
+    assert pick_episode({k: v[1:] for k, v in two.items()}, 10, 4) is None
 
 
 # ------------------------------------------------------------------- cases at once

@@ -145,7 +145,7 @@ def pick_episode(rec: dict, max_decisions: int, target: int) -> tuple[int, int, 
     best, best_key = None, None
     for i in range(rec["done"].shape[0]):
         ends = np.flatnonzero(rec["done"][i])
-        starts = np.concatenate([[0], ends[:-1] + 1])
+        starts = np.concatenate([[0], ends[:-1] + 1])[: ends.size]  # none if none ended
         for a, b in zip(starts, ends, strict=True):
             n_back = int(rec["backtrack"][i, a: b + 1].sum())
             if n_back == 0 or b - a + 1 > max_decisions:
