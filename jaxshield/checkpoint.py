@@ -30,6 +30,7 @@ from jaxshield.files import (
     UnreadableFile,
     folder_of,
     holds_results,
+    name_too_long,
     read_npz,
     write_atomic,
     written_by_us,
@@ -201,6 +202,9 @@ def check_path(path: str, resume: bool = False, restart: bool = False) -> None:
     except OSError as e:
         raise ValueError(f"checkpoint={path!r} is invalid: cannot write to {folder!r} "
                          f"({e.strerror or e})") from None
+    why = name_too_long(path)
+    if why is not None:
+        raise ValueError(f"checkpoint={path!r} is invalid: {why}; give a shorter name")
 
 
 def _jsonable(x):

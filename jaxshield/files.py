@@ -70,6 +70,31 @@ def write_atomic(path: str | os.PathLike, content: Content) -> None:
         raise
 
 
+# How much longer than a file's name its temporary file's is (:func:`write_atomic`):
+# ``.<name>.`` and ``.partial`` around mkstemp's 8 random characters.
+TEMPORARY_EXTRA = len("..") + 8 + len(".partial")
+
+
+def name_too_long(path: str | os.PathLike) -> str | None:
+    """Why :func:`write_atomic` cannot write ``path`` for the length of its name (None:
+    it can, or the folder's file system does not say): its temporary file's name,
+    :data:`TEMPORARY_EXTRA` bytes longer, must fit the file system's limit.
+
+    >>> name_too_long("run.npz") is None
+    True
+    """
+    name = os.fsencode(os.path.basename(os.fspath(path)))
+    try:
+        limit = os.pathconf(folder_of(path), "PC_NAME_MAX")
+    except (OSError, ValueError):
+        return None
+    most = limit - TEMPORARY_EXTRA
+    if len(name) <= most:
+        return None
+    return (f"its name is {len(name)} bytes long, at most {most} are allowed here (the file "
+            f"system's {limit}, less {TEMPORARY_EXTRA} for the temporary file written first)")
+
+
 class Busy(ValueError):
     """Another process holds the lock of the output it would write, or a file that is
     not a lock is where the lock goes (:func:`sole_writer`)."""

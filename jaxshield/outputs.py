@@ -18,6 +18,7 @@ from jaxshield.files import (
     UnreadableFile,
     folder_of,
     holds_results,
+    name_too_long,
     read_npz,
     write_atomic,
     written_by_us,
@@ -69,6 +70,10 @@ def check_output_file(path: str, force: bool, flag: str = "--out", ours=written_
         raise UsageError(f"jaxshield: error: {flag} {path!r} exists and is not {what}; "
                          f"choose another path or pass {force_flag} to replace it")
     writable_folder(folder_of(path))
+    why = name_too_long(path)
+    if why is not None:
+        raise UsageError(f"jaxshield: error: {flag} {path!r} is invalid: {why}; choose a "
+                         "shorter name")
     return path
 
 
@@ -88,6 +93,10 @@ def check_checkpoint(path: str, resume: bool, force: bool, start_over: str,
     if os.path.isdir(path):
         raise UsageError(f"jaxshield: error: the checkpoint path {path!r} is a folder; "
                          "move it away or choose another --out")
+    why = name_too_long(path)
+    if why is not None:
+        raise UsageError(f"jaxshield: error: the checkpoint path {path!r} is invalid: {why}; "
+                         "choose a shorter --out")
     if not os.path.exists(path):
         return f"no checkpoint at {path!r} yet: starting from the beginning" if resume else None
     if holds_results(path):

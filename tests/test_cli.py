@@ -345,6 +345,27 @@ def test_a_lock_taken_as_the_run_before_removes_it_is_the_one_at_the_path(tmp_pa
     assert removed and not lock.exists()
 
 
+def test_an_out_whose_files_cannot_be_named_is_refused_before_any_work(tmp_path, capsys):
+    """A file is written as a temporary file beside it first, 18 bytes longer in name:
+    an --out (or its checkpoint) within the file system's limit but not that much below
+    it ran to its end, without checkpoints, and its results went to the temporary
+    folder. Now it is refused in one line before any work, as is such a checkpoint of
+    ``run``."""
+    limit = os.pathconf(tmp_path, "PC_NAME_MAX")
+    for name, what in (("L" * (limit - 14) + ".npz", "--out"),
+                       ("C" * (limit - 24) + ".npz", "the checkpoint path")):  # OUT.ckpt
+        out = tmp_path / name
+        assert main(["train", "--preset", "batched", "--depth", "1", "--steps", "40",
+                     "--seeds", "1", "--quiet", "--out", os.fspath(out)]) == 2
+        err = capsys.readouterr().err
+        assert err.count("\n") == 1 and err.startswith(f"jaxshield: error: {what} "), err
+        assert "at most" in err and "choose a shorter" in err, err
+        assert list(tmp_path.iterdir()) == []
+    cfg = js.Config(preset="batched", depth=1, total_steps=40)
+    with pytest.raises(ValueError, match="checkpoint=.* is invalid: its name is"):
+        js.run(cfg, 1, progress=False, checkpoint=tmp_path / ("K" * (limit - 10)))
+
+
 def test_a_users_file_where_the_lock_goes_is_refused_and_kept(tmp_path, capsys):
     """A run removes its lock file when it ends: a user's file of that name (``r.npz.lock``
     with content, a link, a folder) was removed silently. It is refused in one line
