@@ -92,7 +92,7 @@ def test_compare_modes(modes):
             assert number(r["violations (total)"]) == 0
 
 
-def test_bad_arguments_exit_2(capsys, tmp_path):
+def test_bad_arguments_exit_2(capsys, tmp_path, monkeypatch):
     assert main("compare_modes", ["--seeds", "0"]) == 2
     assert main("compare_modes", ["--steps", "many"]) == 2
     assert main("compare_modes", ["--steps", str(2 * 10**9)]) == 2  # Config says no
@@ -101,6 +101,13 @@ def test_bad_arguments_exit_2(capsys, tmp_path):
     assert main("compare_modes", ["--out", str(blocked / "x")]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 4 and all(line.startswith("compare_modes: error:") for line in err)
+    monkeypatch.chdir(tmp_path)
+    for empty in ("", " "):  # said as train says it (was: "No such file or directory")
+        assert main("compare_modes", ["--quick", "--out", empty]) == 2
+        assert capsys.readouterr().err == (f"compare_modes: error: --out {empty!r} is "
+                                           "invalid: it names no folder; give a folder path "
+                                           "such as results/compare_modes\n")
+    assert sorted(os.listdir(tmp_path)) == ["file"]  # (no folder named " ")
 
 
 @pytest.mark.parametrize("name", sorted(STUDIES))

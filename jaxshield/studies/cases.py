@@ -205,6 +205,9 @@ def check_output_folder(out: str, name: str | None = None, settings: object = No
     ...     print(str(e).split(": ")[1])
     it is the committed record of the compare_modes study; give another folder
     """
+    if not out.strip():
+        raise ValueError(f"out={out!r} is invalid: it names no folder; give a folder path "
+                         f"such as results/{name or 'paper'}")
     other = another_record(out, name)
     if other is not None:
         raise ValueError(f"out={out!r} is invalid: it is the committed record of the "
