@@ -381,6 +381,9 @@ def _earlier_points(out: str, configs: dict, args, seeds) -> list[dict]:
 
 
 def cmd_sweep(args) -> int:
+    if not args.out.strip():  # (a blank one would be a folder named so)
+        raise UsageError("jaxshield: error: --out is empty; give a folder path such as "
+                         "results/sweep")
     configs = _sweep_grid(args)  # checked before joining other processes
     devices, process = start_jax(args)  # (a configuration does not start JAX's backend)
     # Every point's tree and replay checked against memory before the folder is made.

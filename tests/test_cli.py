@@ -366,6 +366,18 @@ def test_an_out_whose_files_cannot_be_named_is_refused_before_any_work(tmp_path,
         js.run(cfg, 1, progress=False, checkpoint=tmp_path / ("K" * (limit - 10)))
 
 
+def test_an_empty_sweep_folder_is_refused_as_an_empty_out(tmp_path, monkeypatch, capsys):
+    """``sweep --out ''`` said "cannot write to '': No such file or directory", and a
+    blank one swept into a folder named " "; both are refused as train's empty --out."""
+    monkeypatch.chdir(tmp_path)
+    for empty in ("", " "):
+        assert main(["sweep", "--preset", "batched", "--shield", "none", "--steps", "40",
+                     "--seeds", "1", "--quiet", "--out", empty]) == 2
+        assert capsys.readouterr().err == ("jaxshield: error: --out is empty; give a folder "
+                                           "path such as results/sweep\n")
+    assert list(tmp_path.iterdir()) == []
+
+
 def test_a_users_file_where_the_lock_goes_is_refused_and_kept(tmp_path, capsys):
     """A run removes its lock file when it ends: a user's file of that name (``r.npz.lock``
     with content, a link, a folder) was removed silently. It is refused in one line
