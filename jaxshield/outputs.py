@@ -97,6 +97,10 @@ def check_checkpoint(path: str, resume: bool, force: bool, start_over: str,
     if why is not None:
         raise UsageError(f"jaxshield: error: the checkpoint path {path!r} is invalid: {why}; "
                          "choose a shorter --out")
+    if os.path.islink(path) and not os.path.exists(path) and not force:
+        raise UsageError(f"jaxshield: error: the checkpoint path {path!r} is a link to "
+                         f"{os.readlink(path)!r}, which does not exist; remove it, or pass "
+                         f"{start_over} to write the checkpoint there")
     if not os.path.exists(path):
         return f"no checkpoint at {path!r} yet: starting from the beginning" if resume else None
     if holds_results(path):
@@ -131,7 +135,7 @@ def save_or_rescue(res, path: str) -> str:
     try:
         res.save(path)
         return path
-    except OSError as e:
+    except (OSError, ValueError) as e:  # (ValueError: a folder made there meanwhile)
         fd, rescue = tempfile.mkstemp(prefix="jaxshield-rescued-", suffix=".npz")
         os.close(fd)
         try:
@@ -139,8 +143,9 @@ def save_or_rescue(res, path: str) -> str:
         except OSError:
             os.remove(rescue)  # an empty file, not the results
             raise
-        sys.stderr.write(f"jaxshield: could not write {path!r} ({e.strerror or e}); the "
-                         f"results are saved in {rescue!r}\n")
+        why = e.strerror if isinstance(e, OSError) and e.strerror else str(e)
+        sys.stderr.write(f"jaxshield: could not write {path!r} ({why}); the results are "
+                         f"saved in {rescue!r}\n")
         return rescue
 
 

@@ -203,6 +203,36 @@ def test_results_that_cannot_be_written_anywhere_keep_the_checkpoint(tmp_path, c
     assert "results are lost" in err and "--resume" not in err, err
 
 
+def test_results_whose_path_became_a_folder_are_rescued(tmp_path, capsys, monkeypatch):
+    """A folder made at ``--out`` while the run ran: ``Results.save`` refuses it (a
+    ``ValueError``), and the results go to the temporary folder, said in one line, as for
+    a full disk (they went nowhere but the checkpoint, exit 2)."""
+    from jaxshield.outputs import save_or_rescue
+
+    res = js.run(js.Config(preset="batched", depth=1, total_steps=40), seeds=1)
+    monkeypatch.setattr(tempfile, "tempdir", str(tmp_path))
+    (tmp_path / "r.npz").mkdir()
+    capsys.readouterr()  # (the run's progress)
+    where = save_or_rescue(res, str(tmp_path / "r.npz"))
+    err = capsys.readouterr().err
+    assert os.path.dirname(where) == str(tmp_path) and "rescued" in where
+    assert err.count("\n") == 1 and "it is a folder" in err and where in err, err
+    np.testing.assert_array_equal(js.load(where).episode_returns, res.episode_returns)
+
+
+def test_a_checkpoint_path_linked_to_nothing_is_refused_in_cli_words(tmp_path, capsys):
+    """``OUT.ckpt`` a link whose target is missing: refused before any work, naming
+    ``--force`` (``run`` refused it later in its own words, ``restart=True``)."""
+    out = tmp_path / "r.npz"
+    os.symlink(tmp_path / "gone.npz", f"{out}.ckpt")
+    argv = ["train", "--preset", "batched", "--depth", "1", "--steps", "40", "--seeds", "1",
+            "--quiet", "--out", str(out)]
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "does not exist" in err and "--force" in err, err
+    assert not out.exists() and os.path.islink(f"{out}.ckpt")
+
+
 def test_a_sweep_point_saved_elsewhere_fails_the_sweep(tmp_path, capsys, monkeypatch):
     """A point whose results cannot be written in the sweep's folder goes to a temporary
     file (as ``train``'s do): the other points run and are written, the table lists only
