@@ -76,6 +76,20 @@ def positive_int(text: str) -> int:
     return bounded_int(text, 1, "a positive integer")
 
 
+# The most devices ``--cpu-devices`` splits the CPU into: each is a share of its cores,
+# and XLA takes seconds per thousand to make them (ten thousand: about half a minute).
+MAX_CPU_DEVICES = 1024
+
+
+def cpu_device_count(text: str) -> int:
+    """``--cpu-devices``: an integer from 1 to :data:`MAX_CPU_DEVICES`."""
+    v = bounded_int(text, 1, f"an integer from 1 to {MAX_CPU_DEVICES}")
+    if v > MAX_CPU_DEVICES:
+        raise argparse.ArgumentTypeError(f"expected an integer from 1 to {MAX_CPU_DEVICES} "
+                                         f"(devices sharing this machine's cores), got {v}")
+    return v
+
+
 def nonnegative_int(text: str) -> int:
     return bounded_int(text, 0, "an integer >= 0")
 

@@ -23,6 +23,7 @@ import numpy as np
 from jaxshield.args import (
     Parser,
     UsageError,
+    cpu_device_count,
     gather_processes,
     host_port,
     in_options,
@@ -98,10 +99,10 @@ def _add_config_args(p: argparse.ArgumentParser, many: bool = False) -> None:
     p.add_argument("--resume", action="store_true",
                    help="continue an interrupted run from its checkpoint")
     p.add_argument("--quiet", action="store_true", help="no cost estimate, no progress bar")
-    p.add_argument("--cpu-devices", type=positive_int, metavar="N",
-                   help="split the CPU into N devices (about a core each) and lay the seeds "
-                        "over them: faster long runs, compiled once, the same results "
-                        "(default: one device)")
+    p.add_argument("--cpu-devices", type=cpu_device_count, metavar="N",
+                   help="split the CPU into N devices (about a core each; N <= 1024) and lay "
+                        "the seeds over them: faster long runs, compiled once, the same "
+                        "results (default: one device)")
     g = p.add_argument_group(
         "several hosts", "start the same command on every host; each writes its own seeds' "
         "results (train: a .processN suffix on --out; sweep: a processN/ subfolder)")

@@ -465,3 +465,18 @@ def test_a_second_run_into_the_same_output_is_refused_while_the_first_runs(tmp_p
     left.write_bytes(b"half a checkpoint")
     assert main(train) == 0
     assert sorted(os.listdir(tmp_path)) == ["modes", "r.npz", "sweep"]
+
+
+@pytest.mark.parametrize("prog", ["train", "sweep", "study"])
+def test_more_cpu_devices_than_allowed_are_refused_before_jax_starts(tmp_path, capsys, prog):
+    """``--cpu-devices 100000`` made XLA create the devices for minutes (ten thousand took
+    half a minute); above 1024 it is one line, exit 2, before JAX starts."""
+    from jaxshield.studies import main as study_main
+
+    many = ["--cpu-devices", "100000", "--out", str(tmp_path / "x")]
+    run = {"train": lambda: main(["train", *many]), "sweep": lambda: main(["sweep", *many]),
+           "study": lambda: study_main("compare_modes", ["--quick", *many])}[prog]
+    assert run() == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "--cpu-devices" in err and "1 to 1024" in err, err
+    assert os.listdir(tmp_path) == []

@@ -36,6 +36,7 @@ from jaxshield.args import (
     Parser,
     UsageError,
     cpu_cores,
+    cpu_device_count,
     in_options,
     path,
     positive_int,
@@ -65,10 +66,10 @@ def parser(study: Study, prog: str | None = None) -> Parser:
     p.add_argument("--force", action="store_true",
                    help="replace the results of this study's run with other settings in "
                         "--out (default: stop with an error naming the difference)")
-    p.add_argument("--cpu-devices", type=positive_int, metavar="N", default=None,
-                   help="split the CPU into N devices and run N cases at once, each on a "
-                        "device with all its seeds (the same results; default: one device "
-                        f"per core, {cpu_cores()} here)")
+    p.add_argument("--cpu-devices", type=cpu_device_count, metavar="N", default=None,
+                   help="split the CPU into N devices (N <= 1024) and run N cases at once, "
+                        "each on a device with all its seeds (the same results; default: "
+                        f"one device per core, {cpu_cores()} here)")
     return p
 
 
