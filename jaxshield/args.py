@@ -76,6 +76,18 @@ def positive_int(text: str) -> int:
     return bounded_int(text, 1, "a positive integer")
 
 
+def seed_count(text: str) -> int:
+    """``--seeds``: an integer from 1 to :data:`jaxshield.placement.MAX_SEEDS`."""
+    from jaxshield.placement import MAX_SEEDS
+
+    what = f"an integer from 1 to {MAX_SEEDS:,}"
+    v = bounded_int(text, 1, what)
+    if v > MAX_SEEDS:
+        raise argparse.ArgumentTypeError(f"expected {what} (sweep more as several runs), "
+                                         f"got {v}")
+    return v
+
+
 # The most devices ``--cpu-devices`` splits the CPU into: each is a share of its cores,
 # and XLA takes seconds per thousand to make them (ten thousand: about half a minute).
 MAX_CPU_DEVICES = 1024

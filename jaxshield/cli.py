@@ -15,6 +15,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import os
+import re
 import sys
 from collections.abc import Iterator
 
@@ -32,6 +33,7 @@ from jaxshield.args import (
     path,
     positive_int,
     positive_seconds,
+    seed_count,
     split_cpu,
     str_list,
     wait_for_port,
@@ -56,6 +58,7 @@ from jaxshield.outputs import (
     is_record,
     save_then_drop,
 )
+from jaxshield.placement import MAX_SEEDS
 from jaxshield.shield import SHIELD_MODES
 
 # One set of defaults for a first run, Config's own: the command line shows them.
@@ -92,7 +95,8 @@ def _add_config_args(p: argparse.ArgumentParser, many: bool = False) -> None:
                    help="what entering an invalid region does")
     p.add_argument("--steps", type=positive_int, default=DEFAULT.total_steps,
                    help="decisions per seed")
-    p.add_argument("--seeds", type=positive_int, default=8, help="number of seeds (0 … N-1)")
+    p.add_argument("--seeds", type=seed_count, default=8,
+                   help=f"number of seeds (0 … N-1; N <= {MAX_SEEDS:,})")
     p.add_argument("--chunk", type=positive_int, default=None,
                    help="decisions per compiled chunk (default: at most 10 chunks, shorter "
                         "ones when a chunk would take more than a few seconds)")
@@ -179,13 +183,46 @@ OPTIONS = {"preset": "--preset", "env_id": "--env", "shield": "--shield", "depth
            "on_violation": "--on-violation", "total_steps": "--steps"}
 
 
+# Fields a preset sets and no option does. Seeds that do not fit in memory name the
+# largest part of a seed's runner: when that is one of these, the command line can
+# only run fewer seeds per device or choose another preset.
+PRESET_FIELDS = ("buffer_size", "hidden")
+
+
+def in_cli_words(message: str) -> str:
+    """A configuration's error in the command line's words: the fields its options set
+    named as those options (:func:`jaxshield.args.in_options`), and a memory error
+    naming a field only the preset sets said as what the command line can change.
+
+    >>> said = in_cli_words("buffer_size=100000 is invalid: 9 seeds' replay, history and "
+    ...                     "network need about 4.0 GiB, more than the 1.0 GiB available; "
+    ...                     "lower buffer_size or run fewer seeds on a device")
+    >>> said.split(": ")[0], said.split("; ")[1].split(" (")[0]
+    ('--seeds 9 is invalid', 'run fewer seeds on a device')
+    >>> "(the preset's buffer_size is 100000)" in said
+    True
+    """
+    message = in_options(message, OPTIONS)
+    fields = "|".join(PRESET_FIELDS)
+    m = re.match(rf"^({fields})=(.+?) is invalid: ((\d+) seeds'|one seed's)(.*); lower "
+                 rf"\1( or run fewer seeds on a device)?$", message)
+    if m is None:
+        return message
+    field, value, whose, count, why, _ = m.groups()
+    said = f"{whose}{why} (the preset's {field} is {value})"
+    if count is None:  # one seed
+        return f"--preset is invalid here: {said}; choose another --preset"
+    return (f"--seeds {count} is invalid: {said}; run fewer seeds on a device (--seeds, "
+            "--cpu-devices) or choose another --preset")
+
+
 def _config(args, shield: str, depth: int, regions: int) -> Config:
     try:
         return Config(preset=args.preset, env_id=args.env_id, shield=shield, depth=depth,
                       memory=args.memory, thresh=args.thresh, invalid_regions=regions,
                       on_violation=args.on_violation, total_steps=args.steps)
     except ValueError as e:
-        raise UsageError(f"jaxshield: error: {in_options(str(e), OPTIONS)}") from None
+        raise UsageError(f"jaxshield: error: {in_cli_words(str(e))}") from None
 
 
 def _summary_line(name: str, res) -> str:
@@ -213,7 +250,7 @@ def _cost_line(cfg: Config, seeds, devices, label: str | None = None) -> str:
     try:
         cost = estimate(cfg, seeds, devices, check=True)  # a tree too large: refused here
     except ValueError as e:
-        raise UsageError(f"jaxshield: error: {in_options(str(e), OPTIONS)}") from None
+        raise UsageError(f"jaxshield: error: {in_cli_words(str(e))}") from None
     return f"{label + ': ' if label else ''}{cost.describe()}"
 
 
@@ -236,7 +273,7 @@ def _resumable(cfg: Config, args, devices):
         except UnreadableFile:
             raise
         except ValueError as e:
-            raise UsageError(f"jaxshield: error: {in_options(str(e), OPTIONS)}") from None
+            raise UsageError(f"jaxshield: error: {in_cli_words(str(e))}") from None
 
     return done
 
@@ -325,7 +362,7 @@ def stored_difference(res, cfg: Config, seeds) -> str | None:
 
     why = config_difference(res.config, cfg.to_dict())
     if why is not None:
-        return in_options(why, OPTIONS)
+        return in_cli_words(why)
     if seeds is not None and sorted(res.seeds.tolist()) != sorted(seeds):
         return f"seeds {res.seeds.tolist()} there, {list(seeds)} asked"
     return None

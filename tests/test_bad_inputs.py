@@ -208,7 +208,7 @@ TABLE: list[Bad] = [
     cli("sweep: its table is a user's file", SWEEP, "not a sweep table",
         files={"sw/sweep.csv": "notes"}),
     cli("a depth beyond any memory", ["train", "--depth", "2000"], "2**1000 bytes"),
-    cli("more seeds than a run takes", ["train", "--seeds", "1000000000000"], "at most"),
+    cli("more seeds than a run takes", ["train", "--seeds", "1000000000000"], "16,777,216"),
     # ---------------------------------------------------------- command line: several hosts
     cli("a bad value beside a coordinator that is not there",
         ["train", "--coordinator", "localhost:1", "--num-processes", "2", "--process-id", "1",

@@ -480,3 +480,16 @@ def test_more_cpu_devices_than_allowed_are_refused_before_jax_starts(tmp_path, c
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "--cpu-devices" in err and "1 to 1024" in err, err
     assert os.listdir(tmp_path) == []
+
+
+def test_seeds_beyond_memory_are_said_in_the_command_lines_words(tmp_path, capsys):
+    """The largest part of a seed's runner is its replay, whose size only the preset
+    sets: the error named ``buffer_size``, which no option sets; it names ``--seeds``,
+    the buffer's size, and what the command line can change."""
+    assert main(["train", "--shield", "none", "--seeds", "16777216", "--out",
+                 str(tmp_path / "r.npz")]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1, err
+    assert err.startswith("jaxshield: error: --seeds 16777216 is invalid: "), err
+    assert "(the preset's buffer_size is" in err and "--cpu-devices" in err, err
+    assert "lower buffer_size" not in err and os.listdir(tmp_path) == []
