@@ -182,6 +182,46 @@ def in_options(message: str, options: dict[str, str]) -> str:
     return message
 
 
+# Fields a preset sets and no option does. Seeds that do not fit in memory name the
+# largest part of a seed's runner: when that is one of these, a command can only run
+# fewer seeds per device (or, where it has the option, choose another preset).
+PRESET_FIELDS = ("buffer_size", "hidden")
+
+
+def in_command_words(message: str, options: dict[str, str], spreads: bool = True) -> str:
+    """A configuration's error in a command's words: the fields its ``options`` set
+    named as those options (:func:`in_options`), and a memory error naming a field only
+    the preset sets said as what the command can change: fewer seeds, spread over
+    devices by ``--cpu-devices`` where the command does that (``spreads``), or another
+    ``--preset`` where it has the option.
+
+    >>> said = in_command_words("buffer_size=100000 is invalid: 9 seeds' replay, history "
+    ...                         "and network need about 4.0 GiB, more than the 1.0 GiB "
+    ...                         "available; lower buffer_size or run fewer seeds on a device",
+    ...                         {"preset": "--preset"})
+    >>> said.split(": ")[0], said.split("; ")[1].split(" (")[0]
+    ('--seeds 9 is invalid', 'run fewer seeds on a device')
+    >>> "(the preset's buffer_size is 100000)" in said, said.endswith("another --preset")
+    (True, True)
+    """
+    message = in_options(message, options)
+    fields = "|".join(PRESET_FIELDS)
+    m = re.match(rf"^({fields})=(.+?) is invalid: ((\d+) seeds'|one seed's)(.*); lower "
+                 rf"\1( or run fewer seeds on a device)?$", message)
+    if m is None:
+        return message
+    field, value, whose, count, why, _ = m.groups()
+    said = f"{whose}{why} (the preset's {field} is {value})"
+    presets = "--preset" in options.values()
+    if count is None:  # one seed: only another preset
+        return f"one seed is too large here: {said}" + ("; choose another --preset"
+                                                        if presets else "")
+    fewer = ("run fewer seeds on a device (--seeds, --cpu-devices)" if spreads
+             else "run fewer seeds (--seeds)")
+    return (f"--seeds {count} is invalid: {said}; {fewer}"
+            + (" or choose another --preset" if presets else ""))
+
+
 def host_port(text: str) -> str:
     """``HOST:PORT`` with a port in ``[1, 65535]`` (an IPv6 host in brackets)."""
     host, _, port = text.rpartition(":")

@@ -15,7 +15,6 @@ from __future__ import annotations
 import argparse
 import contextlib
 import os
-import re
 import sys
 from collections.abc import Iterator
 
@@ -27,7 +26,7 @@ from jaxshield.args import (
     cpu_device_count,
     gather_processes,
     host_port,
-    in_options,
+    in_command_words,
     int_list,
     nonnegative_int,
     path,
@@ -183,37 +182,10 @@ OPTIONS = {"preset": "--preset", "env_id": "--env", "shield": "--shield", "depth
            "on_violation": "--on-violation", "total_steps": "--steps"}
 
 
-# Fields a preset sets and no option does. Seeds that do not fit in memory name the
-# largest part of a seed's runner: when that is one of these, the command line can
-# only run fewer seeds per device or choose another preset.
-PRESET_FIELDS = ("buffer_size", "hidden")
-
-
 def in_cli_words(message: str) -> str:
-    """A configuration's error in the command line's words: the fields its options set
-    named as those options (:func:`jaxshield.args.in_options`), and a memory error
-    naming a field only the preset sets said as what the command line can change.
-
-    >>> said = in_cli_words("buffer_size=100000 is invalid: 9 seeds' replay, history and "
-    ...                     "network need about 4.0 GiB, more than the 1.0 GiB available; "
-    ...                     "lower buffer_size or run fewer seeds on a device")
-    >>> said.split(": ")[0], said.split("; ")[1].split(" (")[0]
-    ('--seeds 9 is invalid', 'run fewer seeds on a device')
-    >>> "(the preset's buffer_size is 100000)" in said
-    True
-    """
-    message = in_options(message, OPTIONS)
-    fields = "|".join(PRESET_FIELDS)
-    m = re.match(rf"^({fields})=(.+?) is invalid: ((\d+) seeds'|one seed's)(.*); lower "
-                 rf"\1( or run fewer seeds on a device)?$", message)
-    if m is None:
-        return message
-    field, value, whose, count, why, _ = m.groups()
-    said = f"{whose}{why} (the preset's {field} is {value})"
-    if count is None:  # one seed
-        return f"--preset is invalid here: {said}; choose another --preset"
-    return (f"--seeds {count} is invalid: {said}; run fewer seeds on a device (--seeds, "
-            "--cpu-devices) or choose another --preset")
+    """A configuration's error in the command line's words
+    (:func:`jaxshield.args.in_command_words` with :data:`OPTIONS`)."""
+    return in_command_words(message, OPTIONS)
 
 
 def _config(args, shield: str, depth: int, regions: int) -> Config:

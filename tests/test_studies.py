@@ -445,3 +445,20 @@ def test_cases_run_at_once_give_the_results_of_one_case_at_a_time(subprocess_env
                          timeout=600, env=subprocess_env())
     assert out.returncode == 0, out.stderr[-2000:]
     assert out.stdout.strip() == "same"
+
+
+def test_a_studys_seeds_beyond_memory_are_said_in_its_words(tmp_path, capsys):
+    """A study runs each case's seeds on one device: too many seeds for memory name
+    ``--seeds`` and the preset's buffer, not ``buffer_size`` (no option sets it) nor
+    ``--cpu-devices`` (which spreads cases, not seeds); above the most a run takes, the
+    option refuses them."""
+    from jaxshield.studies import main as study_main
+
+    out = str(tmp_path / "modes")
+    assert study_main("compare_modes", ["--seeds", "16777216", "--out", out]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "--seeds 16777216 is invalid" in err, err
+    assert "buffer_size is" in err and "--cpu-devices" not in err, err
+    assert study_main("compare_modes", ["--seeds", "16777217", "--out", out]) == 2
+    assert "from 1 to 16,777,216" in capsys.readouterr().err
+    assert os.listdir(tmp_path) == []

@@ -37,9 +37,10 @@ from jaxshield.args import (
     UsageError,
     cpu_cores,
     cpu_device_count,
-    in_options,
+    in_command_words,
     path,
     positive_int,
+    seed_count,
     split_cpu,
     writable_folder,
 )
@@ -56,7 +57,7 @@ def parser(study: Study, prog: str | None = None) -> Parser:
     """The parser of ``study``'s command line (errors raise ``UsageError``)."""
     d, q = study.default, study.quick
     p = Parser(prog=prog or study.name, description=study.description)
-    p.add_argument("--seeds", type=positive_int, default=None,
+    p.add_argument("--seeds", type=seed_count, default=None,
                    help=f"number of seeds (default {d.seeds})")
     p.add_argument("--steps", type=positive_int, default=None,
                    help=f"decisions per seed (default {d.steps})")
@@ -98,7 +99,8 @@ def main(study: Study, argv: list[str] | None = None, prog: str | None = None) -
             check_cases(study.cases(s), s.seeds)  # built and checked before any run
             check_output_folder(out, study.name, s, args.force)
         except ValueError as e:  # a case's configuration (--steps is the user's), --out
-            raise UsageError(f"{prog}: error: {in_options(str(e), STUDY_OPTIONS)}") from None
+            said = in_command_words(str(e), STUDY_OPTIONS, spreads=False)  # a case per device
+            raise UsageError(f"{prog}: error: {said}") from None
         # One device per core unless asked, if JAX has not started yet.
         split_cpu(args.cpu_devices or cpu_cores(), prog, required=args.cpu_devices is not None)
         writable_folder(out, prog)
