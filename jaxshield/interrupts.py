@@ -27,11 +27,13 @@ A program (``jaxshield``, a study's script, ``experiments/reliability.py``) catc
 from __future__ import annotations
 
 import _thread
+import contextlib
 import os
+import signal
 import sys
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from typing import NoReturn
 
 # The exit status of a program stopped by Ctrl-C (128 + SIGINT), as shells report it.
@@ -81,6 +83,31 @@ def heed_swallowed() -> None:
 
     deliver.delivers_interrupts = True
     sys.unraisablehook = deliver
+
+
+@contextlib.contextmanager
+def deferred() -> Iterator[None]:
+    """Hold a Ctrl-C back while the body runs, and raise it once the body has ended: for
+    a few quick steps that must all happen or none (a study's files moved into its
+    folder, one rename each). Only the main thread receives it; elsewhere this does
+    nothing.
+
+    >>> with deferred():
+    ...     moved = "all of it"
+    >>> moved
+    'all of it'
+    """
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    held: list = []
+    previous = signal.signal(signal.SIGINT, lambda *frame: held.append(frame))
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, previous)
+        if held and callable(previous):  # as it would have been delivered, now
+            previous(*held[0])
 
 
 def exit_with(status: int) -> NoReturn:

@@ -8,6 +8,7 @@ from. One run per study (module-scoped), since compiling dominates a quick run.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import os
 
 import numpy as np
@@ -462,3 +463,61 @@ def test_a_studys_seeds_beyond_memory_are_said_in_its_words(tmp_path, capsys):
     assert study_main("compare_modes", ["--seeds", "16777217", "--out", out]) == 2
     assert "from 1 to 16,777,216" in capsys.readouterr().err
     assert os.listdir(tmp_path) == []
+
+
+def _moving_study(files: dict[str, str]):
+    """A study of ``compare_modes``'s settings whose body writes ``files`` (and its
+    ``config.json``), run through :func:`cases.writes_folder`."""
+    from jaxshield.studies import cases
+    from jaxshield.studies import compare_modes as cm
+
+    def body(work, s, progress):
+        cases.write_config(work, s, [])
+        for name, text in files.items():
+            with open(os.path.join(work, name), "w") as f:
+                f.write(text)
+        return {"text": ""}
+
+    return functools.partial(cases.writes_folder("compare_modes", cm.DEFAULT)(body),
+                             s=cm.QUICK, progress=False)
+
+
+def test_a_folder_where_a_study_moves_a_file_is_refused_before_any_move(tmp_path):
+    """A folder in ``--out`` named as one of the study's files: the rename onto it
+    failed after the files before it had moved, ``--out`` part old, part new. It is
+    refused before the first move: ``--out`` as it was, the new files kept beside it."""
+    out = tmp_path / "modes"
+    _moving_study({"a.md": "old a", "b.md": "old b"})(str(out))
+    (out / "b.md").unlink()
+    (out / "b.md").mkdir()
+    (out / "b.md" / "mine.txt").write_text("a user's file")
+    with pytest.raises(ValueError, match="b.md' is a folder where the study writes"):
+        _moving_study({"a.md": "new a", "b.md": "new b"})(str(out))
+    assert (out / "a.md").read_text() == "old a"  # nothing moved
+    assert (out / "b.md" / "mine.txt").read_text() == "a user's file"
+    assert (tmp_path / ".modes.unfinished" / "a.md").read_text() == "new a"
+
+
+def test_a_ctrl_c_while_a_study_moves_its_files_waits_for_the_last(tmp_path, monkeypatch):
+    """Ctrl-C between two of the renames that move a study's files into ``--out`` left
+    it part old, part new; it is raised once every file has moved."""
+    import signal
+
+    from jaxshield.studies import cases
+
+    out = tmp_path / "modes"
+    real_replace, moved = os.replace, []
+
+    def replace_then_interrupt(src, dst):
+        real_replace(src, dst)
+        if os.path.dirname(dst) != str(out):  # a file written whole, not a move
+            return
+        moved.append(os.path.basename(dst))
+        if len(moved) == 1:
+            os.kill(os.getpid(), signal.SIGINT)  # the user's Ctrl-C, after the first
+
+    monkeypatch.setattr(cases.os, "replace", replace_then_interrupt)
+    with pytest.raises(KeyboardInterrupt):
+        _moving_study({"a.md": "new a", "b.md": "new b"})(str(out))
+    assert moved == ["a.md", "b.md", "config.json"]
+    assert (out / "b.md").read_text() == "new b" and not (tmp_path / ".modes.unfinished").exists()

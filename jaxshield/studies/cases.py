@@ -42,6 +42,7 @@ import numpy as np
 
 from jaxshield.config import Config
 from jaxshield.files import sole_writer, write_json
+from jaxshield.interrupts import deferred
 from jaxshield.outputs import in_checkout, is_record
 from jaxshield.results import EPISODE_COLUMNS, Results, estimate, run
 from jaxshield.studies.tables import column, fmt, median, median_iqr, read_csv, write_csv
@@ -263,7 +264,9 @@ def writes_folder(name: str, default: object):
 
     The folder is checked first (:func:`study_output`; a ``ValueError`` before anything
     runs); the body writes every file into :func:`unfinished_folder`, and only once it
-    returns are they moved into ``out``, one rename each. A run that fails or is
+    returns are they moved into ``out``, one rename each (a Ctrl-C meanwhile raised
+    after the last, :func:`jaxshield.interrupts.deferred`; a folder in ``out`` where a
+    file goes refused before the first, :func:`check_moves`). A run that fails or is
     interrupted leaves ``out`` as it was (the record of the run before stays whole) and
     what it had done in the unfinished folder, which the next run replaces. While it
     runs it holds a lock beside them (:func:`jaxshield.files.sole_writer`): a second run
@@ -282,12 +285,27 @@ def writes_folder(name: str, default: object):
                 os.makedirs(work)
                 result = body(work, s, progress)
                 os.makedirs(out, exist_ok=True)
-                for entry in sorted(os.listdir(work)):
-                    os.replace(os.path.join(work, entry), os.path.join(out, entry))
-                os.rmdir(work)
+                entries = sorted(os.listdir(work))
+                check_moves(work, out, entries)
+                with deferred():  # every file moved, or (before the first) none
+                    for entry in entries:
+                        os.replace(os.path.join(work, entry), os.path.join(out, entry))
+                    os.rmdir(work)
             return {**result, "out": out}
         return run
     return wrap
+
+
+def check_moves(work: str, out: str, entries: Sequence[str]) -> None:
+    """Refuse, before any file moves, a folder in ``out`` where the study would move a
+    file of ``work`` of the same name (a rename onto it fails, and ``out`` would be
+    left part old, part new): a ``ValueError`` naming it."""
+    for entry in entries:
+        src, dest = os.path.join(work, entry), os.path.join(out, entry)
+        if (os.path.isdir(dest) and not os.path.islink(dest)
+                and not (os.path.isdir(src) and not os.listdir(dest))):
+            raise ValueError(f"{dest!r} is a folder where the study writes its {entry}; "
+                             "move it away and run the study again")
 
 
 def write_config(out: str, settings: object, cases: list[Case]) -> None:
