@@ -108,6 +108,8 @@ def deferred() -> Iterator[None]:
         signal.signal(signal.SIGINT, previous)
         if held and callable(previous):  # as it would have been delivered, now
             previous(*held[0])
+        elif held and previous == signal.SIG_DFL:  # the system's: the process ends
+            os.kill(os.getpid(), signal.SIGINT)
 
 
 def exit_with(status: int) -> NoReturn:

@@ -151,3 +151,26 @@ def test_a_benchmark_script_interrupted_at_work_is_one_line(tmp_path, script, mo
     assert out.returncode == INTERRUPTED, out.stderr
     assert out.stderr.splitlines() == [f"{script}: interrupted"]
     assert not out_file.exists()
+
+
+@pytest.mark.parametrize("handler", ["default_int_handler", "SIG_DFL", "SIG_IGN"])
+def test_a_ctrl_c_held_back_is_delivered_as_it_would_have_been(handler):
+    """``deferred``: a Ctrl-C in its body comes after the body, as the handler before it
+    would have taken it: a ``KeyboardInterrupt``, the process ended by the signal, or
+    nothing (ignored)."""
+    out = _python(f"""
+        import os, signal
+        from jaxshield.interrupts import deferred
+        signal.signal(signal.SIGINT, signal.{handler})
+        try:
+            with deferred():
+                os.kill(os.getpid(), signal.SIGINT)
+                print("body ends", flush=True)
+            print("went on", flush=True)
+        except KeyboardInterrupt:
+            print("stopped", flush=True)
+    """, timeout=120)
+    expected = {"default_int_handler": (0, ["body", "ends", "stopped"]),
+                "SIG_DFL": (-2, ["body", "ends"]),
+                "SIG_IGN": (0, ["body", "ends", "went", "on"])}[handler]
+    assert (out.returncode, out.stdout.split()) == expected, out.stderr
