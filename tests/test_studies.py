@@ -517,7 +517,13 @@ def test_a_ctrl_c_while_a_study_moves_its_files_waits_for_the_last(tmp_path, mon
             os.kill(os.getpid(), signal.SIGINT)  # the user's Ctrl-C, after the first
 
     monkeypatch.setattr(cases.os, "replace", replace_then_interrupt)
-    with pytest.raises(KeyboardInterrupt):
-        _moving_study({"a.md": "new a", "b.md": "new b"})(str(out))
+    # Ctrl-C as a terminal gives it (a suite started in the background ignores SIGINT,
+    # and a held-back Ctrl-C is then ignored too, as it would have been).
+    previous = signal.signal(signal.SIGINT, signal.default_int_handler)
+    try:
+        with pytest.raises(KeyboardInterrupt):
+            _moving_study({"a.md": "new a", "b.md": "new b"})(str(out))
+    finally:
+        signal.signal(signal.SIGINT, previous)
     assert moved == ["a.md", "b.md", "config.json"]
     assert (out / "b.md").read_text() == "new b" and not (tmp_path / ".modes.unfinished").exists()
