@@ -61,14 +61,18 @@ def path(text: str) -> str:
     return os.path.expanduser(text)
 
 
-def bounded_int(text: str, lo: int, what: str) -> int:
-    """``int(text)`` if it is ``>= lo``, else an ``ArgumentTypeError`` naming ``what``."""
+def bounded_int(text: str, lo: int, what: str, hi: int | None = None,
+                above: str = "") -> int:
+    """``int(text)`` if it is ``>= lo`` (and, with ``hi``, ``<= hi``), else an
+    ``ArgumentTypeError`` naming ``what`` (and ``above``, said of a value over ``hi``)."""
     try:
         v = int(text)
     except ValueError:
         raise argparse.ArgumentTypeError(f"expected {what}, got {text!r}") from None
     if v < lo:
         raise argparse.ArgumentTypeError(f"expected {what}, got {v}")
+    if hi is not None and v > hi:
+        raise argparse.ArgumentTypeError(f"expected {what}{above}, got {v}")
     return v
 
 
@@ -80,12 +84,8 @@ def seed_count(text: str) -> int:
     """``--seeds``: an integer from 1 to :data:`jaxshield.placement.MAX_SEEDS`."""
     from jaxshield.placement import MAX_SEEDS
 
-    what = f"an integer from 1 to {MAX_SEEDS:,}"
-    v = bounded_int(text, 1, what)
-    if v > MAX_SEEDS:
-        raise argparse.ArgumentTypeError(f"expected {what} (sweep more as several runs), "
-                                         f"got {v}")
-    return v
+    return bounded_int(text, 1, f"an integer from 1 to {MAX_SEEDS:,}", MAX_SEEDS,
+                       " (sweep more as several runs)")
 
 
 # The most devices ``--cpu-devices`` splits the CPU into: each is a share of its cores,
@@ -95,11 +95,8 @@ MAX_CPU_DEVICES = 1024
 
 def cpu_device_count(text: str) -> int:
     """``--cpu-devices``: an integer from 1 to :data:`MAX_CPU_DEVICES`."""
-    v = bounded_int(text, 1, f"an integer from 1 to {MAX_CPU_DEVICES}")
-    if v > MAX_CPU_DEVICES:
-        raise argparse.ArgumentTypeError(f"expected an integer from 1 to {MAX_CPU_DEVICES} "
-                                         f"(devices sharing this machine's cores), got {v}")
-    return v
+    return bounded_int(text, 1, f"an integer from 1 to {MAX_CPU_DEVICES}", MAX_CPU_DEVICES,
+                       " (devices sharing this machine's cores)")
 
 
 def nonnegative_int(text: str) -> int:

@@ -143,9 +143,9 @@ def save_or_rescue(res, path: str) -> str:
         except OSError:
             os.remove(rescue)  # an empty file, not the results
             raise
-        why = e.strerror if isinstance(e, OSError) and e.strerror else str(e)
-        sys.stderr.write(f"jaxshield: could not write {path!r} ({why}); the results are "
-                         f"saved in {rescue!r}\n")
+        sys.stderr.write(f"jaxshield: could not write {path!r} "
+                         f"({getattr(e, 'strerror', None) or e}); the results are saved "
+                         f"in {rescue!r}\n")
         return rescue
 
 
