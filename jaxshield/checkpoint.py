@@ -120,6 +120,7 @@ class Saved:
     done: int  # decisions made
     leaves: list  # the runner's leaves (real seeds only)
     steps: dict  # per-decision outputs so far, [n_real, done] per field
+    run_seconds: float | None = None  # seconds those decisions ran (None: not recorded)
 
 
 def config_difference(have: dict, want: dict) -> str | None:
@@ -166,7 +167,19 @@ def read_saved(path: str, identity: dict, template, total: int, n_real: int,
         if v is None or v.shape != (n_real, done) or v.dtype != np.dtype(dt):
             raise ValueError(f"checkpoint {path!r} is corrupt: its outputs {k!r} do not "
                              f"cover {done} decisions of {n_real} seeds")
-    return Saved(path, done, leaves, {k: steps[k] for k in fields})
+    return Saved(path, done, leaves, {k: steps[k] for k in fields}, seconds_ran(meta))
+
+
+def seconds_ran(meta: dict) -> float | None:
+    """The seconds a checkpoint's decisions ran, compile excluded (its ``run_seconds``;
+    None where it records none, as a checkpoint of an earlier version does).
+
+    >>> seconds_ran({"run_seconds": 2.5}), seconds_ran({}), seconds_ran({"run_seconds": -1})
+    (2.5, None, None)
+    """
+    seconds = meta.get("run_seconds")
+    ok = isinstance(seconds, int | float) and not isinstance(seconds, bool)
+    return float(seconds) if ok and 0 <= seconds < float("inf") else None
 
 
 def check_path(path: str, resume: bool = False, restart: bool = False) -> None:

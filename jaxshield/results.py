@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 import os
 import sys
 import time
@@ -85,8 +86,9 @@ class Results:
         environments).
       episodes, env_steps: int ``[S]``, finished episodes and real environment steps.
       wall_time, compile_time: float seconds, the whole run (compile included) and
-        its compiling.
-      steps_per_second: float, decisions per second over all seeds, compile excluded.
+        its compiling; a resumed run's, those of the call that finished it.
+      steps_per_second: float, decisions per second over all seeds, compile excluded;
+        a resumed run's over all its parts (:func:`decision_rate`).
 
     :func:`run` returns one; :func:`summarise` builds one from per-decision arrays:
 
@@ -123,7 +125,7 @@ class Results:
     env_steps: np.ndarray  # int [S] real environment steps
     wall_time: float  # seconds, compile included
     compile_time: float  # seconds spent compiling (initialisation and chunks, every device)
-    steps_per_second: float  # decisions per second over all seeds, compile excluded
+    steps_per_second: float  # decisions per second over all seeds (every part), compile excluded
 
     @property
     def num_seeds(self) -> int:
@@ -320,8 +322,10 @@ def _train(blocks: placement.BlockPool, fns: tuple, total: int, chunk: int, cloc
     before = clock.compile
     runner, decided, pieces = _start(blocks, init_fn, clock), 0, []
     compile_done(bar, clock.compile - before, clock.compile)
+    earlier = 0.0  # seconds the decisions before this call ran (None: not recorded)
     if saved is not None:
         runner, decided, pieces = _resume(blocks, runner, saved), saved.done, [saved.steps]
+        earlier = saved.run_seconds
     compiled: dict[int, list] = {}
     first = True
     while decided < total:
@@ -340,9 +344,11 @@ def _train(blocks: placement.BlockPool, fns: tuple, total: int, chunk: int, cloc
         if checkpoint is not None and (decided < total or keep_last):
             pieces = [_join(pieces, n_real, total)]
             state = jax.tree.map(lambda x: x[:n_real], blocks.gather(runner))
+            meta = {"identity": _jsonable(identity), "done_steps": decided}
+            if earlier is not None:
+                meta["run_seconds"] = earlier + clock.run
             try:
-                ckpt.save(checkpoint, state, pieces[0],
-                          {"identity": _jsonable(identity), "done_steps": decided})
+                ckpt.save(checkpoint, state, pieces[0], meta)
             except OSError as e:
                 sys.stderr.write(f"jaxshield: could not write the checkpoint {checkpoint!r} "
                                  f"({e.strerror or e}); the run goes on without one\n")
@@ -463,13 +469,36 @@ def run(
         pieces = _train(blocks, (init_fn, chunk_fn), cfg.total_steps, chunk, clock, bar,
                         saved, path, identity, keep_last=keep_checkpoint)
     per_decision = _join(pieces, n_real, total)
-    ran = total - (saved.done if saved else 0)  # decisions made by this call
     results = summarise(cfg.to_dict(), lay.local_seeds, per_decision,
                         time.perf_counter() - clock.start, clock.compile,
-                        ran * n_real / max(clock.run, 1e-9))
+                        decision_rate(total, n_real, clock.run, saved))
     if path is not None and os.path.exists(path) and not keep_checkpoint:
         os.remove(path)
     return (results, per_decision) if keep_steps else results
+
+
+def decision_rate(total: int, n_seeds: int, seconds: float,
+                  saved: ckpt.Saved | None = None) -> float:
+    """Decisions per second over all ``n_seeds`` seeds of a run of ``total`` decisions
+    each, whose call ran ``seconds`` (compile excluded). A resumed run counts the
+    seconds its checkpoint recorded for the decisions before (``saved``): the rate of
+    the whole run, however it was split. Where the checkpoint recorded none (an earlier
+    version's), the rate of the decisions this call made; NaN when it made none.
+
+    >>> decision_rate(1000, 2, 0.5)
+    4000.0
+    >>> decision_rate(1000, 2, 0.0, ckpt.Saved("c.npz", 1000, [], {}, run_seconds=1.0))
+    2000.0
+    >>> decision_rate(1000, 2, 0.0, ckpt.Saved("c.npz", 1000, [], {}))
+    nan
+    """
+    if saved is not None and saved.run_seconds is not None:
+        seconds += saved.run_seconds
+    elif saved is not None:
+        total -= saved.done  # only this call's decisions have a time
+    if total == 0:
+        return math.nan
+    return total * n_seeds / max(seconds, 1e-9)
 
 
 def _jsonable(x):

@@ -317,3 +317,24 @@ def test_chunked_checkpointed_run_equals_plain_run(tmp_path):
     assert not ck.exists()  # removed once complete
     assert np.array_equal(plain.episode_returns, chunked.episode_returns, equal_nan=True)
     assert np.array_equal(plain.backtracks, chunked.backtracks)
+
+
+def test_a_resumed_runs_rate_covers_every_part(tmp_path):
+    # The checkpoint records the seconds its decisions ran, so a run resumed from it
+    # reports the rate of the whole run, not of the part after the resume (nothing, when
+    # the checkpoint was complete: a rate of 0 before).
+    cfg = js.Config(shield="none", invalid_regions=0, total_steps=200)
+    ck = os.fspath(tmp_path / "c.npz")
+    first = js.run(cfg, 2, progress=False, chunk_steps=100, checkpoint=ck,
+                   keep_checkpoint=True)
+    meta, leaves, steps = js.checkpoint.read(ck)
+    assert meta["run_seconds"] > 0
+    assert first.steps_per_second == 2 * 200 / meta["run_seconds"]
+    again = js.run(cfg, 2, progress=False, checkpoint=ck, resume=True, keep_checkpoint=True)
+    assert again.steps_per_second == first.steps_per_second
+    # A checkpoint that records no time (an earlier version's): no rate, not 0.
+    js.checkpoint.save(ck, leaves, steps, {k: v for k, v in meta.items()
+                                           if k != "run_seconds"})
+    unknown = js.run(cfg, 2, progress=False, checkpoint=ck, resume=True)
+    assert np.isnan(unknown.steps_per_second)
+    assert np.array_equal(unknown.episode_returns, first.episode_returns, equal_nan=True)
