@@ -202,11 +202,13 @@ def _summary_line(name: str, res) -> str:
     if res is None or not res.num_seeds:
         return (f"{name}: no seeds on this process's devices (the seeds fill fewer devices "
                 "than the run has); nothing written")
-    solved = res.solved_at
+    solved, rate = res.solved_at, res.steps_per_second
+    speed = (f"{rate:,.0f} decisions/s" if np.isfinite(rate) else
+             "decisions/s not known (its checkpoint recorded no time)")
     return (f"{name}: {res.num_seeds} seeds, episodes {int(np.median(res.episodes))} (median), "
             f"solved {np.mean(~np.isnan(solved)):.0%}, violations {int(res.violations.sum())}, "
             f"backtracks {int(res.backtracks.sum())}, resets {int(res.resets.sum())}, "
-            f"halted {int(res.halted.sum())}, {res.steps_per_second:,.0f} decisions/s")
+            f"halted {int(res.halted.sum())}, {speed}")
 
 
 def _say(args, line: str | None) -> None:
@@ -454,9 +456,10 @@ def _sweep_into(out: str, args, configs: dict, costs: dict, devices, seeds) -> i
             res = run(cfg, args.seeds, chunk_steps=args.chunk, progress=not args.quiet,
                       label=name, checkpoint=point, resume=args.resume, devices=devices,
                       keep_checkpoint=True, restart=args.recompute and not args.resume)
-            print(_summary_line(name, res))
             path = os.path.join(out, f"{name}.npz")
-            if save_then_drop(res, path, point) != path:
+            saved = save_then_drop(res, path, point)  # saved before anything is printed
+            print(_summary_line(name, res))
+            if saved != path:
                 elsewhere.append(name)  # not in the folder: not in its table
                 continue
         rows.append(_sweep_row(name, cfg, res))
@@ -515,7 +518,8 @@ def parser() -> argparse.ArgumentParser:
     t.add_argument("--force", action="store_true",
                    help="replace --out even if it is not a jaxshield results file or holds "
                         "another run's results, and start over instead of resuming an "
-                        "interrupted run")
+                        "interrupted run (its checkpoint OUT.ckpt is replaced too, whatever "
+                        "file is there)")
     s = sub.add_parser("sweep", help="train a grid of configurations, skipping finished ones",
                        description="Train every combination of --shield, --depth and "
                                    "--regions; a point already stored with the same "
@@ -523,9 +527,10 @@ def parser() -> argparse.ArgumentParser:
     _add_config_args(s, many=True)
     s.add_argument("--out", type=path, default="results/sweep", help="output folder")
     s.add_argument("--recompute", action="store_true",
-                   help="recompute a stored point whose configuration or seeds differ, and "
-                        "start over an interrupted one (default: stop with an error naming "
-                        "the difference)")
+                   help="recompute a stored point whose configuration or seeds differ, "
+                        "start over an interrupted one, and replace what is at the points' "
+                        "files, their checkpoints and sweep.csv even if a sweep did not "
+                        "write it (default: stop with an error naming the difference)")
     sub.add_parser("reproduce", help="reproduce the paper's figures (see --help)",
                    add_help=False)
     b = sub.add_parser("bench", help="benchmarks: look-ahead cost, training speed, scaling",

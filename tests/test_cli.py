@@ -1,5 +1,6 @@
 """The jaxshield command: help for every subcommand, one-line errors with exit 2."""
 
+import io
 import os
 import subprocess
 import sys
@@ -257,6 +258,23 @@ def test_a_sweep_point_saved_elsewhere_fails_the_sweep(tmp_path, capsys, monkeyp
         "none-depth0-regions0"]
     rescued = [f for f in os.listdir(tmp_path) if f.startswith("jaxshield-rescued-")]
     assert len(rescued) == 1 and js.load(tmp_path / rescued[0]).config["shield"] == "backtrack"
+
+
+def test_a_sweep_point_is_saved_before_its_line_is_printed(tmp_path, monkeypatch):
+    """A stdout that breaks (a closed pipe) when a point's summary is printed stops the
+    sweep, but the point's results are in the folder already: nothing computed is lost."""
+    out = tmp_path / "sweep"
+
+    class Closed(io.StringIO):
+        def write(self, text):
+            raise BrokenPipeError(32, "Broken pipe")
+
+    monkeypatch.setattr(sys, "stdout", Closed())
+    argv = ["sweep", "--preset", "batched", "--shield", "none", "--regions", "0",
+            "--steps", "40", "--seeds", "1", "--quiet", "--out", str(out)]
+    assert main(argv) == 1
+    assert os.listdir(out) == ["none-depth0-regions0.npz"]  # no checkpoint left either
+    assert js.load(out / "none-depth0-regions0.npz").num_seeds == 1
 
 
 def test_train_does_not_replace_another_runs_results(tmp_path, capsys):
