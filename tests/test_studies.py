@@ -527,3 +527,39 @@ def test_a_ctrl_c_while_a_study_moves_its_files_waits_for_the_last(tmp_path, mon
         signal.signal(signal.SIGINT, previous)
     assert moved == ["a.md", "b.md", "config.json"]
     assert (out / "b.md").read_text() == "new b" and not (tmp_path / ".modes.unfinished").exists()
+
+
+def test_a_users_folder_where_a_study_works_is_refused_and_kept(tmp_path):
+    """A study writes into ``.<name>.unfinished`` beside ``--out`` and deletes what is
+    there first: a folder of that name holding files no study wrote (no mark) is a
+    user's, refused before anything runs and kept; a link there is refused too. An
+    empty one, or one an interrupted study left, is taken, and the mark never reaches
+    ``--out``."""
+    cm = compare_modes
+
+    out, work = tmp_path / "modes", tmp_path / ".modes.unfinished"
+    work.mkdir()
+    (work / "notes.txt").write_text("a user's file")
+    with pytest.raises(ValueError, match="holds files no study wrote"):
+        _moving_study({"a.md": "new a"})(str(out))
+    assert (work / "notes.txt").read_text() == "a user's file" and not out.exists()
+    (work / "notes.txt").unlink()
+    (tmp_path / "elsewhere").mkdir()
+    work.rmdir()
+    work.symlink_to(tmp_path / "elsewhere")
+    with pytest.raises(ValueError, match="is a link"):
+        _moving_study({"a.md": "new a"})(str(out))
+    work.unlink()
+    work.mkdir()  # empty: taken
+    _moving_study({"a.md": "new a"})(str(out))
+    assert sorted(os.listdir(out)) == ["a.md", "config.json"] and not work.exists()
+
+    def interrupted(work_folder, s, progress):
+        raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        cases.writes_folder("compare_modes", cm.DEFAULT)(interrupted)(str(out), cm.QUICK,
+                                                                      progress=False)
+    assert os.listdir(work) == [cases.UNFINISHED_MARK]  # a study's: the next run takes it
+    _moving_study({"a.md": "newer a"})(str(out))
+    assert (out / "a.md").read_text() == "newer a" and not work.exists()

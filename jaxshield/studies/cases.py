@@ -218,10 +218,7 @@ def check_output_folder(out: str, name: str | None = None, settings: object = No
             "a folder whose config.json no study wrote")
         raise ValueError(f"out={out!r} is invalid: it is {what}; give a new or empty "
                          "folder, or one a study wrote")
-    unfinished = unfinished_folder(out)
-    if os.path.lexists(unfinished) and not os.path.isdir(unfinished):
-        raise ValueError(f"out={out!r} is invalid: {unfinished!r}, where a study writes "
-                         "its files until they are all written, is a file; move it away")
+    check_unfinished_folder(out)
     record = folder_record(out) if os.path.isdir(out) else None
     if record is None or name is None:
         return
@@ -247,6 +244,30 @@ def study_output(name: str, out: str, settings: object, default: object,
     return out
 
 
+# The file a study writes first into its unfinished folder: what holds it is a study's
+# own, which the next run into the same ``--out`` may delete (never moved into ``out``).
+UNFINISHED_MARK = ".written-by-a-study"
+
+
+def check_unfinished_folder(out: str) -> None:
+    """Refuse what is at ``out``'s :func:`unfinished_folder` if a run there would lose a
+    user's files: a file, a link, or a folder that holds files and not
+    :data:`UNFINISHED_MARK` (a run deletes that folder first, with what it holds). A
+    ``ValueError`` naming it; nothing there, an empty folder or a study's, None."""
+    unfinished = unfinished_folder(out)
+    if not os.path.lexists(unfinished):
+        return
+    where = (f"out={out!r} is invalid: {unfinished!r}, where a study writes its files "
+             "until they are all written,")
+    if os.path.islink(unfinished) or not os.path.isdir(unfinished):
+        what = "a link" if os.path.islink(unfinished) else "a file"
+        raise ValueError(f"{where} is {what}; move it away")
+    held = os.listdir(unfinished)
+    if held and UNFINISHED_MARK not in held:
+        raise ValueError(f"{where} holds files no study wrote, which the run would "
+                         "delete; move it away")
+
+
 def unfinished_folder(out: str) -> str:
     """Where a study writes its files until every one is written (:func:`writes_folder`):
     a hidden folder beside ``out``, on the same file system.
@@ -268,7 +289,9 @@ def writes_folder(name: str, default: object):
     after the last, :func:`jaxshield.interrupts.deferred`; a folder in ``out`` where a
     file goes refused before the first, :func:`check_moves`). A run that fails or is
     interrupted leaves ``out`` as it was (the record of the run before stays whole) and
-    what it had done in the unfinished folder, which the next run replaces. While it
+    what it had done in the unfinished folder, which the next run replaces (a folder
+    there that holds files and not the study's mark, :data:`UNFINISHED_MARK`, is a
+    user's: refused, :func:`check_unfinished_folder`). While it
     runs it holds a lock beside them (:func:`jaxshield.files.sole_writer`): a second run
     into ``out`` meanwhile is refused (:class:`~jaxshield.files.Busy`, a ``ValueError``)
     before it runs anything. The result's ``"out"`` is ``out``.
@@ -280,16 +303,20 @@ def writes_folder(name: str, default: object):
             out = study_output(name, out, s, default, progress, force)
             work = unfinished_folder(out)
             with sole_writer(work + ".lock", repr(out)):  # the one run writing out
+                check_unfinished_folder(out)  # (again: it may have changed meanwhile)
                 if os.path.isdir(work):
                     shutil.rmtree(work)
                 os.makedirs(work)
+                mark = os.path.join(work, UNFINISHED_MARK)
+                write_json(mark, {"out": out})
                 result = body(work, s, progress)
                 os.makedirs(out, exist_ok=True)
-                entries = sorted(os.listdir(work))
+                entries = sorted(set(os.listdir(work)) - {UNFINISHED_MARK})
                 check_moves(work, out, entries)
                 with deferred():  # every file moved, or (before the first) none
                     for entry in entries:
                         os.replace(os.path.join(work, entry), os.path.join(out, entry))
+                    os.remove(mark)
                     os.rmdir(work)
             return {**result, "out": out}
         return run
