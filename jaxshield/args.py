@@ -190,7 +190,8 @@ def in_command_words(message: str, options: dict[str, str], spreads: bool = True
     named as those options (:func:`in_options`), and a memory error naming a field only
     the preset sets said as what the command can change: fewer seeds, spread over
     devices by ``--cpu-devices`` where the command does that (``spreads``), or another
-    ``--preset`` where it has the option.
+    ``--preset`` where it has the option. A depth whose seeds' trees do not fit says
+    fewer seeds with the same options.
 
     >>> said = in_command_words("buffer_size=100000 is invalid: 9 seeds' replay, history "
     ...                         "and network need about 4.0 GiB, more than the 1.0 GiB "
@@ -200,13 +201,20 @@ def in_command_words(message: str, options: dict[str, str], spreads: bool = True
     ('--seeds 9 is invalid', 'run fewer seeds on a device')
     >>> "(the preset's buffer_size is 100000)" in said, said.endswith("another --preset")
     (True, True)
+    >>> in_command_words("depth=20 is invalid: … for 64 seeds, …; lower depth or run fewer "
+    ...                  "seeds on a device", {"depth": "--depth"}).split("; ")[1]
+    'lower --depth or run fewer seeds on a device (--seeds, --cpu-devices)'
     """
     message = in_options(message, options)
     fields = "|".join(PRESET_FIELDS)
     m = re.match(rf"^({fields})=(.+?) is invalid: ((\d+) seeds'|one seed's)(.*); lower "
                  rf"\1( or run fewer seeds on a device)?$", message)
-    if m is None:
-        return message
+    if m is None:  # a depth: fewer seeds said with the options that give them
+        tail = " or run fewer seeds on a device"
+        if not message.endswith(tail):
+            return message
+        return message[:-len(tail)] + (f"{tail} (--seeds, --cpu-devices)" if spreads
+                                       else " or run fewer seeds (--seeds)")
     field, value, whose, count, why, _ = m.groups()
     said = f"{whose}{why} (the preset's {field} is {value})"
     presets = "--preset" in options.values()

@@ -557,15 +557,17 @@ def check_fits(num_actions: int, obs_dim: int, depth: int, trees: int = 1,
         the next (:func:`jaxshield.canopy.canopy_bytes`).
 
     Raises:
-      ValueError: naming ``depth``, the memory needed and the memory available.
+      ValueError: naming ``depth``, the memory needed and the memory available (and,
+        when one seed's tree fits, that fewer seeds on a device would).
     """
-    need, limit = trees * seed_tree_bytes(num_actions, obs_dim, depth, carried), memory_limit()
-    if need > limit:
+    one, limit = seed_tree_bytes(num_actions, obs_dim, depth, carried), memory_limit()
+    if trees * one > limit:
         per = f" for {trees} seeds" if trees > 1 else " per seed"
+        fewer = " or run fewer seeds on a device" if one <= limit < trees * one else ""
         raise ValueError(
             f"depth={depth!r} is invalid: a look-ahead of {num_actions}**{depth} states "
-            f"needs {gibibytes(need)}{per}, more than the {limit / 2**30:.1f} "
-            "GiB available; lower depth"
+            f"needs {gibibytes(trees * one)}{per}, more than the {limit / 2**30:.1f} "
+            f"GiB available; lower depth{fewer}"
         )
 
 

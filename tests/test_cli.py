@@ -511,3 +511,21 @@ def test_seeds_beyond_memory_are_said_in_the_command_lines_words(tmp_path, capsy
     assert err.startswith("jaxshield: error: --seeds 16777216 is invalid: "), err
     assert "(the preset's buffer_size is" in err and "--cpu-devices" in err, err
     assert "lower buffer_size" not in err and os.listdir(tmp_path) == []
+
+
+def test_trees_of_many_seeds_beyond_memory_say_fewer_seeds_too(tmp_path, capsys):
+    """A depth whose trees fit one seed but not all the seeds of a device: the error
+    names --depth and says that fewer seeds on a device, or more devices, would do."""
+    from jaxshield.lookahead import memory_limit, seed_tree_bytes
+
+    depth = next(d for d in range(1, 33)
+                 if 64 * seed_tree_bytes(2, 4, d, carried=True) > memory_limit())
+    assert seed_tree_bytes(2, 4, depth, carried=True) <= memory_limit()
+    assert main(["train", "--depth", str(depth), "--seeds", "64", "--out",
+                 str(tmp_path / "r.npz")]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and err.startswith(f"jaxshield: error: --depth {depth} is "
+                                                   "invalid"), err
+    assert err.rstrip().endswith("lower --depth or run fewer seeds on a device (--seeds, "
+                                 "--cpu-devices)"), err
+    assert os.listdir(tmp_path) == []

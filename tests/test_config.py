@@ -98,8 +98,12 @@ def test_memory_check_counts_every_seed_on_a_device():
 
     depth = next(d for d in range(60) if tree_bytes(2, 4, d) * 64 > memory_limit())
     check_fits(2, 4, depth, trees=1)  # one tree fits ...
-    with pytest.raises(ValueError, match="for 64 seeds"):
+    with pytest.raises(ValueError, match="for 64 seeds") as e:
         check_fits(2, 4, depth, trees=64)  # ... sixty-four do not
+    assert str(e.value).endswith("lower depth or run fewer seeds on a device")
+    with pytest.raises(ValueError) as e:  # one does not fit either: fewer seeds won't do
+        check_fits(2, 4, depth + 40, trees=64)
+    assert str(e.value).endswith("lower depth"), str(e.value)
 
 
 def test_memory_check_counts_trees_and_runners_together(monkeypatch):
