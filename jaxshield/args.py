@@ -209,20 +209,19 @@ def in_command_words(message: str, options: dict[str, str], spreads: bool = True
     fields = "|".join(PRESET_FIELDS)
     m = re.match(rf"^({fields})=(.+?) is invalid: ((\d+) seeds'|one seed's)(.*); lower "
                  rf"\1( or run fewer seeds on a device)?$", message)
+    fewer = ("run fewer seeds on a device (--seeds, --cpu-devices)" if spreads
+             else "run fewer seeds (--seeds)")
     if m is None:  # a depth: fewer seeds said with the options that give them
         tail = " or run fewer seeds on a device"
         if not message.endswith(tail):
             return message
-        return message[:-len(tail)] + (f"{tail} (--seeds, --cpu-devices)" if spreads
-                                       else " or run fewer seeds (--seeds)")
+        return f"{message[:-len(tail)]} or {fewer}"
     field, value, whose, count, why, _ = m.groups()
     said = f"{whose}{why} (the preset's {field} is {value})"
     presets = "--preset" in options.values()
     if count is None:  # one seed: only another preset
         return f"one seed is too large here: {said}" + ("; choose another --preset"
                                                         if presets else "")
-    fewer = ("run fewer seeds on a device (--seeds, --cpu-devices)" if spreads
-             else "run fewer seeds (--seeds)")
     return (f"--seeds {count} is invalid: {said}; {fewer}"
             + (" or choose another --preset" if presets else ""))
 

@@ -563,7 +563,7 @@ def check_fits(num_actions: int, obs_dim: int, depth: int, trees: int = 1,
     one, limit = seed_tree_bytes(num_actions, obs_dim, depth, carried), memory_limit()
     if trees * one > limit:
         per = f" for {trees} seeds" if trees > 1 else " per seed"
-        fewer = " or run fewer seeds on a device" if one <= limit < trees * one else ""
+        fewer = " or run fewer seeds on a device" if one <= limit else ""
         raise ValueError(
             f"depth={depth!r} is invalid: a look-ahead of {num_actions}**{depth} states "
             f"needs {gibibytes(trees * one)}{per}, more than the {limit / 2**30:.1f} "
