@@ -1,6 +1,6 @@
 """Benchmark: shielded against unshielded training, per decision, and one learning step.
 
-    python experiments/bench_train.py [--seeds 1 8 32] [--steps 1000] [--depths 4 8 10]
+    python experiments/bench_train.py [--seeds 1 8 32] [--steps 1000] [--depths 4 8 12]
                                       [--presets paper tuned] [--repeats 3]
                                       [--out results/bench_train.json]
 

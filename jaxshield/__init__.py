@@ -3,14 +3,20 @@
 The public API:
 
 - environments: :func:`make_env`, :data:`SUPPORTED_ENVS`;
-- unsafe sets: :class:`Boxes`, :class:`NonFinite`, :class:`Predicate`, :func:`union`,
-  :func:`random_boxes`;
-- look-ahead: :func:`admissible`, :func:`expand` (the whole tree), and
-  :mod:`jaxshield.canopy` (the tree carried from one decision to the next);
-- the functional ring buffer: :mod:`jaxshield.ring`;
-- the shield decision: :func:`decide`, :func:`backtrack`;
-- training: :class:`Config`, :func:`make_train` (``train(key)``, pure), :func:`run`
-  (all seeds, host results), :class:`Results` and :func:`load`;
+- unsafe sets: :class:`Boxes`, :class:`NonFinite`, :class:`Predicate`, :func:`union`
+  (a :class:`Union`), :func:`random_boxes`; :func:`is_unsafe` (the test of one
+  observation) and :func:`invalid_observation` (what the agent sees while in the
+  unsafe set: one element made NaN);
+- look-ahead: :func:`admissible`, :func:`expand` (the whole tree, a :class:`Tree`),
+  :func:`leaf_actions` (each leaf's action sequence), :func:`tree_steps` (its model
+  steps), and :mod:`jaxshield.canopy` (the tree carried from one decision to the next);
+- the functional ring buffer: :mod:`jaxshield.ring`, holding a :class:`Visit` per state
+  of the history and a :class:`Transition` per replayed step;
+- the shield decision: :func:`decide` (a :class:`Decision`; the modes
+  :data:`SHIELD_MODES`), :func:`backtrack`;
+- training: :class:`Config` (its learner a :class:`Hyper`), :func:`make_train`
+  (``train(key)``, pure), :func:`run` (all seeds, host results), :class:`Results` and
+  :func:`load`; per-decision outputs to episodes and spreads: :mod:`jaxshield.metrics`;
 - reproducible rounding on the CPU: :mod:`jaxshield.rounding` (imported first: it caps
   XLA's CPU instruction set so that no multiply and add are fused, before any backend
   starts);

@@ -25,8 +25,9 @@ class UsageError(Exception):
 
 
 class DefaultsFormatter(argparse.HelpFormatter):
-    """Help that ends every option's line with its default (lists comma-separated);
-    options with no default (None) or off by default (a flag) show none."""
+    """Help that ends every option's line with its default, a list as the option takes
+    it (space-separated where it takes several values, else comma-separated); options
+    with no default (None) or off by default (a flag) show none."""
 
     def _get_help_string(self, action):
         text = action.help or ""
@@ -34,7 +35,11 @@ class DefaultsFormatter(argparse.HelpFormatter):
         if (not action.option_strings or "%(default)" in text or d is None or d is False
                 or d is argparse.SUPPRESS):
             return text
-        shown = ",".join(map(str, d)) if isinstance(d, list | tuple) else str(d)
+        if isinstance(d, list | tuple):
+            several = action.nargs in ("+", "*") or isinstance(action.nargs, int)
+            shown = (" " if several else ",").join(map(str, d))
+        else:
+            shown = str(d)
         return f"{text} (default: {shown.replace('%', '%%')})".lstrip()
 
 

@@ -1,7 +1,7 @@
 """What a run will cost and how far it has got: the estimate shown before it starts
-(:func:`estimate`, a :class:`Cost`), the chunk length that keeps the bar and the
-checkpoints moving, and the progress bar (``tqdm.auto``: a widget in notebooks, one
-line per state in a log file) with its compile-time bookkeeping.
+(a :class:`Cost`, made by :func:`jaxshield.results.estimate`), the chunk length that
+keeps the bar and the checkpoints moving, and the progress bar (``tqdm.auto``: a widget
+in notebooks, one line per state in a log file) with its compile-time bookkeeping.
 """
 
 from __future__ import annotations
@@ -96,7 +96,8 @@ _CHUNK_SECONDS = 3.0
 
 @dataclass(frozen=True)
 class Cost:
-    """What a run will cost, estimated before it starts (see :func:`estimate`)."""
+    """What a run will cost, estimated before it starts (see
+    :func:`jaxshield.results.estimate`)."""
 
     shield: str
     depth: int

@@ -6,13 +6,18 @@ record; ``--quick`` writes ``results/quick/bench.json`` and its Markdown instead
 
 - the look-ahead decision against the raw cost of its ``2**(n+1) - 2`` model steps, and
   its compile time per depth,
+- what those compiled decisions run: their kernels and their sines and cosines, the
+  tree's against its raw steps' (:mod:`jaxshield.bench.compiled`),
 - the carried tree's decision (one new level) against the raw cost of its steps,
 - one root's decisions of both inside a ``lax.scan``, as training makes them (no call's
   dispatch),
-- shielded against unshielded training per decision, the carried tree against the
-  whole tree inside training, and the shield's and the look-ahead's shares of a
-  decision against the whole tree's raw steps, the look-ahead also timed alone with
-  the moves of those runs,
+- shielded against unshielded training per decision, the compile time of its chunks,
+  the carried tree against the whole tree inside training, and the shield's and the
+  look-ahead's shares of a decision against the whole tree's raw steps, the look-ahead
+  also timed alone with the moves of those runs,
+- the learning call against its fitted steps alone and as many bare Adam steps,
+- the published learner (``paper``) against one batch step (``batched``),
+- the shield-free loop against a plain DQN scan with the same hyperparameters,
 - seeds per minute of a sweep for 1, 8, 32 and 128 seeds,
 - scaling of one sweep over 1, 2 and 4 (forced host) devices,
 - the deep look-ahead in processes on all the cores and on one.

@@ -31,7 +31,7 @@ preset's optimiser) beside the floor: ``G`` bare jitted ``optax.adam`` updates o
 ``dqn.fit_sequence`` on the same fixed batches: the ``G`` TD steps without the replay
 sample). All run as a ``lax.scan`` of many calls so that dispatch is not timed.
 
-    python experiments/bench_train.py [--seeds 1 8 32] [--steps 1000] [--depths 4 8 10]
+    python experiments/bench_train.py [--seeds 1 8 32] [--steps 1000] [--depths 4 8 12]
                                       [--presets paper tuned] [--repeats 3]
                                       [--out results/bench_train.json]
 
@@ -616,7 +616,7 @@ def bench_learners(seeds=(1, 8, 32), steps: int = 1000, repeats: int = 7,
 
 
 def training_report(presets=("paper", "tuned"), seeds=(1, 8, 32), steps: int = 1000,
-                    depths=(4, 8, 10), repeats: int = 3) -> tuple[list[dict], list[dict]]:
+                    depths=(4, 8, 12), repeats: int = 3) -> tuple[list[dict], list[dict]]:
     """``(throughput rows, learn-step rows)`` for every preset and seed count."""
     rows, learn = [], []
     for preset in presets:
@@ -637,7 +637,7 @@ def _parse(argv):
                    help="seed counts, each run side by side under vmap")
     p.add_argument("--steps", type=positive_int, default=1000,
                    help="decisions per timed chunk")
-    p.add_argument("--depths", type=nonnegative_int, nargs="+", default=[4, 8, 10],
+    p.add_argument("--depths", type=nonnegative_int, nargs="+", default=[4, 8, 12],
                    help="look-ahead depths of the shielded runs")
     p.add_argument("--presets", nargs="+", choices=PRESETS, default=["paper", "tuned"],
                    help="learner presets")
