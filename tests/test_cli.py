@@ -45,6 +45,23 @@ def test_defaults_are_configs_and_shown_in_help(capsys):
     assert "(default: results/paper)" in " ".join(capsys.readouterr().out.split())
 
 
+def test_list_defaults_shown_as_the_option_takes_them():
+    """A list default reads as the option parses it: space-separated for an option of
+    several values (``--seeds 1 8 32``), comma-separated for one comma list
+    (``--shield none,backtrack``); either form typed back gives the default."""
+    from jaxshield.args import Parser, str_list
+
+    p = Parser(prog="x")
+    p.add_argument("--seeds", type=int, nargs="+", default=[1, 8, 32], help="seed counts")
+    p.add_argument("--shield", type=str_list(js.SHIELD_MODES), default=["none", "backtrack"],
+                   help="modes")
+    text = " ".join(p.format_help().split())
+    assert "seed counts (default: 1 8 32)" in text
+    assert "modes (default: none,backtrack)" in text
+    back = p.parse_args(["--seeds", *"1 8 32".split(), "--shield", "none,backtrack"])
+    assert back.seeds == [1, 8, 32] and back.shield == ["none", "backtrack"]
+
+
 def test_console_entry_point_reports_without_traceback():
     out = subprocess.run([sys.executable, "-m", "jaxshield.cli", "train", "--depth", "-3"],
                          capture_output=True, text=True, timeout=120)
