@@ -400,6 +400,46 @@ def test_cases_at_once_one_per_device_and_a_failure_loses_no_other(monkeypatch):
     assert [label for label, _ in seen][:2] == ["bad", "e"]  # the longest first
 
 
+def test_a_ctrl_c_keeps_the_cases_running_at_once(monkeypatch, capsys):
+    """Ctrl-C while cases run at once: the cases not started are dropped, and every case
+    that had started (it cannot be stopped, and the process waits for it anyway) is
+    yielded when it ends, before the interrupt is raised: none is computed and lost."""
+    import threading
+    import time
+
+    from jaxshield.studies import cases
+
+    started, lock = [], threading.Lock()
+
+    def fake_run(cfg, seeds, progress=True, label=None, devices=None):
+        with lock:
+            started.append(label)
+        time.sleep({"a": 0.05}.get(label, 0.5))
+        return f"results of {label}"
+
+    real_as_completed, calls = cases.as_completed, []
+
+    def interrupted_after_the_first(jobs):  # the user's Ctrl-C once the first case ended
+        calls.append(1)
+        for n, job in enumerate(real_as_completed(jobs)):
+            if n == 1 and len(calls) == 1:
+                raise KeyboardInterrupt
+            yield job
+
+    monkeypatch.setattr(cases, "run", fake_run)
+    monkeypatch.setattr(cases, "as_completed", interrupted_after_the_first)
+    monkeypatch.setattr(cases.jax, "devices", lambda: ["dev0", "dev1"])
+    monkeypatch.setattr(cases, "longest_first", lambda named, seeds: list(range(len(named))))
+    named = [(n, None) for n in ("a", "b", "c", "d", "e")]
+    got = {}
+    with pytest.raises(KeyboardInterrupt):
+        for i, res in cases.run_each(named, [0, 1], progress=False):
+            got[i] = res
+    assert 2 <= len(started) < len(named)  # some never started
+    assert sorted(got) == sorted(i for i, (n, _) in enumerate(named) if n in started)
+    assert "interrupted: waiting for the" in capsys.readouterr().err
+
+
 def test_cases_start_longest_first_by_the_estimate():
     # The reproduction's kinds of case: the deep look-ahead costs the most per decision,
     # then the shallow one, then none (ties keep their order); more decisions cost more.
@@ -563,3 +603,52 @@ def test_a_users_folder_where_a_study_works_is_refused_and_kept(tmp_path):
     assert os.listdir(work) == [cases.UNFINISHED_MARK]  # a study's: the next run takes it
     _moving_study({"a.md": "newer a"})(str(out))
     assert (out / "a.md").read_text() == "newer a" and not work.exists()
+
+
+def test_an_unfinished_run_of_other_settings_is_kept_unless_forced(tmp_path):
+    """What an interrupted run left in ``.<name>.unfinished`` (its config and the cases
+    it finished) is deleted by the next run into the same ``--out`` only if that run has
+    the same settings (it computes them again, the same bits) or ``force``: a run of
+    other settings, or of another study, is refused before anything runs, and the
+    folder kept."""
+    import dataclasses
+
+    from jaxshield.studies import cases, sweep_depth
+
+    cm = compare_modes
+    out, work = tmp_path / "modes", tmp_path / ".modes.unfinished"
+
+    def interrupted_after_a_case(work_folder, s, progress):
+        cases.write_config(work_folder, s, [])
+        with open(os.path.join(work_folder, "seeds.csv"), "w") as f:
+            f.write("a finished case")
+        raise KeyboardInterrupt
+
+    def leave(settings, study=cm):
+        with pytest.raises(KeyboardInterrupt):
+            cases.writes_folder(study.__name__.rsplit(".", 1)[1], study.DEFAULT)(
+                interrupted_after_a_case)(str(out), settings, progress=False, force=True)
+
+    other = dataclasses.replace(cm.QUICK, seeds=cm.QUICK.seeds + 1)
+    leave(other)
+    with pytest.raises(ValueError, match=r"unfinished run \(this study's with other "
+                       r"settings \(seeds 4 there, 3 asked\)\).*--force"):
+        _moving_study({"a.md": "new a"})(str(out))
+    with pytest.raises(ValueError, match="other settings"):  # the command line's check
+        cases.check_output_folder(str(out), "compare_modes", cm.QUICK)
+    assert (work / "seeds.csv").read_text() == "a finished case" and not out.exists()
+    cases.check_output_folder(str(out), "compare_modes", other)  # its own settings: taken
+    cases.check_output_folder(str(out), "compare_modes", cm.QUICK, force=True)
+
+    leave(sweep_depth.QUICK, sweep_depth)
+    with pytest.raises(ValueError, match=r"unfinished run \(the sweep_depth study's\)"):
+        _moving_study({"a.md": "new a"})(str(out))
+    assert (work / "seeds.csv").read_text() == "a finished case"
+
+    leave(cm.QUICK)  # the same settings: the next run takes the folder
+    _moving_study({"a.md": "new a"})(str(out))
+    assert (out / "a.md").read_text() == "new a" and not work.exists()
+    leave(other)
+    cases.writes_folder("compare_modes", cm.DEFAULT)(  # forced: taken
+        lambda w, s, p: {"text": ""})(str(out), cm.QUICK, progress=False, force=True)
+    assert not work.exists()

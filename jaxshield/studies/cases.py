@@ -34,6 +34,7 @@ import math
 import os
 import queue
 import shutil
+import sys
 from collections.abc import Iterator, Sequence
 from concurrent.futures import ThreadPoolExecutor, as_completed
 
@@ -218,7 +219,7 @@ def check_output_folder(out: str, name: str | None = None, settings: object = No
             "a folder whose config.json no study wrote")
         raise ValueError(f"out={out!r} is invalid: it is {what}; give a new or empty "
                          "folder, or one a study wrote")
-    check_unfinished_folder(out)
+    check_unfinished_folder(out, name, settings, force)
     record = folder_record(out) if os.path.isdir(out) else None
     if record is None or name is None:
         return
@@ -249,11 +250,15 @@ def study_output(name: str, out: str, settings: object, default: object,
 UNFINISHED_MARK = ".written-by-a-study"
 
 
-def check_unfinished_folder(out: str) -> None:
-    """Refuse what is at ``out``'s :func:`unfinished_folder` if a run there would lose a
-    user's files: a file, a link, or a folder that holds files and not
-    :data:`UNFINISHED_MARK` (a run deletes that folder first, with what it holds). A
-    ``ValueError`` naming it; nothing there, an empty folder or a study's, None."""
+def check_unfinished_folder(out: str, name: str | None = None, settings: object = None,
+                            force: bool = False) -> None:
+    """Refuse what is at ``out``'s :func:`unfinished_folder` if a run there would lose
+    files: a run deletes that folder first, with what it holds. Refused: a file, a link,
+    a folder that holds files and not :data:`UNFINISHED_MARK` (a user's), and, for study
+    ``name`` unless ``force``, what an interrupted or failed run of another study, or of
+    this one with other ``settings``, left there (the cases it finished): the same
+    study's with the same settings is computed again, the same bits. A ``ValueError``
+    naming it; nothing there, an empty folder or a study's of the same run, None."""
     unfinished = unfinished_folder(out)
     if not os.path.lexists(unfinished):
         return
@@ -266,6 +271,20 @@ def check_unfinished_folder(out: str) -> None:
     if held and UNFINISHED_MARK not in held:
         raise ValueError(f"{where} holds files no study wrote, which the run would "
                          "delete; move it away")
+    record = folder_record(unfinished)
+    if name is None or force or record is None:
+        return
+    there = study_named(record["settings"])
+    if there != name:
+        whose = f"the {there} study's" if there else "another study's"
+    else:
+        diff = None if settings is None else settings_difference(record["settings"],
+                                                                 settings)
+        whose = diff and f"this study's with other settings ({diff})"
+    if whose:
+        raise ValueError(f"{where} holds what an unfinished run ({whose}) left, which "
+                         "this run would delete; move it away or give another folder, or "
+                         "force=True (--force) to delete it")
 
 
 def unfinished_folder(out: str) -> str:
@@ -289,9 +308,11 @@ def writes_folder(name: str, default: object):
     after the last, :func:`jaxshield.interrupts.deferred`; a folder in ``out`` where a
     file goes refused before the first, :func:`check_moves`). A run that fails or is
     interrupted leaves ``out`` as it was (the record of the run before stays whole) and
-    what it had done in the unfinished folder, which the next run replaces (a folder
-    there that holds files and not the study's mark, :data:`UNFINISHED_MARK`, is a
-    user's: refused, :func:`check_unfinished_folder`). While it
+    what it had done in the unfinished folder, which the next run of the same settings
+    replaces (a folder there that holds files and not the study's mark,
+    :data:`UNFINISHED_MARK`, is a user's, and one of another study or of other settings
+    holds cases no run would compute again: refused unless ``force``,
+    :func:`check_unfinished_folder`). While it
     runs it holds a lock beside them (:func:`jaxshield.files.sole_writer`): a second run
     into ``out`` meanwhile is refused (:class:`~jaxshield.files.Busy`, a ``ValueError``)
     before it runs anything. The result's ``"out"`` is ``out``.
@@ -303,7 +324,8 @@ def writes_folder(name: str, default: object):
             out = study_output(name, out, s, default, progress, force)
             work = unfinished_folder(out)
             with sole_writer(work + ".lock", repr(out)):  # the one run writing out
-                check_unfinished_folder(out)  # (again: it may have changed meanwhile)
+                check_unfinished_folder(out, name, s, force)  # (again: it may have
+                # changed meanwhile)
                 if os.path.isdir(work):
                     shutil.rmtree(work)
                 os.makedirs(work)
@@ -370,7 +392,10 @@ def run_each(named: Sequence[tuple[str, Config]], seeds: Sequence[int],
     once, each on a device of its own with every seed (module doc), the longest first
     (:func:`longest_first`); a line marks each start (the caller marks each end). A
     case that fails does not stop the others: the first failure is raised once every
-    other case has ended and been yielded.
+    other case has ended and been yielded. A Ctrl-C while it waits drops the cases not
+    started; the running ones, which cannot be stopped midway (nor can the process end
+    before them), are waited for and yielded as they end, and then the interrupt is
+    raised. A second Ctrl-C stops the wait.
     """
     devices = jax.devices()
     at_once = cases_at_once(len(named))
@@ -396,18 +421,33 @@ def run_each(named: Sequence[tuple[str, Config]], seeds: Sequence[int],
             free.put(device)
 
     pool = ThreadPoolExecutor(max_workers=at_once)
-    failure = None
-    try:
-        jobs = {pool.submit(one, *named[i]): i for i in longest_first(named, seeds)}
-        for job in as_completed(jobs):
+    failure, given = None, set()
+
+    def ended(waiting):
+        """``(index, results)`` of every case of ``waiting`` that succeeds, as it ends."""
+        nonlocal failure
+        for job in as_completed(waiting):
+            given.add(job)
             try:
                 res = job.result()
             except Exception as e:  # noqa: BLE001  (raised below, after the others)
                 failure = failure or e
                 continue
             yield jobs[job], res
-    finally:
-        pool.shutdown(wait=True, cancel_futures=True)
+
+    try:
+        jobs = {pool.submit(one, *named[i]): i for i in longest_first(named, seeds)}
+        try:
+            yield from ended(jobs)
+        except KeyboardInterrupt:
+            running = [job for job in jobs if job not in given and not job.cancel()]
+            cases = "1 case" if len(running) == 1 else f"{len(running)} cases"
+            sys.stderr.write(f"interrupted: waiting for the {cases} running to end, to keep "
+                             "them; Ctrl-C again to stop now\n")
+            yield from ended(running)
+            raise
+    finally:  # (every case has ended, but after a second Ctrl-C)
+        pool.shutdown(wait=False, cancel_futures=True)
     if failure is not None:
         raise failure
 
