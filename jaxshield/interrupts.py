@@ -1,4 +1,5 @@
-"""Ctrl-C in the package's programs: always heeded, always one line, never a crash at exit.
+"""Ctrl-C in the package's programs: always heeded, always one line, never a crash at
+exit; and a closed output outlived.
 
 A program (``jaxshield``, a study's script, ``experiments/reliability.py``) catches
 ``KeyboardInterrupt`` in its ``main``, says in one line what was kept and returns
@@ -17,6 +18,12 @@ A program (``jaxshield``, a study's script, ``experiments/reliability.py``) catc
   interrupted program exits at once (:func:`exit_with`): its streams flushed, every
   file it writes already complete (they are written whole or not at all), nothing of
   the teardown left to run.
+
+A program also outlives its output's reader: piped into ``head -1``, its standard
+output closes after a line, and the next progress line raised ``BrokenPipeError``,
+which stopped a bench, a study or a sweep before it had written its results.
+:func:`run_program` makes both standard streams :func:`outlive_their_reader`: once the
+reader has gone they write nowhere, and the work goes on to its files.
 
 ``main`` itself returns its status, so tests and other Python code call it as before.
 
@@ -125,14 +132,64 @@ def exit_with(status: int) -> NoReturn:
     sys.exit(status)
 
 
+class _Outliving:
+    """A standard stream that, once its reader has gone (``BrokenPipeError``), writes to
+    the null device: its file descriptor is replaced, so what is still buffered and the
+    interpreter's last flush go nowhere too. Everything else is the stream's."""
+
+    def __init__(self, stream):
+        self._stream = stream
+
+    def _gone(self) -> None:
+        null = os.open(os.devnull, os.O_WRONLY)
+        try:
+            os.dup2(null, self._stream.fileno())
+        finally:
+            os.close(null)
+
+    def write(self, text: str) -> int:
+        try:
+            return self._stream.write(text)
+        except BrokenPipeError:
+            self._gone()
+            return len(text)
+
+    def flush(self) -> None:
+        try:
+            self._stream.flush()
+        except BrokenPipeError:
+            self._gone()
+            self._stream.flush()
+
+    def __getattr__(self, name: str):
+        return getattr(self._stream, name)
+
+
+def outlive_their_reader() -> None:
+    """From now on ``sys.stdout`` and ``sys.stderr``, when their reader goes away (a
+    closed pipe), write nowhere instead of raising ``BrokenPipeError`` (module doc).
+    Streams with no file descriptor (a test's capture) are left as they are; calling it
+    again changes nothing."""
+    for name in ("stdout", "stderr"):
+        stream = getattr(sys, name)
+        try:
+            stream.fileno()
+        except (AttributeError, OSError, ValueError):
+            continue
+        if not isinstance(stream, _Outliving):
+            setattr(sys, name, _Outliving(stream))
+
+
 def run_program(main: Callable[..., int], *args, prog: str | None = None) -> NoReturn:
     """Run a program's ``main(*args)`` (its exit status) and exit with that status:
-    interrupts heeded wherever they land (:func:`heed_swallowed`), an interrupted
+    interrupts heeded wherever they land (:func:`heed_swallowed`), the standard
+    streams outliving their reader (:func:`outlive_their_reader`), an interrupted
     program ended at once (:func:`exit_with`). An interrupt that ``main`` does not catch
     (one before its work starts) is the line ``PROG: interrupted``, ``prog`` or the
     script's name. The entry point of every program of the package, e.g.
     ``run_program(main, sys.argv[1:])``."""
     heed_swallowed()
+    outlive_their_reader()
     try:
         status = main(*args)
     except KeyboardInterrupt:

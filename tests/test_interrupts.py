@@ -174,3 +174,33 @@ def test_a_ctrl_c_held_back_is_delivered_as_it_would_have_been(handler):
                 "SIG_DFL": (-2, ["body", "ends"]),
                 "SIG_IGN": (0, ["body", "ends", "went", "on"])}[handler]
     assert (out.returncode, out.stdout.split()) == expected, out.stderr
+
+
+def test_a_program_outlives_the_reader_of_its_output(tmp_path):
+    """A program piped into ``head -1``: its output closes after the first line, and
+    the next line raised ``BrokenPipeError``, which stopped the work before its files
+    were written. Its work goes on to its file and its status, with nothing on stderr;
+    what it prints after the reader has gone goes nowhere."""
+    done = tmp_path / "results.txt"
+    code = textwrap.dedent(f"""
+        import sys, time
+        from jaxshield.interrupts import run_program
+
+        def main():
+            for i in range(200):  # progress lines, long after the reader has gone
+                print(f"line {{i}}", flush=True)
+                time.sleep(0.005)
+            sys.stderr.write("")  # stderr still there
+            with open({str(done)!r}, "w") as f:
+                f.write("all of it")
+            return 0
+
+        run_program(main)
+    """)
+    program = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE,
+                               stderr=subprocess.PIPE, text=True)
+    assert program.stdout.readline() == "line 0\n"
+    program.stdout.close()  # the reader goes away, as head -1 does
+    err = program.stderr.read()
+    assert program.wait(timeout=300) == 0, err
+    assert err == "" and done.read_text() == "all of it"
