@@ -301,7 +301,8 @@ def main(argv: list[str] | None = None) -> int:
     loses none, and the report before stays whole until all are done. A run with
     other settings than :data:`DEFAULT` asked to write the committed record writes
     ``results/quick/reliability/`` instead; ``--only`` adds its check to a report of the
-    same settings and refuses one of others (a report without settings has the defaults).
+    same settings. A report, or the checks an unfinished run left, of other settings is
+    refused unless ``--force`` (a report without settings has the defaults).
     """
     p = Parser(prog="reliability", description=__doc__.split("\n\n")[0])
     p.add_argument("--seeds", type=positive_int, default=DEFAULT["seeds"],
@@ -314,6 +315,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--only", choices=("bad-inputs", "violations", "kills", "corruption"),
                    help="one check only (default: every check)")
     p.add_argument("--quick", action="store_true", help="small versions of every check")
+    p.add_argument("--force", action="store_true",
+                   help="replace a report (or an unfinished run's checks) of other settings")
     try:
         args = p.parse_args(argv)
         settings = {"quick": args.quick, "seeds": args.seeds, "steps": args.steps,
@@ -327,7 +330,9 @@ def main(argv: list[str] | None = None) -> int:
             raise UsageError(f"reliability: error: --out {out!r} is {why}; give another "
                              "folder")
         writable_folder(out, "reliability")
-        report = _earlier_report(os.path.join(out, "reliability.json"), settings, args.only)
+        report = _earlier_report(os.path.join(out, "reliability.json"), settings, args.only,
+                                 args.force)
+        _saved_settings(unfinished(out), settings, args.force)  # the run replaces it
     except UsageError as e:
         sys.stderr.write(f"{e}\n")
         return 2
@@ -351,11 +356,22 @@ def _kept(out: str) -> str:
     return f"the report in {out}/ is as it was"
 
 
-def _earlier_report(saved: str, settings: dict, only: str | None) -> dict:
-    """The report ``--only`` adds its check to: the one in ``saved`` if its settings are
-    these; nothing without ``--only`` or a saved report."""
-    if not only or not os.path.exists(saved):
+def _earlier_report(saved: str, settings: dict, only: str | None, force: bool) -> dict:
+    """The report ``--only`` adds its check to: the one in ``saved`` (refused if its
+    settings are others, unless ``force``: then none); nothing without ``--only`` or a
+    saved report. Without ``--only`` the run replaces ``saved``: refused as well."""
+    report = _saved_settings(saved, settings, force)
+    if not only or report is None:
         return {"settings": settings}
+    return {**report, "settings": settings}
+
+
+def _saved_settings(saved: str, settings: dict, force: bool = False) -> dict | None:
+    """The report in ``saved`` if its settings are ``settings``; None if there is none
+    or (with ``force``) it has others. A :class:`UsageError` for a file this script did
+    not write (whatever ``force``), or for other settings."""
+    if not os.path.exists(saved):
+        return None
     try:
         with open(saved, encoding="utf-8") as f:
             report = json.load(f)
@@ -365,10 +381,13 @@ def _earlier_report(saved: str, settings: dict, only: str | None) -> dict:
         raise UsageError(f"reliability: error: {saved!r} is not a report this script "
                          f"wrote ({e}); give another --out") from None
     theirs = report.get("settings", DEFAULT)
-    if theirs != settings:
-        raise UsageError(f"reliability: error: {saved!r} holds checks made with {theirs}, "
-                         f"not {settings}; give those settings or another --out")
-    return {**report, "settings": settings}
+    if theirs == settings:
+        return report
+    if force:
+        return None
+    raise UsageError(f"reliability: error: {saved!r} holds checks made with {theirs}, "
+                     f"not {settings}, which this run would replace; give those settings, "
+                     "another --out, or --force to replace them")
 
 
 def unfinished(out: str) -> str:

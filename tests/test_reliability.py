@@ -110,7 +110,7 @@ def test_a_run_writes_where_its_settings_belong_and_keeps_each_check_it_made(
     monkeypatch.setattr(rel, "zero_violations", no_space)
     quick = tmp_path / "results" / "quick" / "reliability"
     quick.mkdir(parents=True)
-    earlier = {"settings": {"quick": True}, "bad_inputs": "an earlier run's"}
+    earlier = {"settings": {**rel.DEFAULT, "quick": True}, "bad_inputs": "an earlier run's"}
     (quick / "reliability.json").write_text(json.dumps(earlier))
     assert rel.main(["--quick"]) == 1
     saved = json.loads((quick / "reliability.unfinished.json").read_text())
@@ -120,6 +120,12 @@ def test_a_run_writes_where_its_settings_belong_and_keeps_each_check_it_made(
     err = capsys.readouterr().err
     assert "No space left" in err and "reliability.unfinished.json" in err
     assert not (tmp_path / "results" / "reliability").exists()
+    # Other settings into that folder: refused before anything runs, both files kept.
+    assert rel.main(["--quick", "--seeds", "5", "--out", str(quick)]) == 2
+    err = capsys.readouterr().err
+    assert "holds checks made with" in err and "--force" in err
+    assert json.loads((quick / "reliability.json").read_text()) == earlier
+    assert json.loads((quick / "reliability.unfinished.json").read_text()) == saved
     monkeypatch.setattr(rel, "zero_violations", lambda *a, **k: [])
     monkeypatch.setattr(rel, "kill_and_resume", lambda d: {"same": True})
     monkeypatch.setattr(rel, "corruption", lambda n: {"wrong": 0})
@@ -127,6 +133,10 @@ def test_a_run_writes_where_its_settings_belong_and_keeps_each_check_it_made(
     assert rel.main(["--quick"]) == 0  # all done: the report replaced, nothing beside it
     assert json.loads((quick / "reliability.json").read_text())["corruption"] == {"wrong": 0}
     assert not (quick / "reliability.unfinished.json").exists()
+    assert rel.main(["--quick", "--seeds", "5", "--out", str(quick)]) == 2  # other settings
+    assert rel.main(["--quick", "--seeds", "5", "--out", str(quick), "--force"]) == 0
+    assert json.loads((quick / "reliability.json").read_text())["settings"]["seeds"] == 5
+    capsys.readouterr()
     monkeypatch.undo()
     monkeypatch.chdir(tmp_path)
     monkeypatch.setattr(rel, "bad_inputs", lambda: "all refused")
