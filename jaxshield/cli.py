@@ -38,7 +38,7 @@ from jaxshield.args import (
     wait_for_port,
     writable_folder,
 )
-from jaxshield.bench import DEFAULT_OUT, QUICK_OUT, is_report
+from jaxshield.bench import DEFAULT_OUT, QUICK_OUT, is_full_report, is_report, unfinished_report
 from jaxshield.config import PRESETS, VIOLATION_MODES, Config
 from jaxshield.envs import SUPPORTED_ENVS
 from jaxshield.files import (
@@ -497,9 +497,15 @@ def cmd_bench(args) -> int:
         args.out = QUICK_OUT
         stem = os.path.splitext(args.out)[0]
     check_output_file(args.out, args.force, ours=is_report, what=report, example="bench.json")
+    if args.quick and not args.force and is_full_report(args.out):
+        raise UsageError(f"jaxshield: error: --out {args.out!r} holds a full bench report, "
+                         "which a quick bench would replace; give another path, or pass "
+                         "--force to replace it")
     md = stem + ".md"
     check_output_file(md, args.force, flag="the Markdown report beside --out",
                       ours=is_report, what=report)
+    check_output_file(unfinished_report(args.out), args.force,
+                      flag="the unfinished report beside --out", ours=is_report, what=report)
     from jaxshield.bench import main as bench_main
 
     return bench_main(args)
@@ -555,9 +561,15 @@ def _version() -> str:
         return "(not installed)"
 
 
+def _sections_kept(args) -> str:
+    """Where an interrupted or failed bench kept the sections it had done, in words."""
+    kept = unfinished_report(args.out) if args is not None and args.out else None
+    return f" (the sections done are in {kept})" if kept and os.path.exists(kept) else ""
+
+
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
-    command = argv[0] if argv else None
+    command, args = (argv[0] if argv else None), None
     try:
         if command == "reproduce":
             return cmd_reproduce(argv[1:])
@@ -571,11 +583,13 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     except OSError as e:  # the machine, not the arguments: a full disk, a lost folder
         where = f" ({e.filename!r})" if getattr(e, "filename", None) else ""
-        sys.stderr.write(f"jaxshield: error: {e.strerror or e}{where}\n")
+        kept = _sections_kept(args) if command == "bench" else ""
+        sys.stderr.write(f"jaxshield: error: {e.strerror or e}{where}{kept}\n")
         return 1
     except KeyboardInterrupt:
         again = (" (completed chunks are checkpointed: run it again with --resume)"
-                 if command in ("train", "sweep") else "")
+                 if command in ("train", "sweep") else _sections_kept(args)
+                 if command == "bench" else "")
         sys.stderr.write(f"jaxshield: interrupted{again}\n")
         return INTERRUPTED
 

@@ -1,6 +1,7 @@
 """The jaxshield command: help for every subcommand, one-line errors with exit 2."""
 
 import io
+import json
 import os
 import subprocess
 import sys
@@ -179,6 +180,56 @@ def test_a_quick_bench_never_writes_the_committed_record(tmp_path, monkeypatch):
     assert main(["bench", "--quick", "--out", "results/bench.JSON"]) == 2
     assert main(["bench", "--out", "results/bench.JSON"]) == 2
     assert written == ["results/quick/bench.json"]
+
+
+def test_a_quick_bench_never_replaces_a_full_report(tmp_path, monkeypatch, capsys):
+    """A full report at any path is refused to a quick bench before it runs (unless
+    ``--force``); a quick one is replaced, and a full bench replaces either."""
+    import jaxshield.bench
+
+    written = []
+    monkeypatch.setattr(jaxshield.bench, "main", lambda args: written.append(args.out) or 0)
+    full, quick = tmp_path / "full.json", tmp_path / "quick.json"
+    full.write_text('{"lookahead": [], "quick": false}')
+    quick.write_text('{"lookahead": [], "quick": true}')
+    assert main(["bench", "--quick", "--out", str(full)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "holds a full bench report" in err[0] and "--force" in err[0]
+    assert full.read_text() == '{"lookahead": [], "quick": false}' and not written
+    assert main(["bench", "--quick", "--out", str(quick)]) == 0
+    assert main(["bench", "--quick", "--out", str(full), "--force"]) == 0
+    assert main(["bench", "--out", str(quick)]) == 0
+    assert written == [str(quick), str(full), str(quick)]
+
+
+@pytest.mark.parametrize("stop", [KeyboardInterrupt, OSError(28, "No space left on device")],
+                         ids=["ctrl-c", "full disk"])
+def test_a_bench_keeps_the_sections_done_when_a_later_one_stops(tmp_path, monkeypatch,
+                                                                 capsys, stop):
+    """Each section of ``jaxshield bench`` is kept beside ``--out`` as it ends: a Ctrl-C
+    or a failure in a later one leaves the sections done in ``<stem>.unfinished.json``
+    (said in the one line), and ``--out`` as it was; the next run replaces that file."""
+    import jaxshield.bench
+    from jaxshield.bench import lookahead, training
+
+    monkeypatch.setattr(jaxshield.bench, "machine", lambda: {"cpu_count": 2})
+    monkeypatch.setattr(lookahead, "lookahead_rows", lambda **kw: [{"depth": 4}])
+
+    def stopped(**kw):
+        raise stop
+
+    monkeypatch.setattr(training, "training_report", stopped)
+    out = tmp_path / "bench.json"
+    out.write_text('{"lookahead": "the report before", "quick": true}')
+    status = main(["bench", "--quick", "--out", str(out)])
+    assert status == (130 if stop is KeyboardInterrupt else 1)
+    kept = tmp_path / "bench.unfinished.json"
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and f"the sections done are in {kept}" in err[0], err
+    assert json.loads(kept.read_text())["lookahead"] == [{"depth": 4}]
+    assert json.loads(out.read_text())["lookahead"] == "the report before"
+    assert main(["bench", "--quick", "--out", str(out)]) == status  # replaced, not refused
+    assert json.loads(kept.read_text())["lookahead"] == [{"depth": 4}]
 
 
 @pytest.mark.parametrize("chunk", [["--chunk", "20"], []], ids=["two chunks", "one chunk"])

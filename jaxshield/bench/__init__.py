@@ -42,6 +42,7 @@ import jax
 from jaxshield import rounding
 from jaxshield.args import UsageError
 from jaxshield.config import Config
+from jaxshield.files import write_json
 from jaxshield.outputs import check_output_file, write_or_rescue
 from jaxshield.results import run
 
@@ -63,6 +64,27 @@ def is_report(path: str, key: str = "lookahead") -> bool:
         return isinstance(report, dict) and key in report
     except (OSError, ValueError, TypeError, AttributeError):
         return False
+
+
+def unfinished_report(out: str) -> str:
+    """Where ``jaxshield bench`` keeps the sections done until the report is written
+    whole to ``out``: beside it, ``<stem>.unfinished.json`` (a report of the sections
+    done; left there by a run that fails or is interrupted, replaced by the next).
+
+    >>> unfinished_report("results/bench.json")
+    'results/bench.unfinished.json'
+    """
+    return os.path.splitext(out)[0] + ".unfinished.json"
+
+
+def is_full_report(path: str) -> bool:
+    """Whether ``path`` holds a full report of ``jaxshield bench`` (not ``--quick``)."""
+    try:
+        with open(path, encoding="utf-8") as f:
+            report = json.load(f)
+    except (OSError, ValueError):
+        return False
+    return isinstance(report, dict) and "lookahead" in report and not report.get("quick")
 
 
 def compile_afresh() -> None:
@@ -340,34 +362,34 @@ def main(args) -> int:
     compile_afresh()
     start = time.perf_counter()
     report = {"machine": machine(), "quick": quick}
-    print("look-ahead cost …", flush=True)
-    report["lookahead"] = lookahead.lookahead_rows(
-        depths=(4, 8) if quick else (4, 6, 8, 10, 12, 14), repeats=5 if quick else 30)
-    print("training speed …", flush=True)
     depths = (4, 8) if quick else (4, 8, 12)
-    report["training"], report["learn"] = training.training_report(
-        presets=("paper",) if quick else ("paper", "tuned"),
-        seeds=(1, 8) if quick else (1, 8, 32), steps=300 if quick else 1000,
-        depths=depths, repeats=1 if quick else 5)
-    print("learners …", flush=True)
-    report["learners"] = training.bench_learners(
-        seeds=(1, 8) if quick else (1, 8, 32), steps=200 if quick else 1000,
-        repeats=1 if quick else 7)
-    print("the loop against a plain DQN …", flush=True)
-    report["plain"] = training.bench_plain(
-        seeds=(1, 8) if quick else (1, 8, 32), steps=500 if quick else 2000,
-        repeats=1 if quick else 11, warm=1000 if quick else 10_000)
-    print("seeds per minute …", flush=True)
     sweep_steps = 500 if quick else 2_000
-    report["seeds_per_minute"] = seeds_per_minute((1, 8) if quick else (1, 8, 32, 128),
-                                                  steps=sweep_steps)
-    print("device scaling …", flush=True)
-    report["device_scaling"] = device_scaling((1, 2) if quick else (1, 2, 4),
-                                              seeds=8 if quick else 32,
-                                              steps=sweep_steps)
-    print("one core against all …", flush=True)
-    report["cores"] = core_comparison((4, 8) if quick else (10, 12, 14),
-                                      repeats=2 if quick else 8, rounds=1 if quick else 2)
+    sections = [
+        ("look-ahead cost", lambda: {"lookahead": lookahead.lookahead_rows(
+            depths=(4, 8) if quick else (4, 6, 8, 10, 12, 14), repeats=5 if quick else 30)}),
+        ("training speed", lambda: dict(zip(("training", "learn"), training.training_report(
+            presets=("paper",) if quick else ("paper", "tuned"),
+            seeds=(1, 8) if quick else (1, 8, 32), steps=300 if quick else 1000,
+            depths=depths, repeats=1 if quick else 5), strict=True))),
+        ("learners", lambda: {"learners": training.bench_learners(
+            seeds=(1, 8) if quick else (1, 8, 32), steps=200 if quick else 1000,
+            repeats=1 if quick else 7)}),
+        ("the loop against a plain DQN", lambda: {"plain": training.bench_plain(
+            seeds=(1, 8) if quick else (1, 8, 32), steps=500 if quick else 2000,
+            repeats=1 if quick else 11, warm=1000 if quick else 10_000)}),
+        ("seeds per minute", lambda: {"seeds_per_minute": seeds_per_minute(
+            (1, 8) if quick else (1, 8, 32, 128), steps=sweep_steps)}),
+        ("device scaling", lambda: {"device_scaling": device_scaling(
+            (1, 2) if quick else (1, 2, 4), seeds=8 if quick else 32, steps=sweep_steps)}),
+        ("one core against all", lambda: {"cores": core_comparison(
+            (4, 8) if quick else (10, 12, 14), repeats=2 if quick else 8,
+            rounds=1 if quick else 2)}),
+    ]
+    kept = unfinished_report(args.out)
+    for what, section in sections:  # each section kept as it ends: none lost to a later
+        print(f"{what} …", flush=True)
+        report.update(section())
+        write_json(kept, report, indent=2, default=float)
     report["wall_s"] = time.perf_counter() - start
 
     m = report["machine"]
@@ -456,6 +478,8 @@ def main(args) -> int:
     out = write_or_rescue(args.out, json.dumps(report, indent=2, default=float), ".json")
     md_path = write_or_rescue(os.path.splitext(args.out)[0] + ".md", "\n".join(md) + "\n",
                               ".md")
+    if out == args.out:
+        os.remove(kept)
     print("\n".join(md))
     print(f"\nwrote {out} and {md_path} in {report['wall_s']:.0f} s")
     return 0 if out == args.out else 1  # rescued elsewhere: said, and not 0
