@@ -22,7 +22,10 @@ run, other ``--seeds`` or ``--steps``), or says the run did not finish, or its
 is then another run's), nothing is written and the exit status is 2,
 with one line saying why; the same for a ``--bench`` report whose JSON twin beside it
 says it is a ``--quick`` bench's. A folder without ``config.json``, or a report
-without its twin, cannot be checked; that is said, and its summary is used.
+without its twin, is checked by what it says itself (that is said): the summary's
+heading must name the default seeds and decisions, and the report must open as
+``jaxshield bench`` opens one and not be a quick bench's; a summary without its
+heading is refused either way.
 """
 
 from __future__ import annotations
@@ -47,10 +50,39 @@ def replace_block(doc: str, name: str, body: str) -> str | None:
 
 
 def paper_block(summary: str, paper: str, readme: str) -> str:
-    """The figures' links and the summary without its heading."""
+    """The figures' links and the summary without its heading (:func:`check_heading`)."""
     rel = os.path.relpath(paper, os.path.dirname(os.path.abspath(readme)))
     body = summary.split("\n", 2)[2]  # drop the heading and the blank line after it
     return f"![Figure 6]({rel}/fig6.png)\n\n![Figure 7]({rel}/fig7.png)\n\n{body}"
+
+
+def check_heading(path: str, summary: str) -> str:
+    """The heading of the reproduction's summary (its first line, ``# …``, then a blank
+    line), which the README leaves out.
+
+    Raises:
+      UsageError: the summary does not open so (one line).
+    """
+    lines = summary.split("\n", 2)
+    if len(lines) < 3 or not lines[0].startswith("# ") or lines[1].strip():
+        raise UsageError(f"update_readme: error: {path!r} does not open with a heading and a "
+                         "blank line, as the reproduction's summary.md does; give that file")
+    return lines[0]
+
+
+def check_default_heading(heading: str, path: str) -> None:
+    """A summary that cannot be checked against its ``config.json`` must at least name
+    the default seeds and decisions in its heading.
+
+    Raises:
+      UsageError: it names others (one line).
+    """
+    default = paper_study.DEFAULT
+    says = f"{default.seeds} seeds, {default.steps} decisions each"
+    if says not in heading:
+        raise UsageError(f"update_readme: error: {path!r} is not the default reproduction's "
+                         f"summary (its heading {heading!r} does not say {says!r}): run "
+                         "'bash run.sh reproduce' without --quick, --seeds or --steps first")
 
 
 def read(path: str, what: str) -> str | None:
@@ -92,7 +124,7 @@ def check_default_run(folder: str, summary: str) -> str | None:
     """
     path = os.path.join(folder, "config.json")
     if not os.path.exists(path):
-        return f"no {path}: cannot check that the summary is of the default run"
+        return f"no {path}: the summary checked by its heading only"
     try:
         with open(path) as f:
             record = json.load(f)
@@ -128,6 +160,11 @@ def check_default_run(folder: str, summary: str) -> str | None:
     return None
 
 
+# How ``jaxshield bench``'s Markdown report opens, and what a quick one says of itself.
+BENCH_OPENS = "Benchmarks on "
+QUICK_SAYS = "A quick bench (`--quick`)"
+
+
 def check_full_bench(report: str) -> str | None:
     """Why the benchmark report ``report`` (Markdown) must not go into the README
     (``None``: it may), from its JSON twin beside it.
@@ -137,7 +174,12 @@ def check_full_bench(report: str) -> str | None:
     """
     twin = os.path.splitext(report)[0] + ".json"
     if not os.path.exists(twin):
-        return f"no {twin}: cannot check that the report is the full bench's"
+        text = read(report, "the benchmark report") or ""
+        if not text.startswith(BENCH_OPENS) or QUICK_SAYS in text:
+            raise UsageError(f"update_readme: error: {report!r} is not a full report of "
+                             f"jaxshield bench (it does not open with {BENCH_OPENS!r}, or "
+                             "says it is a quick bench's): run 'bash run.sh bench' first")
+        return f"no {twin}: the report checked by its own words only"
     try:
         with open(twin) as f:
             quick = json.load(f).get("quick")
@@ -170,8 +212,11 @@ def main(argv: list[str] | None = None) -> int:
         for path, text in ((summary_path, summary), (args.bench, bench)):
             if text is not None:
                 check_source(path, text, args.readme)
+        heading = None if summary is None else check_heading(summary_path, summary)
         unchecked = [None if summary is None else check_default_run(args.paper, summary),
                      None if bench is None else check_full_bench(args.bench)]
+        if heading is not None and unchecked[0] is not None:  # no config.json
+            check_default_heading(heading, summary_path)
     except UsageError as e:
         sys.stderr.write(f"{e}\n")
         return 2

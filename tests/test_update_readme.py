@@ -18,6 +18,7 @@ def _script():
 
 
 update_readme = _script()
+HEADING = "# Reproducing the paper: 32 seeds, 20000 decisions each"
 
 
 @pytest.fixture
@@ -45,8 +46,8 @@ def test_the_committed_results_give_the_committed_readme(copy):
 
 def test_only_the_blocks_change(copy):
     summary = copy / "results" / "paper" / "summary.md"
-    summary.write_text("# Heading\n\nNew paper text.\n")
-    (copy / "results" / "bench.md").write_text("New bench table.\n")
+    summary.write_text(f"{HEADING}\n\nNew paper text.\n")
+    (copy / "results" / "bench.md").write_text("Benchmarks on a machine.\n\nNew bench table.\n")
     before = (copy / "README.md").read_text()
     assert _run(copy) == 0
     after = (copy / "README.md").read_text()
@@ -54,7 +55,7 @@ def test_only_the_blocks_change(copy):
     assert paper == ("![Figure 6](results/paper/fig6.png)\n\n![Figure 7](results/paper/fig7.png)"
                      "\n\nNew paper text.\n")
     bench = after.split("<!-- bench:begin -->\n")[1].split("<!-- bench:end -->")[0]
-    assert bench == "New bench table.\n"
+    assert bench == "Benchmarks on a machine.\n\nNew bench table.\n"
     outside = [before.split("<!-- paper-summary:begin -->")[0],
                before.split("<!-- paper-summary:end -->")[1].split("<!-- bench:begin -->")[0],
                before.split("<!-- bench:end -->")[1]]
@@ -63,7 +64,7 @@ def test_only_the_blocks_change(copy):
 
 def test_a_missing_source_leaves_its_block(copy):
     os.remove(copy / "results" / "bench.md")
-    (copy / "results" / "paper" / "summary.md").write_text("# H\n\nOther.\n")
+    (copy / "results" / "paper" / "summary.md").write_text(f"{HEADING}\n\nOther.\n")
     before = (copy / "README.md").read_text()
     assert _run(copy) == 0
     after = (copy / "README.md").read_text()
@@ -90,3 +91,27 @@ def test_a_quick_bench_never_goes_into_the_readme(copy, capsys):
     twin.write_text('{"quick": false}')
     assert _run(copy) == 0
     assert "Quick numbers." in (copy / "README.md").read_text()
+
+
+@pytest.mark.parametrize("summary, bench, says", [
+    ("No heading here.\n", None, "does not open with a heading"),
+    ("# Reproducing the paper: 2 seeds, 200 decisions each\n\nQuick.\n", None,
+     "not the default reproduction's summary"),
+    (None, "hello\n", "is not a full report of jaxshield bench"),
+    (None, "Benchmarks on 2 CPUs. A quick bench (`--quick`): fewer depths.\n", "quick"),
+], ids=["no heading", "a quick summary", "not a report", "a quick report"])
+def test_a_source_that_cannot_be_checked_must_say_what_it_is(copy, capsys, summary, bench,
+                                                             says):
+    """Without ``config.json`` or the report's JSON twin, a source is checked by its own
+    words: a summary whose heading names other seeds or decisions (or that has none: it
+    raised IndexError), and a text that is not a full bench report, are refused with one
+    line, the README as it was."""
+    before = (copy / "README.md").read_text()
+    if summary is not None:
+        (copy / "results" / "paper" / "summary.md").write_text(summary)
+    if bench is not None:
+        (copy / "results" / "bench.md").write_text(bench)
+    assert _run(copy) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and says in err, err
+    assert (copy / "README.md").read_text() == before
