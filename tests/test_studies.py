@@ -652,3 +652,16 @@ def test_an_unfinished_run_of_other_settings_is_kept_unless_forced(tmp_path):
     cases.writes_folder("compare_modes", cm.DEFAULT)(  # forced: taken
         lambda w, s, p: {"text": ""})(str(out), cm.QUICK, progress=False, force=True)
     assert not work.exists()
+
+
+def test_an_out_too_long_for_the_files_beside_it_is_refused_before_any_run(tmp_path):
+    """A study works in ``.<name>.unfinished`` beside ``--out`` and locks it with
+    ``.<name>.unfinished.lock``: an ``--out`` whose name fits but theirs does not was
+    taken, and the run failed at its start saying its work was kept there."""
+    from jaxshield.studies import cases
+
+    out = tmp_path / ("m" * 240)
+    with pytest.raises(ValueError, match="name is too long for the files a study writes"):
+        cases.check_output_folder(str(out), "compare_modes")
+    cases.check_output_folder(str(tmp_path / ("m" * 200)), "compare_modes")
+    assert not out.exists()

@@ -210,6 +210,12 @@ def check_output_folder(out: str, name: str | None = None, settings: object = No
     if not out.strip():
         raise ValueError(f"out={out!r} is invalid: it names no folder; give a folder path "
                          f"such as results/{name or 'paper'}")
+    beside = os.path.basename(unfinished_folder(out)) + ".lock"  # the longest name
+    most = _name_max(out)
+    if len(os.fsencode(beside)) > most:
+        raise ValueError(f"out={out!r} is invalid: its name is too long for the files a "
+                         f"study writes beside it ({beside!r}, {len(os.fsencode(beside))} "
+                         f"bytes; at most {most} here); choose a shorter name")
     other = another_record(out, name)
     if other is not None:
         raise ValueError(f"out={out!r} is invalid: it is the committed record of the "
@@ -234,6 +240,18 @@ def check_output_folder(out: str, name: str | None = None, settings: object = No
         raise ValueError(f"out={out!r} is invalid: it holds a run of this study with other "
                          f"settings ({why}), which this run would replace; give another "
                          "folder, or force=True (--force) to replace it")
+
+
+def _name_max(out: str) -> int:
+    """The longest file name the file system of ``out``'s nearest existing folder takes
+    (255 where it does not say)."""
+    folder = os.path.dirname(os.path.normpath(out)) or os.curdir
+    while folder and not os.path.isdir(folder):
+        folder = os.path.dirname(folder) or os.curdir
+    try:
+        return os.pathconf(folder, "PC_NAME_MAX")
+    except (OSError, ValueError):
+        return 255
 
 
 def study_output(name: str, out: str, settings: object, default: object,
