@@ -288,7 +288,8 @@ def cmd_train(args) -> int:
     devices, process = start_jax(args)  # (a configuration does not start JAX's backend)
     cost = _cost_line(cfg, args.seeds, devices)  # a tree too large: refused, no folder made
     out = check_output_file(_per_process(args.out, process), args.force)
-    with sole(out, out + ".lock"):  # no other run writes --out meanwhile
+    # No other run writes --out meanwhile, under any name (a link's lock is its target's).
+    with sole(out, os.path.realpath(out) + ".lock"):
         drop_leftovers(out)
         drop_leftovers(out + ".ckpt")
         ckpt = out + ".ckpt"

@@ -551,6 +551,11 @@ def test_a_second_run_into_the_same_output_is_refused_while_the_first_runs(tmp_p
     left.write_bytes(b"half a checkpoint")
     assert main(train) == 0
     assert sorted(os.listdir(tmp_path)) == ["modes", "r.npz", "sweep"]
+    link = tmp_path / "link.npz"  # another name of r.npz: the same lock
+    link.symlink_to(out)
+    with sole_writer(f"{out}.lock", "it"):
+        assert main([*train[:-1], os.fspath(link)]) == 2
+    assert "is being written by another run" in capsys.readouterr().err
 
 
 @pytest.mark.parametrize("prog", ["train", "sweep", "study"])
