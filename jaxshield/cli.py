@@ -562,10 +562,13 @@ def _version() -> str:
         return "(not installed)"
 
 
-def _sections_kept(args) -> str:
-    """Where an interrupted or failed bench kept the sections it had done, in words."""
-    kept = unfinished_report(args.out) if args is not None and args.out else None
-    return f" (the sections done are in {kept})" if kept and os.path.exists(kept) else ""
+def _kept(command: str | None, args) -> str:
+    """What an interrupted or failed ``command`` kept, in words: a bench's sections done,
+    if any (empty for the other commands)."""
+    if command != "bench" or args is None or not args.out:
+        return ""
+    kept = unfinished_report(args.out)
+    return f" (the sections done are in {kept})" if os.path.exists(kept) else ""
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -584,13 +587,11 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     except OSError as e:  # the machine, not the arguments: a full disk, a lost folder
         where = f" ({e.filename!r})" if getattr(e, "filename", None) else ""
-        kept = _sections_kept(args) if command == "bench" else ""
-        sys.stderr.write(f"jaxshield: error: {e.strerror or e}{where}{kept}\n")
+        sys.stderr.write(f"jaxshield: error: {e.strerror or e}{where}{_kept(command, args)}\n")
         return 1
     except KeyboardInterrupt:
         again = (" (completed chunks are checkpointed: run it again with --resume)"
-                 if command in ("train", "sweep") else _sections_kept(args)
-                 if command == "bench" else "")
+                 if command in ("train", "sweep") else _kept(command, args))
         sys.stderr.write(f"jaxshield: interrupted{again}\n")
         return INTERRUPTED
 

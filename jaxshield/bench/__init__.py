@@ -56,14 +56,18 @@ def is_report(path: str, key: str = "lookahead") -> bool:
     ``lookahead`` for ``jaxshield bench``'s, not ``machine``, which a study's
     ``config.json`` holds too), or the Markdown twin beside one."""
     stem, ext = os.path.splitext(path)
-    if ext == ".md":
-        path = stem + ".json"
+    report = _read_report(stem + ".json" if ext == ".md" else path)
+    return report is not None and key in report
+
+
+def _read_report(path: str) -> dict | None:
+    """The JSON object at ``path`` (None: no file, not JSON, or not an object)."""
     try:
         with open(path, encoding="utf-8") as f:
             report = json.load(f)
-        return isinstance(report, dict) and key in report
     except (OSError, ValueError, TypeError, AttributeError):
-        return False
+        return None
+    return report if isinstance(report, dict) else None
 
 
 def unfinished_report(out: str) -> str:
@@ -79,12 +83,8 @@ def unfinished_report(out: str) -> str:
 
 def is_full_report(path: str) -> bool:
     """Whether ``path`` holds a full report of ``jaxshield bench`` (not ``--quick``)."""
-    try:
-        with open(path, encoding="utf-8") as f:
-            report = json.load(f)
-    except (OSError, ValueError):
-        return False
-    return isinstance(report, dict) and "lookahead" in report and not report.get("quick")
+    report = _read_report(path)
+    return report is not None and "lookahead" in report and not report.get("quick")
 
 
 def compile_afresh() -> None:

@@ -459,8 +459,8 @@ def run_each(named: Sequence[tuple[str, Config]], seeds: Sequence[int],
             yield from ended(jobs)
         except KeyboardInterrupt:
             running = [job for job in jobs if job not in given and not job.cancel()]
-            cases = "1 case" if len(running) == 1 else f"{len(running)} cases"
-            sys.stderr.write(f"interrupted: waiting for the {cases} running to end, to keep "
+            count = "1 case" if len(running) == 1 else f"{len(running)} cases"
+            sys.stderr.write(f"interrupted: waiting for the {count} running to end, to keep "
                              "them; Ctrl-C again to stop now\n")
             yield from ended(running)
             raise
