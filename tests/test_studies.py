@@ -440,6 +440,50 @@ def test_a_ctrl_c_keeps_the_cases_running_at_once(monkeypatch, capsys):
     assert "interrupted: waiting for the" in capsys.readouterr().err
 
 
+def test_a_ctrl_c_while_a_case_is_written_keeps_the_cases_running_at_once(monkeypatch):
+    """Ctrl-C while a finished case's files are written (not while the cases are waited
+    for): the write ends, the cases not started are dropped, and the ones running then
+    are waited for and written too before the interrupt is raised. A loop over
+    ``run_each`` raised it in its body, where the generator never saw it: the running
+    cases were dropped."""
+    import signal
+    import threading
+    import time
+
+    from jaxshield.studies import cases
+
+    started, lock = [], threading.Lock()
+
+    def fake_run(cfg, seeds, progress=True, label=None, devices=None):
+        with lock:
+            started.append(label)
+        time.sleep({"a": 0.05}.get(label, 0.5))
+        return f"results of {label}"
+
+    monkeypatch.setattr(cases, "run", fake_run)
+    monkeypatch.setattr(cases.jax, "devices", lambda: ["dev0", "dev1"])
+    monkeypatch.setattr(cases, "longest_first", lambda named, seeds: list(range(len(named))))
+    named = [(n, None) for n in ("a", "b", "c", "d", "e")]
+    written = {}
+
+    def keep(i, res):
+        if not written:
+            os.kill(os.getpid(), signal.SIGINT)  # the user's Ctrl-C, mid-write
+            time.sleep(0.01)
+        written[i] = res
+
+    # Ctrl-C as a terminal gives it (a suite started in the background ignores SIGINT).
+    previous = signal.signal(signal.SIGINT, signal.default_int_handler)
+    try:
+        with pytest.raises(KeyboardInterrupt):
+            cases.keep_each(named, [0, 1], keep, progress=False)
+    finally:
+        signal.signal(signal.SIGINT, previous)
+    assert started[:2] == ["a", "b"] and len(started) < len(named)  # some never started
+    assert written == {i: f"results of {n}" for i, (n, _) in enumerate(named)
+                       if n in started}  # the first written whole, the running ones too
+
+
 def test_cases_start_longest_first_by_the_estimate():
     # The reproduction's kinds of case: the deep look-ahead costs the most per decision,
     # then the shallow one, then none (ties keep their order); more decisions cost more.
@@ -567,6 +611,32 @@ def test_a_ctrl_c_while_a_study_moves_its_files_waits_for_the_last(tmp_path, mon
         signal.signal(signal.SIGINT, previous)
     assert moved == ["a.md", "b.md", "config.json"]
     assert (out / "b.md").read_text() == "new b" and not (tmp_path / ".modes.unfinished").exists()
+
+
+def test_a_study_through_a_link_works_beside_the_folder_it_names(tmp_path):
+    """``--out`` a symbolic link (or under one): the unfinished folder and its lock were
+    beside the link, so a run through the link and one through the folder's own name
+    could both write it, and a link to another file system made every move fail at the
+    end. They are beside the folder itself: one lock for both names."""
+    from jaxshield.files import Busy, sole_writer
+    from jaxshield.studies import cases
+
+    (tmp_path / "real").mkdir()
+    (tmp_path / "links").mkdir()
+    (tmp_path / "links" / "modes").symlink_to(tmp_path / "real" / "modes",
+                                              target_is_directory=True)
+    (tmp_path / "up").symlink_to(tmp_path / "real", target_is_directory=True)
+    work = str(tmp_path / "real" / ".modes.unfinished")
+    for out in (tmp_path / "links" / "modes", tmp_path / "up" / "modes"):
+        assert cases.unfinished_folder(str(out)) == work
+    with sole_writer(work + ".lock", "modes"):  # a run through the folder's own name
+        for out in (tmp_path / "links" / "modes", tmp_path / "up" / "modes"):
+            with pytest.raises(Busy):
+                _moving_study({"a.md": "new a"})(str(out))
+    _moving_study({"a.md": "new a"})(str(tmp_path / "links" / "modes"))
+    assert (tmp_path / "real" / "modes" / "a.md").read_text() == "new a"
+    assert sorted(os.listdir(tmp_path / "links")) == ["modes"]  # nothing beside the link
+    assert sorted(os.listdir(tmp_path / "real")) == ["modes"]
 
 
 def test_a_users_folder_where_a_study_works_is_refused_and_kept(tmp_path):

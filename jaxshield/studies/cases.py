@@ -35,7 +35,7 @@ import os
 import queue
 import shutil
 import sys
-from collections.abc import Iterator, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import ThreadPoolExecutor, as_completed
 
 import jax
@@ -211,7 +211,7 @@ def check_output_folder(out: str, name: str | None = None, settings: object = No
         raise ValueError(f"out={out!r} is invalid: it names no folder; give a folder path "
                          f"such as results/{name or 'paper'}")
     beside = os.path.basename(unfinished_folder(out)) + ".lock"  # the longest name
-    most = _name_max(out)
+    most = _name_max(unfinished_folder(out))
     if len(os.fsencode(beside)) > most:
         raise ValueError(f"out={out!r} is invalid: its name is too long for the files a "
                          f"study writes beside it ({beside!r}, {len(os.fsencode(beside))} "
@@ -307,12 +307,20 @@ def check_unfinished_folder(out: str, name: str | None = None, settings: object 
 
 def unfinished_folder(out: str) -> str:
     """Where a study writes its files until every one is written (:func:`writes_folder`):
-    a hidden folder beside ``out``, on the same file system.
+    a hidden folder beside ``out``, on the same file system. Beside the folder ``out``
+    names, not a link to it: where ``out`` or a folder above it is a symbolic link, the
+    path is the target's (absolute), so a run through the link and one through the
+    folder's own name share the folder and its lock, and the files move within one
+    file system.
 
     >>> unfinished_folder("results/paper"), unfinished_folder("runs/a/")
     ('results/.paper.unfinished', 'runs/.a.unfinished')
     """
-    head, tail = os.path.split(os.path.normpath(out))
+    out = os.path.normpath(out)
+    target = os.path.realpath(out)
+    if target != os.path.abspath(out):  # a link on the way: the folder's own name
+        out = target
+    head, tail = os.path.split(out)
     return os.path.join(head, f".{tail}.unfinished")
 
 
@@ -350,7 +358,7 @@ def writes_folder(name: str, default: object):
                 mark = os.path.join(work, UNFINISHED_MARK)
                 write_json(mark, {"out": out})
                 result = body(work, s, progress)
-                os.makedirs(out, exist_ok=True)
+                os.makedirs(os.path.realpath(out), exist_ok=True)  # (a link: its target)
                 entries = sorted(set(os.listdir(work)) - {UNFINISHED_MARK})
                 check_moves(work, out, entries)
                 with deferred():  # every file moved, or (before the first) none
@@ -470,10 +478,37 @@ def run_each(named: Sequence[tuple[str, Config]], seeds: Sequence[int],
         raise failure
 
 
+def keep_each(named: Sequence[tuple[str, Config]], seeds: Sequence[int],
+              keep: Callable[[int, Results], None], progress: bool = True) -> None:
+    """:func:`run_each`, handing each case to ``keep(index, results)`` (its files
+    written) as it ends, a Ctrl-C meanwhile held until ``keep`` returns and then
+    handled as one while :func:`run_each` waits: the cases running then are waited for
+    and kept too, before it is raised.
+
+    A loop over :func:`run_each` that writes each case lost them: an interrupt raised in
+    the loop's body never reaches the generator, which closes, and the cases running
+    then are dropped.
+    """
+    ended = run_each(named, seeds, progress)
+    resume: Callable[[], tuple[int, Results]] = functools.partial(next, ended)
+    while True:
+        try:
+            i, res = resume()
+        except StopIteration:
+            return
+        try:
+            with deferred():  # the case's files all written, or (before it) none
+                keep(i, res)
+        except KeyboardInterrupt as interrupt:  # to where run_each waits for the others
+            resume = functools.partial(ended.throw, interrupt)
+        else:
+            resume = functools.partial(next, ended)
+
+
 def run_cases(out: str, settings: object, cases: list[Case], progress: bool = True,
               steps_lost: bool = True) -> list[dict]:
     """Write ``config.json``, run every case on seeds ``0 … settings.seeds - 1``
-    (:func:`run_each`) and rewrite ``seeds.csv`` and ``episodes.csv`` as each ends,
+    (:func:`keep_each`) and rewrite ``seeds.csv`` and ``episodes.csv`` as each ends,
     their rows in the order of ``cases``.
 
     Returns the rows of ``seeds.csv`` read back.
@@ -483,7 +518,8 @@ def run_cases(out: str, settings: object, cases: list[Case], progress: bool = Tr
     label_fields = tuple(cases[0][0])
     per_seed: dict[int, list] = {}
     per_episode: dict[int, list] = {}
-    for i, res in run_each([(label(labels), cfg) for labels, cfg in cases], seeds, progress):
+
+    def keep(i: int, res: Results) -> None:
         labels = cases[i][0]
         per_seed[i] = seed_rows(labels, res, steps_lost)
         per_episode[i] = episode_rows(labels, res)
@@ -494,6 +530,8 @@ def run_cases(out: str, settings: object, cases: list[Case], progress: bool = Tr
                   label_fields + SEED_FIELDS)
         write_csv(os.path.join(out, "episodes.csv"), in_order(per_episode),
                   label_fields + EPISODE_COLUMNS)
+
+    keep_each([(label(labels), cfg) for labels, cfg in cases], seeds, keep, progress)
     return read_csv(os.path.join(out, "seeds.csv"))
 
 

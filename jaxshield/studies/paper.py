@@ -57,7 +57,7 @@ from jaxshield.results import EPISODE_COLUMNS, Results, load
 from jaxshield.studies.cases import (
     cases_at_once,
     in_order,
-    run_each,
+    keep_each,
     writes_folder,
 )
 from jaxshield.studies.cases import output_folder as study_folder
@@ -407,7 +407,8 @@ def run(out: str, s: Settings = DEFAULT, progress: bool = True) -> dict:
               "cases": {c: cfg.to_dict() for c, cfg in configs.items()}}
     write_json(os.path.join(out, "config.json"), record, indent=2)
     names, done, rows = list(configs), {}, {}
-    for i, res in run_each(list(configs.items()), seeds, progress):
+
+    def keep(i: int, res: Results) -> None:
         case = names[i]
         res.save(os.path.join(out, f"{file_stem(case)}.npz"))
         done[i], rows[i] = res, episode_rows(case, res)
@@ -415,6 +416,8 @@ def run(out: str, s: Settings = DEFAULT, progress: bool = True) -> dict:
             print(f"[{case}] {res.wall_time:.0f} s ({res.compile_time:.0f} s compiling)",
                   flush=True)
         write_episodes_csv(os.path.join(out, "episodes.csv"), in_order(rows))
+
+    keep_each(list(configs.items()), seeds, keep, progress)
     record["wall_s"] = time.perf_counter() - start
     write_json(os.path.join(out, "config.json"), record, indent=2)
     results = {names[i]: done[i] for i in sorted(done)}
