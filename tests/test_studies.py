@@ -226,6 +226,7 @@ def test_a_folder_of_another_study_or_other_settings_is_refused(capsys, tmp_path
         assert main("compare_modes", ["--quick", "--seeds", "2", "--out", out]) == 2
         err = capsys.readouterr().err
         assert err.count("\n") == 1 and why in err, err
+        assert out != ours or err.rstrip().endswith("or --force to replace it"), err
     assert sorted(os.listdir(ours)) == ["config.json"]  # nothing ran
     cases.check_output_folder(ours, "compare_modes", q)  # the same settings: replaced
     cases.check_output_folder(ours, "compare_modes", dataclasses.replace(q, seeds=2),

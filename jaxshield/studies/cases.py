@@ -59,6 +59,10 @@ EVENTS = ("dead_ends", "backtracks", "resets")
 EVENTS_NOTE = ("Dead ends, backtracks and resets: the total over all seeds, with the number "
                "of seeds that had any.")
 
+# How a study's errors say that ``force`` would take the folder anyway (a study's
+# command line says its option instead, :data:`FORCE_OPTION`).
+FORCE, FORCE_OPTION = "force=True (--force)", "--force"
+
 
 # The studies' learner: the published layer sizes and schedule with one batch step per
 # decision (the ``batched`` preset), several times cheaper than the published sequence
@@ -239,7 +243,7 @@ def check_output_folder(out: str, name: str | None = None, settings: object = No
     if why is not None:
         raise ValueError(f"out={out!r} is invalid: it holds a run of this study with other "
                          f"settings ({why}), which this run would replace; give another "
-                         "folder, or force=True (--force) to replace it")
+                         f"folder, or {FORCE} to replace it")
 
 
 def _name_max(out: str) -> int:
@@ -302,7 +306,7 @@ def check_unfinished_folder(out: str, name: str | None = None, settings: object 
     if whose:
         raise ValueError(f"{where} holds what an unfinished run ({whose}) left, which "
                          "this run would delete; move it away or give another folder, or "
-                         "force=True (--force) to delete it")
+                         f"{FORCE} to delete it")
 
 
 def unfinished_folder(out: str) -> str:

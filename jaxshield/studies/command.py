@@ -47,7 +47,13 @@ from jaxshield.args import (
 from jaxshield.files import Busy
 from jaxshield.interrupts import INTERRUPTED
 from jaxshield.runner import check_memory
-from jaxshield.studies.cases import check_output_folder, output_folder, unfinished_folder
+from jaxshield.studies.cases import (
+    FORCE,
+    FORCE_OPTION,
+    check_output_folder,
+    output_folder,
+    unfinished_folder,
+)
 
 if TYPE_CHECKING:
     from jaxshield.studies import Study
@@ -99,7 +105,8 @@ def main(study: Study, argv: list[str] | None = None, prog: str | None = None) -
             check_cases(study.cases(s), s.seeds)  # built and checked before any run
             check_output_folder(out, study.name, s, args.force)
         except ValueError as e:  # a case's configuration (--steps is the user's), --out
-            said = in_command_words(str(e), STUDY_OPTIONS, spreads=False)  # a case per device
+            said = in_command_words(str(e), STUDY_OPTIONS, spreads=False).replace(
+                FORCE, FORCE_OPTION)  # (spreads: a case per device)
             raise UsageError(f"{prog}: error: {said}") from None
         # One device per core unless asked, if JAX has not started yet.
         split_cpu(args.cpu_devices or cpu_cores(), prog, required=args.cpu_devices is not None)
