@@ -162,11 +162,17 @@ def test_a_failure_or_an_interrupt_during_a_study_ends_in_one_line(capsys, monke
             raise error
         monkeypatch.setitem(STUDIES, "compare_modes", dataclasses.replace(
             STUDIES["compare_modes"], run=failing))
-        assert main("compare_modes", ["--quick", "--out", os.fspath(tmp_path)]) == status
+        out = tmp_path / f"there{status}"
+        out.mkdir()
+        assert main("compare_modes", ["--quick", "--out", os.fspath(out)]) == status
         err = capsys.readouterr().err
-        assert err.count("\n") == 1 and f"{tmp_path}/ is as it was" in err, err
-        assert f"in {cases.unfinished_folder(os.fspath(tmp_path))}/" in err, err
+        assert err.count("\n") == 1 and f"{out}/ is as it was" in err, err
+        assert f"in {cases.unfinished_folder(os.fspath(out))}/" in err, err
         assert status == 130 or "No space left" in err
+        new = tmp_path / f"new{status}" / "modes"  # as it was: not there (it was made)
+        assert main("compare_modes", ["--quick", "--out", os.fspath(new)]) == status
+        assert f"{new}/ is as it was" in capsys.readouterr().err
+        assert os.listdir(new.parent) == []
 
 
 TWO_MODES = compare_modes.Settings(seeds=1, steps=200, modes=("none", "mask"))

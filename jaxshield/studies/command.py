@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import os
 import sys
 import time
 from typing import TYPE_CHECKING
@@ -110,7 +111,11 @@ def main(study: Study, argv: list[str] | None = None, prog: str | None = None) -
             raise UsageError(f"{prog}: error: {said}") from None
         # One device per core unless asked, if JAX has not started yet.
         split_cpu(args.cpu_devices or cpu_cores(), prog, required=args.cpu_devices is not None)
-        writable_folder(out, prog)
+        # Where it works until its files are all written (beside --out), and --out if
+        # it is there: --out itself is made only when the files move into it.
+        writable_folder(os.path.dirname(unfinished_folder(out)) or os.curdir, prog)
+        if os.path.isdir(out):
+            writable_folder(out, prog)
     except UsageError as e:  # one line, exit status 2
         sys.stderr.write(f"{e}\n")
         return 2
