@@ -25,7 +25,7 @@ case "$cmd" in
     workers=$(.venv/bin/python -c "import os; print(min(4, len(os.sched_getaffinity(0))
       if hasattr(os, 'sched_getaffinity') else os.cpu_count() or 1))")
     exec .venv/bin/python -m pytest -n "$workers" --dist loadfile "$@" ;;
-  bench) exec .venv/bin/python -m jaxshield.cli bench "$@" ;;
+  bench) exec .venv/bin/python -m jaxshield bench "$@" ;;
   readme) exec .venv/bin/python experiments/update_readme.py "$@" ;;
   *) echo "run.sh: unknown command '$cmd' (use reproduce, test, bench or readme)" >&2; exit 2 ;;
 esac

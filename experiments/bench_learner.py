@@ -17,15 +17,17 @@ import dataclasses
 import sys
 import time
 
-import jax
-import jax.numpy as jnp
+from jaxshield.interrupts import loading, run_program
 
-from jaxshield import ring
-from jaxshield.args import Parser, UsageError, positive_int
-from jaxshield.config import PRESET_HYPER
-from jaxshield.dqn import QNetwork, fit_sequence, make_optimizer, sample_batches
-from jaxshield.interrupts import run_program
-from jaxshield.memory import Transition
+with loading():
+    import jax
+    import jax.numpy as jnp
+
+    from jaxshield import ring
+    from jaxshield.args import Parser, UsageError, positive_int
+    from jaxshield.config import PRESET_HYPER
+    from jaxshield.dqn import QNetwork, fit_sequence, make_optimizer, sample_batches
+    from jaxshield.memory import Transition
 
 PUBLISHED = dataclasses.replace(
     PRESET_HYPER["paper"], batch_size=1, gradient_steps=20, sample_distinct=True,

@@ -8,8 +8,10 @@ The implementation is jaxshield.bench.lookahead (shared with ``jaxshield bench``
 
 import sys
 
-from jaxshield.bench.lookahead import main
-from jaxshield.interrupts import run_program
+from jaxshield.interrupts import loading, run_program
+
+with loading():
+    from jaxshield.bench.lookahead import main
 
 if __name__ == "__main__":
     run_program(main, sys.argv[1:])

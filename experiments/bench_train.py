@@ -9,8 +9,10 @@ The implementation is jaxshield.bench.training (shared with ``jaxshield bench``)
 
 import sys
 
-from jaxshield.bench.training import main
-from jaxshield.interrupts import run_program
+from jaxshield.interrupts import loading, run_program
+
+with loading():
+    from jaxshield.bench.training import main
 
 if __name__ == "__main__":
     run_program(main, sys.argv[1:])

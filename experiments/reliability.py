@@ -28,20 +28,22 @@ import time
 from pathlib import Path
 from unittest import mock
 
-import jax
-import numpy as np
+from jaxshield.interrupts import INTERRUPTED, loading, run_program
 
-import jaxshield as js
-from jaxshield import checkpoint as ckpt
-from jaxshield.args import Parser, UsageError, path, positive_int, writable_folder
-from jaxshield.bench import processor_name
-from jaxshield.checkpoint import read_saved
-from jaxshield.files import read_npz, write_atomic, write_json
-from jaxshield.interrupts import INTERRUPTED, run_program
-from jaxshield.results import seed_keys
-from jaxshield.runner import STEP_FIELDS
-from jaxshield.studies.cases import another_record, output_folder
-from jaxshield.train import make_parts
+with loading():
+    import jax
+    import numpy as np
+
+    import jaxshield as js
+    from jaxshield import checkpoint as ckpt
+    from jaxshield.args import Parser, UsageError, path, positive_int, writable_folder
+    from jaxshield.bench import processor_name
+    from jaxshield.checkpoint import read_saved
+    from jaxshield.files import read_npz, write_atomic, write_json
+    from jaxshield.results import seed_keys
+    from jaxshield.runner import STEP_FIELDS
+    from jaxshield.studies.cases import another_record, output_folder
+    from jaxshield.train import make_parts
 
 ROOT = Path(__file__).resolve().parents[1]
 # The per-episode arrays and per-seed totals two runs must share to be the same run.

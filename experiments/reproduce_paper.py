@@ -17,8 +17,10 @@ from __future__ import annotations
 import sys
 
 from jaxshield.args import UsageError
-from jaxshield.interrupts import run_program
-from jaxshield.studies import STUDIES, command, main, paper
+from jaxshield.interrupts import loading, run_program
+
+with loading():
+    from jaxshield.studies import STUDIES, command, main, paper
 
 
 def with_out(argv: list[str]) -> list[str]:

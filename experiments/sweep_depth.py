@@ -10,8 +10,10 @@ See ``jaxshield.studies.sweep_depth``.
 
 import sys
 
-from jaxshield.interrupts import run_program
-from jaxshield.studies import main
+from jaxshield.interrupts import loading, run_program
+
+with loading():
+    from jaxshield.studies import main
 
 if __name__ == "__main__":
     run_program(main, "sweep_depth", sys.argv[1:])

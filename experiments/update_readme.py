@@ -37,7 +37,10 @@ import sys
 
 from jaxshield.args import Parser, UsageError
 from jaxshield.files import write_atomic
-from jaxshield.studies import paper as paper_study
+from jaxshield.interrupts import loading
+
+with loading():
+    from jaxshield.studies import paper as paper_study
 
 
 def replace_block(doc: str, name: str, body: str) -> str | None:

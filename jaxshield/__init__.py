@@ -24,7 +24,18 @@ The public API:
   lands in a garbage-collection callback, where Python would drop it, is raised once the
   callback returns; :func:`jaxshield.interrupts.run_program` runs the package's
   programs).
+
+Importing the package imports only those two; every other name is imported the first
+time it is used (``jaxshield.Config`` imports :mod:`jaxshield.config`, and JAX with it).
+So a program loads JAX, which takes seconds, inside
+:func:`jaxshield.interrupts.loading`, where a Ctrl-C is its one line too.
+
+>>> import jaxshield
+>>> jaxshield.Config().depth == jaxshield.config.Config().depth
+True
 """
+
+from typing import TYPE_CHECKING
 
 from jaxshield import interrupts
 
@@ -34,47 +45,110 @@ from jaxshield import rounding  # noqa: E402
 
 rounding.cap_cpu_isa()
 
-from jaxshield import canopy, metrics, ring  # noqa: E402
-from jaxshield.config import Config, Hyper  # noqa: E402
-from jaxshield.envs import SUPPORTED_ENVS, invalid_observation, make_env  # noqa: E402
-from jaxshield.lookahead import Tree, admissible, expand, leaf_actions, tree_steps  # noqa: E402
-from jaxshield.memory import Transition, Visit, backtrack  # noqa: E402
-from jaxshield.results import Results, load, run  # noqa: E402
-from jaxshield.safety import Boxes, NonFinite, Predicate, Union, is_unsafe, random_boxes, union  # noqa: E402
-from jaxshield.shield import SHIELD_MODES, Decision, decide  # noqa: E402
-from jaxshield.train import make_train  # noqa: E402
+# Each public name and the module that defines it (a module's own name: the module).
+_HOMES = {
+    "Config": "config",
+    "Hyper": "config",
+    "Results": "results",
+    "load": "results",
+    "run": "results",
+    "make_train": "train",
+    "metrics": "metrics",
+    "SHIELD_MODES": "shield",
+    "Decision": "shield",
+    "decide": "shield",
+    "SUPPORTED_ENVS": "envs",
+    "invalid_observation": "envs",
+    "make_env": "envs",
+    "Boxes": "safety",
+    "NonFinite": "safety",
+    "Predicate": "safety",
+    "Union": "safety",
+    "is_unsafe": "safety",
+    "random_boxes": "safety",
+    "union": "safety",
+    "Transition": "memory",
+    "Visit": "memory",
+    "backtrack": "memory",
+    "Tree": "lookahead",
+    "admissible": "lookahead",
+    "expand": "lookahead",
+    "leaf_actions": "lookahead",
+    "tree_steps": "lookahead",
+    "canopy": "canopy",
+    "ring": "ring",
+    "interrupts": "interrupts",
+    "rounding": "rounding",
+}
 
 __all__ = [
     "Config",
     "Hyper",
     "Results",
     "load",
+    "run",
     "make_train",
     "metrics",
-    "run",
     "SHIELD_MODES",
-    "SUPPORTED_ENVS",
-    "Boxes",
     "Decision",
+    "decide",
+    "SUPPORTED_ENVS",
+    "invalid_observation",
+    "make_env",
+    "Boxes",
     "NonFinite",
     "Predicate",
-    "Transition",
-    "Tree",
     "Union",
+    "is_unsafe",
+    "random_boxes",
+    "union",
+    "Transition",
     "Visit",
-    "admissible",
     "backtrack",
+    "Tree",
+    "admissible",
+    "expand",
+    "leaf_actions",
+    "tree_steps",
     "canopy",
+    "ring",
     "interrupts",
     "rounding",
-    "decide",
-    "expand",
-    "invalid_observation",
-    "is_unsafe",
-    "leaf_actions",
-    "make_env",
-    "random_boxes",
-    "ring",
-    "tree_steps",
-    "union",
 ]
+
+
+def __getattr__(name: str):
+    """A public name, imported from its module the first time it is used."""
+    home = _HOMES.get(name)
+    if home is None:
+        raise AttributeError(f"module 'jaxshield' has no attribute {name!r}")
+    import importlib
+
+    module = importlib.import_module(f"jaxshield.{home}")
+    value = module if name == home else getattr(module, name)
+    globals()[name] = value
+    return value
+
+
+def __dir__() -> list[str]:
+    return sorted(set(globals()) | set(__all__))
+
+
+if TYPE_CHECKING:  # the names as a type checker sees them
+    from jaxshield import canopy, metrics, ring
+    from jaxshield.config import Config, Hyper
+    from jaxshield.envs import SUPPORTED_ENVS, invalid_observation, make_env
+    from jaxshield.lookahead import Tree, admissible, expand, leaf_actions, tree_steps
+    from jaxshield.memory import Transition, Visit, backtrack
+    from jaxshield.results import Results, load, run
+    from jaxshield.safety import (
+        Boxes,
+        NonFinite,
+        Predicate,
+        Union,
+        is_unsafe,
+        random_boxes,
+        union,
+    )
+    from jaxshield.shield import SHIELD_MODES, Decision, decide
+    from jaxshield.train import make_train

@@ -597,8 +597,10 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def entry() -> None:
-    """The ``jaxshield`` console script: :func:`main` run as a program
-    (:func:`jaxshield.interrupts.run_program`)."""
+    """``python -m jaxshield.cli``: :func:`main` run as a program
+    (:func:`jaxshield.interrupts.run_program`). The ``jaxshield`` console script and
+    ``python -m jaxshield`` are :func:`jaxshield.__main__.entry`, which loads this module
+    inside :func:`jaxshield.interrupts.loading` first."""
     run_program(main, prog="jaxshield")
 
 

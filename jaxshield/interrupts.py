@@ -180,20 +180,44 @@ def outlive_their_reader() -> None:
             setattr(sys, name, _Outliving(stream))
 
 
+def _program_name(prog: str | None) -> str:
+    """``prog``, or the name of the script this process runs."""
+    return prog or os.path.splitext(os.path.basename(sys.argv[0]))[0] or "python"
+
+
+@contextlib.contextmanager
+def loading(prog: str | None = None) -> Iterator[None]:
+    """Around a program's imports, before :func:`run_program` runs it: a Ctrl-C while
+    they load (JAX takes seconds) ends the program with the line ``PROG: interrupted``
+    and :data:`INTERRUPTED`, as one that ``main`` does not catch, not with a traceback.
+    ``prog`` is the program's name (default: the script's). The package itself loads
+    only this module and :mod:`jaxshield.rounding` when imported, so everything else a
+    program imports can sit inside.
+
+    >>> with loading("example"):
+    ...     import json
+    """
+    heed_swallowed()
+    try:
+        yield
+    except KeyboardInterrupt:
+        sys.stderr.write(f"{_program_name(prog)}: interrupted\n")
+        exit_with(INTERRUPTED)
+
+
 def run_program(main: Callable[..., int], *args, prog: str | None = None) -> NoReturn:
     """Run a program's ``main(*args)`` (its exit status) and exit with that status:
     interrupts heeded wherever they land (:func:`heed_swallowed`), the standard
     streams outliving their reader (:func:`outlive_their_reader`), an interrupted
     program ended at once (:func:`exit_with`). An interrupt that ``main`` does not catch
     (one before its work starts) is the line ``PROG: interrupted``, ``prog`` or the
-    script's name. The entry point of every program of the package, e.g.
-    ``run_program(main, sys.argv[1:])``."""
+    script's name; one while its modules load is :func:`loading`'s. The entry point of
+    every program of the package, e.g. ``run_program(main, sys.argv[1:])``."""
     heed_swallowed()
     outlive_their_reader()
     try:
         status = main(*args)
     except KeyboardInterrupt:
-        name = prog or os.path.splitext(os.path.basename(sys.argv[0]))[0] or "python"
-        sys.stderr.write(f"{name}: interrupted\n")
+        sys.stderr.write(f"{_program_name(prog)}: interrupted\n")
         status = INTERRUPTED
     exit_with(status)

@@ -29,6 +29,7 @@ from __future__ import annotations
 import functools
 import os
 import re
+import sys
 
 import numpy as np
 
@@ -47,6 +48,8 @@ def cap_cpu_isa() -> bool:
 
 
 def _backends_started() -> bool:
+    if "jax" not in sys.modules:  # not even imported: none has started (nor is JAX loaded)
+        return False
     try:
         from jax._src import xla_bridge
         return bool(xla_bridge.backends_are_initialized())

@@ -101,6 +101,63 @@ def test_train_interrupted_in_a_gc_callback_ends_in_one_line(tmp_path, n):
     assert not out_file.exists()
 
 
+# A Ctrl-C while JAX loads: the import of ``jax`` raises KeyboardInterrupt.
+_INTERRUPT_WHILE_JAX_LOADS = """
+import sys
+class CtrlC:
+    def find_spec(self, name, path=None, target=None):
+        if name == "jax":
+            raise KeyboardInterrupt
+sys.meta_path.insert(0, CtrlC())
+"""
+
+_EXPERIMENTS = os.path.join(os.path.dirname(__file__), os.pardir, "experiments")
+
+
+@pytest.mark.parametrize("program, line", [
+    ("from jaxshield.__main__ import entry\nsys.argv = ['jaxshield', '--help']\nentry()",
+     "jaxshield: interrupted"),
+    (f"import runpy\nsys.argv = ['compare_modes.py', '--quick']\n"
+     f"runpy.run_path({os.path.join(_EXPERIMENTS, 'compare_modes.py')!r}, "
+     "run_name='__main__')", "compare_modes: interrupted"),
+    (f"import runpy\nsys.argv = ['reproduce_paper.py', '--quick']\n"
+     f"runpy.run_path({os.path.join(_EXPERIMENTS, 'reproduce_paper.py')!r}, "
+     "run_name='__main__')", "reproduce_paper: interrupted"),
+])
+def test_a_ctrl_c_while_a_program_loads_is_one_line(program, line):
+    """The ``jaxshield`` command and the scripts load JAX (seconds) inside
+    ``interrupts.loading``: a Ctrl-C then is the program's one line and 130, where it
+    was a traceback (the package's own import loads no JAX)."""
+    out = _python(_INTERRUPT_WHILE_JAX_LOADS, program, timeout=120)
+    assert out.returncode == INTERRUPTED, out.stderr
+    assert out.stderr.splitlines() == [line], out.stderr
+
+
+def test_the_package_loads_its_names_when_first_used():
+    """``import jaxshield`` loads neither JAX nor the package's modules beyond
+    ``interrupts`` and ``rounding`` (whose ISA cap is set); every public name is there
+    when used, the same object as in its module, and listed by ``dir``."""
+    out = _python("""
+        import os, sys
+        import jaxshield
+        print("jax" in sys.modules, "jaxshield.config" in sys.modules,
+              "--xla_cpu_max_isa" in os.environ.get("XLA_FLAGS", ""))
+        from jaxshield import *  # noqa: F403
+        import jaxshield.config, jaxshield.results, jaxshield.canopy
+        print(jaxshield.Config is jaxshield.config.Config, jaxshield.run is
+              jaxshield.results.run, jaxshield.canopy is sys.modules["jaxshield.canopy"])
+        print(set(jaxshield.__all__) <= set(dir(jaxshield)),
+              all(n in globals() for n in jaxshield.__all__))
+        try:
+            jaxshield.no_such_name
+        except AttributeError as e:
+            print("no_such_name" in str(e))
+    """, timeout=120)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.split() == ["False", "False", "True", "True", "True", "True",
+                                  "True", "True", "True"], out.stdout
+
+
 def test_an_interrupted_program_exits_without_teardown():
     out = _python("""
         import atexit
