@@ -407,10 +407,10 @@ def test_cases_at_once_one_per_device_and_a_failure_loses_no_other(monkeypatch):
     assert [label for label, _ in seen][:2] == ["bad", "e"]  # the longest first
 
 
-def test_a_ctrl_c_keeps_the_cases_running_at_once(monkeypatch, capsys):
-    """Ctrl-C while cases run at once: the cases not started are dropped, and every case
-    that had started (it cannot be stopped, and the process waits for it anyway) is
-    yielded when it ends, before the interrupt is raised: none is computed and lost."""
+def _slow_cases_on_two_devices(monkeypatch) -> tuple[list, list]:
+    """Five cases on two devices, started in their order, each a fake run that says when
+    it starts; ``a`` ends at once, the others after half a second: ``(named,
+    started)``."""
     import threading
     import time
 
@@ -424,6 +424,19 @@ def test_a_ctrl_c_keeps_the_cases_running_at_once(monkeypatch, capsys):
         time.sleep({"a": 0.05}.get(label, 0.5))
         return f"results of {label}"
 
+    monkeypatch.setattr(cases, "run", fake_run)
+    monkeypatch.setattr(cases.jax, "devices", lambda: ["dev0", "dev1"])
+    monkeypatch.setattr(cases, "longest_first", lambda named, seeds: list(range(len(named))))
+    return [(n, None) for n in ("a", "b", "c", "d", "e")], started
+
+
+def test_a_ctrl_c_keeps_the_cases_running_at_once(monkeypatch, capsys):
+    """Ctrl-C while cases run at once: the cases not started are dropped, and every case
+    that had started (it cannot be stopped, and the process waits for it anyway) is
+    yielded when it ends, before the interrupt is raised: none is computed and lost."""
+    from jaxshield.studies import cases
+
+    named, started = _slow_cases_on_two_devices(monkeypatch)
     real_as_completed, calls = cases.as_completed, []
 
     def interrupted_after_the_first(jobs):  # the user's Ctrl-C once the first case ended
@@ -433,11 +446,7 @@ def test_a_ctrl_c_keeps_the_cases_running_at_once(monkeypatch, capsys):
                 raise KeyboardInterrupt
             yield job
 
-    monkeypatch.setattr(cases, "run", fake_run)
     monkeypatch.setattr(cases, "as_completed", interrupted_after_the_first)
-    monkeypatch.setattr(cases.jax, "devices", lambda: ["dev0", "dev1"])
-    monkeypatch.setattr(cases, "longest_first", lambda named, seeds: list(range(len(named))))
-    named = [(n, None) for n in ("a", "b", "c", "d", "e")]
     got = {}
     with pytest.raises(KeyboardInterrupt):
         for i, res in cases.run_each(named, [0, 1], progress=False):
@@ -454,23 +463,11 @@ def test_a_ctrl_c_while_a_case_is_written_keeps_the_cases_running_at_once(monkey
     ``run_each`` raised it in its body, where the generator never saw it: the running
     cases were dropped."""
     import signal
-    import threading
     import time
 
     from jaxshield.studies import cases
 
-    started, lock = [], threading.Lock()
-
-    def fake_run(cfg, seeds, progress=True, label=None, devices=None):
-        with lock:
-            started.append(label)
-        time.sleep({"a": 0.05}.get(label, 0.5))
-        return f"results of {label}"
-
-    monkeypatch.setattr(cases, "run", fake_run)
-    monkeypatch.setattr(cases.jax, "devices", lambda: ["dev0", "dev1"])
-    monkeypatch.setattr(cases, "longest_first", lambda named, seeds: list(range(len(named))))
-    named = [(n, None) for n in ("a", "b", "c", "d", "e")]
+    named, started = _slow_cases_on_two_devices(monkeypatch)
     written = {}
 
     def keep(i, res):
