@@ -545,12 +545,12 @@ def test_a_second_run_into_the_same_output_is_refused_while_the_first_runs(tmp_p
             assert run() == 2
             err = capsys.readouterr().err
             assert err.count("\n") == 1 and "is being written by another run" in err, err
-    assert sorted(os.listdir(tmp_path)) == ["modes", "sweep"]  # (the study's checked folder)
-    assert os.listdir(sweep_dir) == os.listdir(study) == []  # nothing written
+    assert sorted(os.listdir(tmp_path)) == ["sweep"]  # (the study made no --out)
+    assert os.listdir(sweep_dir) == [] and not os.path.exists(study)  # nothing written
     left = tmp_path / ".r.npz.ckpt.k1ll3d.partial"
     left.write_bytes(b"half a checkpoint")
     assert main(train) == 0
-    assert sorted(os.listdir(tmp_path)) == ["modes", "r.npz", "sweep"]
+    assert sorted(os.listdir(tmp_path)) == ["r.npz", "sweep"]
     link = tmp_path / "link.npz"  # another name of r.npz: the same lock
     link.symlink_to(out)
     with sole_writer(f"{out}.lock", "it"):
