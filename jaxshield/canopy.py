@@ -32,9 +32,10 @@ Under ``vmap`` over seeds, :func:`renew` (a ``custom_vmap``) sees the seed axis:
 seeds that follow their action share one grown level; the seeds that need a new tree (a
 reset, a backtrack, an episode's end) are gathered, up to a few rows at a time, and
 replanted only when some seed needs it, so one seed's reset does not make every seed
-rebuild on every decision. When the trees of all the seeds together are small
-(:data:`REPLANT_ALL_LEAVES`), every row is replanted at once instead, on the decisions
-where some seed needs it: cheaper than gathering and scattering the rows.
+rebuild on every decision. With fewer than :data:`REPLANT_ALL_SEEDS` seeds whose trees
+are small together (:data:`REPLANT_ALL_LEAVES`), every row is replanted at once instead,
+on the decisions where some seed needs it: cheaper than gathering and scattering the
+rows.
 
 >>> import jax, jax.numpy as jnp
 >>> from jaxshield import make_env, Boxes, admissible
@@ -77,9 +78,14 @@ MAX_DEPTH = 32
 # more than the ancestry its leaves test again.
 STORED_LEAVES = 256
 
-# Under ``vmap``, a replant of at most this many leaves for all the seeds together (each
-# seed's tree of ``depth - 1`` levels) replants every row at once, cheaper than gathering
-# the few rows that need it (:func:`renew`).
+# Under ``vmap``, fewer seeds than REPLANT_ALL_SEEDS whose replant is at most
+# REPLANT_ALL_LEAVES leaves for all of them together (each seed's tree of ``depth - 1``
+# levels) replant every row at once, cheaper than gathering the few rows that need it
+# (:func:`renew`). From eight seeds on, a decision more often has some seed to replant,
+# and the groups cost less even for small trees (the carried look-ahead alone at depth 4,
+# 32 seeds, ``tuned``: 1.15x the whole tree's raw steps, against 1.34x every row; 8
+# seeds 1.51x against 1.63x; 1 seed 4.3x against 3.0x).
+REPLANT_ALL_SEEDS = 8
 REPLANT_ALL_LEAVES = 256
 
 # ``renew``'s ways forward for one seed.
@@ -266,7 +272,7 @@ def canopy_bytes(num_actions: int, obs_dim: int, depth: int) -> int:
 def rows_at_once(seeds: int) -> int:
     """How many seeds :func:`renew` replants at a time: an eighth of them (at least
     one), in as many such groups as the seeds that need a new tree fill (unless it
-    replants every row at once, :data:`REPLANT_ALL_LEAVES`)."""
+    replants every row at once, :data:`REPLANT_ALL_SEEDS`)."""
     return max(1, seeds // 8)
 
 
@@ -357,8 +363,9 @@ def _renewal(env, params, depth: int, keeps: bool):
             fresh = jax.vmap(lambda s, u: shorter(s, u, seeds))(root, unsafe)
             return rows_where(replant, fresh, followed)
 
-        replanted = (replant_all if seeds * n_act**(depth - 1) <= REPLANT_ALL_LEAVES
-                     else replant_groups)
+        every_row = (seeds < REPLANT_ALL_SEEDS
+                     and seeds * n_act**(depth - 1) <= REPLANT_ALL_LEAVES)
+        replanted = replant_all if every_row else replant_groups
         # Only on decisions where some seed replants, behind a conditional: with one
         # seed the groups' loop row is a constant, and XLA moved its whole body (a tree)
         # out of the loop, to run at every decision (tuned, depth 12: 3x the time).

@@ -202,6 +202,35 @@ def test_renew_under_vmap_takes_every_branch_exactly(depth, small, stored_from,
             assert _leaves_equal(alone, ref), (replants, s, how[s])
 
 
+@pytest.mark.parametrize("seeds", [1, 4, 8])
+def test_renew_under_vmap_replants_every_row_or_groups_exactly(seeds):
+    """Below ``REPLANT_ALL_SEEDS`` seeds with small trees every row is replanted when
+    one needs it (1 and 4 seeds), from it on only the rows that need it (8): either way
+    each seed's canopy is its old one for KEEP and otherwise its new root's tree, bit for
+    bit."""
+    depth = 4
+    assert (seeds < canopy_module.REPLANT_ALL_SEEDS) == (seeds < 8)
+    assert seeds * 2 ** (depth - 1) <= canopy_module.REPLANT_ALL_LEAVES
+    roots, boxes = _roots_and_regions(seeds, seed=11)
+    actions = jax.random.bernoulli(jax.random.key(12), 0.5, (seeds,)).astype(jnp.int32)
+    planted = jax.jit(jax.vmap(lambda s, u: plant(ENV, PARAMS, s, u, depth)))
+    canopy = planted(roots, boxes)
+    children = jax.vmap(lambda s, a: step_from(ENV, PARAMS, s, a)[0])(roots, actions)
+    anywhere, _ = _roots_and_regions(seeds, seed=13)
+    batched = jax.jit(jax.vmap(lambda c, u, r, a, h: renew(ENV, PARAMS, c, u, r, a, h, depth)))
+    for how in ([FOLLOW] * seeds, [REPLANT] + [FOLLOW] * (seeds - 1),
+                [KEEP] + [REPLANT] * (seeds - 1), [REPLANT] * seeds):
+        how = np.asarray(how)
+        new_roots = jax.tree.map(lambda f, c, h=how: jnp.where(h == REPLANT, f, c),
+                                 anywhere, children)
+        got = batched(canopy, boxes, new_roots, actions, jnp.asarray(how))
+        want = planted(new_roots, boxes)
+        for s in range(seeds):
+            ref = canopy if how[s] == KEEP else want
+            assert _leaves_equal(jax.tree.map(lambda x, i=s: x[i], got),
+                                 jax.tree.map(lambda x, i=s: x[i], ref)), (how, s)
+
+
 def _one_replant(seeds: int, depth: int, row: int, seed: int):
     """A compiler of the batched renewal of ``seeds`` planted canopies (every seed
     following its action but ``row``, replanted), and its arguments."""
