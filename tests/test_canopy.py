@@ -149,6 +149,23 @@ def test_follow_keeps_the_leaves_under_its_action_on_hand_made_leaves():
     assert subs.state.tolist() == [[2, 5, 8], [10, 13, 16]]
 
 
+def _renewal_case(seeds: int, depth: int, seed: int):
+    """``seeds`` planted canopies and what renewing them takes: ``(planted, canopy,
+    boxes, actions, new_roots)``, ``planted`` the jitted batched plant and
+    ``new_roots(how)`` each seed's next root (its child under its action, or a state
+    anywhere where ``how`` is REPLANT)."""
+    roots, boxes = _roots_and_regions(seeds, seed=seed)
+    actions = jax.random.bernoulli(jax.random.key(seed + 1), 0.5, (seeds,)).astype(jnp.int32)
+    planted = jax.jit(jax.vmap(lambda s, u: plant(ENV, PARAMS, s, u, depth)))
+    children = jax.vmap(lambda s, a: step_from(ENV, PARAMS, s, a)[0])(roots, actions)
+    anywhere, _ = _roots_and_regions(seeds, seed=seed + 2)
+
+    def new_roots(how):
+        return jax.tree.map(lambda f, c: jnp.where(how == REPLANT, f, c), anywhere, children)
+
+    return planted, planted(roots, boxes), boxes, actions, new_roots
+
+
 @pytest.mark.parametrize("depth,small,stored_from",
                          [(4, 1024, 256), (4, 1024, 8), (6, 1024, 256), (6, 1024, 64),
                           (6, 64, 256)])
@@ -168,12 +185,7 @@ def test_renew_under_vmap_takes_every_branch_exactly(depth, small, stored_from,
     assert rows_at_once(seeds) == 4
     assert inline_level(seeds * 2**depth) == (depth == 4)
     assert inline_level(rows_at_once(seeds) * 2 ** (depth - 1)) == (small == 1024)
-    roots, boxes = _roots_and_regions(seeds, seed=5)
-    actions = jax.random.bernoulli(jax.random.key(6), 0.5, (seeds,)).astype(jnp.int32)
-    planted = jax.jit(jax.vmap(lambda s, u: plant(ENV, PARAMS, s, u, depth)))
-    canopy = planted(roots, boxes)
-    children = jax.vmap(lambda s, a: step_from(ENV, PARAMS, s, a)[0])(roots, actions)
-    anywhere, _ = _roots_and_regions(seeds, seed=7)
+    planted, canopy, boxes, actions, new_roots = _renewal_case(seeds, depth, seed=5)
     batched = jax.jit(jax.vmap(lambda c, u, r, a, h: renew(ENV, PARAMS, c, u, r, a, h, depth)))
     never_keeps = jax.jit(jax.vmap(lambda c, u, r, a, h: renew(ENV, PARAMS, c, u, r, a, h,
                                                                depth, keeps=False)))
@@ -184,11 +196,10 @@ def test_renew_under_vmap_takes_every_branch_exactly(depth, small, stored_from,
         how[rng.choice(seeds, replants, replace=False)] = REPLANT
         how[rng.choice(np.flatnonzero(how == FOLLOW), min(2, (how == FOLLOW).sum()),
                        replace=False)] = KEEP
-        new_roots = jax.tree.map(lambda f, c, h=how: jnp.where(h == REPLANT, f, c),
-                                 anywhere, children)
-        got = batched(canopy, boxes, new_roots, actions, jnp.asarray(how))
-        want = planted(new_roots, boxes)
-        moved = never_keeps(canopy, boxes, new_roots, actions,  # KEEP rows follow instead
+        roots = new_roots(how)
+        got = batched(canopy, boxes, roots, actions, jnp.asarray(how))
+        want = planted(roots, boxes)
+        moved = never_keeps(canopy, boxes, roots, actions,  # KEEP rows follow instead
                             jnp.asarray(np.where(how == KEEP, FOLLOW, how)))
         assert _leaves_equal(moved, want), replants
         for s in range(seeds):
@@ -197,7 +208,7 @@ def test_renew_under_vmap_takes_every_branch_exactly(depth, small, stored_from,
             assert _leaves_equal(mine, ref), (replants, s, how[s])
             alone = one(jax.tree.map(lambda x, i=s: x[i], canopy),
                         jax.tree.map(lambda x, i=s: x[i], boxes),
-                        jax.tree.map(lambda x, i=s: x[i], new_roots), actions[s], how[s])
+                        jax.tree.map(lambda x, i=s: x[i], roots), actions[s], how[s])
             # A separate, unbatched program rounds alike too (jaxshield.rounding).
             assert _leaves_equal(alone, ref), (replants, s, how[s])
 
@@ -211,20 +222,14 @@ def test_renew_under_vmap_replants_every_row_or_groups_exactly(seeds):
     depth = 4
     assert (seeds < canopy_module.REPLANT_ALL_SEEDS) == (seeds < 8)
     assert seeds * 2 ** (depth - 1) <= canopy_module.REPLANT_ALL_LEAVES
-    roots, boxes = _roots_and_regions(seeds, seed=11)
-    actions = jax.random.bernoulli(jax.random.key(12), 0.5, (seeds,)).astype(jnp.int32)
-    planted = jax.jit(jax.vmap(lambda s, u: plant(ENV, PARAMS, s, u, depth)))
-    canopy = planted(roots, boxes)
-    children = jax.vmap(lambda s, a: step_from(ENV, PARAMS, s, a)[0])(roots, actions)
-    anywhere, _ = _roots_and_regions(seeds, seed=13)
+    planted, canopy, boxes, actions, new_roots = _renewal_case(seeds, depth, seed=11)
     batched = jax.jit(jax.vmap(lambda c, u, r, a, h: renew(ENV, PARAMS, c, u, r, a, h, depth)))
     for how in ([FOLLOW] * seeds, [REPLANT] + [FOLLOW] * (seeds - 1),
                 [KEEP] + [REPLANT] * (seeds - 1), [REPLANT] * seeds):
         how = np.asarray(how)
-        new_roots = jax.tree.map(lambda f, c, h=how: jnp.where(h == REPLANT, f, c),
-                                 anywhere, children)
-        got = batched(canopy, boxes, new_roots, actions, jnp.asarray(how))
-        want = planted(new_roots, boxes)
+        roots = new_roots(how)
+        got = batched(canopy, boxes, roots, actions, jnp.asarray(how))
+        want = planted(roots, boxes)
         for s in range(seeds):
             ref = canopy if how[s] == KEEP else want
             assert _leaves_equal(jax.tree.map(lambda x, i=s: x[i], got),

@@ -494,19 +494,18 @@ def keep_each(named: Sequence[tuple[str, Config]], seeds: Sequence[int],
     then are dropped.
     """
     ended = run_each(named, seeds, progress)
-    resume: Callable[[], tuple[int, Results]] = functools.partial(next, ended)
+    interrupt: KeyboardInterrupt | None = None
     while True:
-        try:
-            i, res = resume()
+        try:  # an interrupt goes to where run_each waits for the others
+            i, res = next(ended) if interrupt is None else ended.throw(interrupt)
         except StopIteration:
             return
+        interrupt = None
         try:
             with deferred():  # the case's files all written, or (before it) none
                 keep(i, res)
-        except KeyboardInterrupt as interrupt:  # to where run_each waits for the others
-            resume = functools.partial(ended.throw, interrupt)
-        else:
-            resume = functools.partial(next, ended)
+        except KeyboardInterrupt as e:
+            interrupt = e
 
 
 def run_cases(out: str, settings: object, cases: list[Case], progress: bool = True,
