@@ -58,6 +58,7 @@ from jaxshield.outputs import (
     save_then_drop,
 )
 from jaxshield.placement import MAX_SEEDS
+from jaxshield.progress import counted
 from jaxshield.shield import SHIELD_MODES
 
 # One set of defaults for a first run, Config's own: the command line shows them.
@@ -205,7 +206,8 @@ def _summary_line(name: str, res) -> str:
     solved, rate = res.solved_at, res.steps_per_second
     speed = (f"{rate:,.0f} decisions/s" if np.isfinite(rate) else
              "decisions/s not known (its checkpoint recorded no time)")
-    return (f"{name}: {res.num_seeds} seeds, episodes {int(np.median(res.episodes))} (median), "
+    episodes = int(np.median(res.episodes))
+    return (f"{name}: {counted(res.num_seeds, 'seed')}, episodes {episodes} (median), "
             f"solved {np.mean(~np.isnan(solved)):.0%}, violations {int(res.violations.sum())}, "
             f"backtracks {int(res.backtracks.sum())}, resets {int(res.resets.sum())}, "
             f"halted {int(res.halted.sum())}, {speed}")

@@ -123,13 +123,26 @@ class Cost:
             tree = (f"look-ahead depth {self.depth}: {self.leaves:,} paths, {self.nodes:,} "
                     f"model steps per decision and seed ({self.tree_nodes:,} after a reset, "
                     f"a backtrack or a new episode), about {_size(self.tree_bytes)} "
-                    f"per seed ({_size(trees)} for the {self.seeds_per_device} seeds of a "
-                    f"device, of {_size(self.memory_limit)} allowed)")
+                    f"per seed ({_size(trees)} for {_device_seeds(self.seeds_per_device)}, of "
+                    f"{_size(self.memory_limit)} allowed)")
         else:
             tree = "no look-ahead" if self.shield == "none" else "look-ahead depth 0"
-        return (f"{tree}; {self.decisions:,} decisions × {self.seeds} seeds: "
+        return (f"{tree}; {self.decisions:,} decisions × {counted(self.seeds, 'seed')}: "
                 f"{_duration(self.seconds)} of running after compiling (a rough estimate "
                 "from the tree's size; the bar measures it)")
+
+
+def counted(n: int, noun: str) -> str:
+    """``n`` and ``noun``, plural unless ``n`` is one.
+
+    >>> counted(1, "seed"), counted(8, "seed"), counted(1200, "decision")
+    ('1 seed', '8 seeds', '1,200 decisions')
+    """
+    return f"{n:,} {noun}" + ("" if n == 1 else "s")
+
+
+def _device_seeds(n: int) -> str:
+    return "the one seed of a device" if n == 1 else f"the {n:,} seeds of a device"
 
 
 def _size(n: float) -> str:

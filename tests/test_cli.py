@@ -105,6 +105,9 @@ def test_a_long_decision_makes_short_chunks():
     assert deep.seconds > 60  # minutes, not a surprise
     line = deep.describe()
     assert "33,554,432 paths" in line and "GiB per seed" in line and "500 decisions" in line
+    assert "the 2 seeds of a device" in line and "decisions × 2 seeds:" in line
+    one = estimate(js.Config(depth=4, total_steps=10), 1).describe()
+    assert "the one seed of a device" in one and "10 decisions × 1 seed:" in one
     n = chunk_length(None, 500, deep)
     assert 1 <= n <= 5 and n * deep.seconds_per_decision <= 3.0 + deep.seconds_per_decision
     cheap = estimate(js.Config(depth=4, total_steps=20_000), 8)
