@@ -643,6 +643,32 @@ def test_a_study_through_a_link_works_beside_the_folder_it_names(tmp_path):
     assert sorted(os.listdir(tmp_path / "real")) == ["modes"]
 
 
+def test_a_study_into_the_current_folder_works_beside_it(monkeypatch, tmp_path):
+    """``--out .``: the unfinished folder was ``...unfinished`` inside ``.``, so an
+    interrupted run left it in ``--out`` (which was then not "as it was"), and every run
+    after it was refused, ``--force`` or not. It is beside the folder, as for any name."""
+    from jaxshield.studies import cases
+    from jaxshield.studies import compare_modes as cm
+
+    here = tmp_path / "dot"
+    (here / "sub").mkdir(parents=True)
+    monkeypatch.chdir(here / "sub")
+    assert cases.unfinished_folder(".") == str(here / ".sub.unfinished")
+    assert cases.unfinished_folder("..") == str(tmp_path / ".dot.unfinished")
+
+    def interrupted(work, s, progress):
+        cases.write_config(work, s, [])
+        raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        cases.writes_folder("compare_modes", cm.DEFAULT)(interrupted)(".", cm.QUICK,
+                                                                      progress=False)
+    assert os.listdir(".") == [] and (here / ".sub.unfinished" / "config.json").exists()
+    _moving_study({"a.md": "new a"})(".")  # the same settings: it runs, and moves in
+    assert sorted(os.listdir(".")) == ["a.md", "config.json"]
+    assert sorted(os.listdir(here)) == ["sub"]
+
+
 def test_a_users_folder_where_a_study_works_is_refused_and_kept(tmp_path):
     """A study writes into ``.<name>.unfinished`` beside ``--out`` and deletes what is
     there first: a folder of that name holding files no study wrote (no mark) is a

@@ -317,13 +317,16 @@ def unfinished_folder(out: str) -> str:
     folder's own name share the folder and its lock, and the files move within one
     file system.
 
+    ``out`` named ``.`` or ``..`` is named by its absolute path: its folder goes beside
+    it, not in it.
+
     >>> unfinished_folder("results/paper"), unfinished_folder("runs/a/")
     ('results/.paper.unfinished', 'runs/.a.unfinished')
     """
     out = os.path.normpath(out)
     target = os.path.realpath(out)
-    if target != os.path.abspath(out):  # a link on the way: the folder's own name
-        out = target
+    if target != os.path.abspath(out) or os.path.basename(out) in (os.curdir, os.pardir):
+        out = target  # a link on the way: the folder's own name; "." or "..": its name
     head, tail = os.path.split(out)
     return os.path.join(head, f".{tail}.unfinished")
 
