@@ -669,6 +669,50 @@ def test_a_study_into_the_current_folder_works_beside_it(monkeypatch, tmp_path):
     assert sorted(os.listdir(here)) == ["sub"]
 
 
+def test_a_study_into_a_mount_point_copies_then_renames(monkeypatch, tmp_path):
+    """``--out`` on another file system than the folder beside it (a mount point): the
+    rename of the first file failed (``EXDEV``) after every case had run, on every
+    rerun. The files are copied into ``--out`` under hidden names, then renamed there;
+    a copy that fails (a full disk) leaves ``--out`` as it was and the files kept."""
+    import errno
+    import shutil
+
+    from jaxshield.studies import cases
+
+    out, work = tmp_path / "modes", tmp_path / ".modes.unfinished"
+    _moving_study({"a.md": "old a", "b.md": "old b"})(str(out))
+    renames = []
+    real_replace = os.replace
+
+    def replace(src, dest):  # a rename out of the unfinished folder crosses devices
+        if os.fspath(src).startswith(str(work)) and os.fspath(dest).startswith(str(out)):
+            raise OSError(errno.EXDEV, "Invalid cross-device link")
+        if os.fspath(dest).startswith(str(out)):
+            renames.append(os.path.basename(dest))
+        real_replace(src, dest)
+
+    monkeypatch.setattr(os, "replace", replace)
+    monkeypatch.setattr(cases, "one_file_system", lambda a, b: False)
+    real_copy, copies = shutil.copyfile, []
+
+    def full_at_second(src, dest):
+        copies.append(src)
+        if len(copies) == 2:
+            raise OSError(errno.ENOSPC, "No space left on device")
+        return real_copy(src, dest)
+
+    monkeypatch.setattr(shutil, "copyfile", full_at_second)
+    with pytest.raises(OSError, match="No space left"):
+        _moving_study({"a.md": "new a", "b.md": "new b"})(str(out))
+    assert sorted(os.listdir(out)) == ["a.md", "b.md", "config.json"]  # no copy left
+    assert (out / "a.md").read_text() == "old a" and (work / "a.md").read_text() == "new a"
+    monkeypatch.setattr(shutil, "copyfile", real_copy)
+    _moving_study({"a.md": "new a", "b.md": "new b"})(str(out))
+    assert sorted(os.listdir(out)) == ["a.md", "b.md", "config.json"]
+    assert (out / "b.md").read_text() == "new b" and not work.exists()
+    assert renames == ["a.md", "b.md", "config.json"]
+
+
 def test_a_users_folder_where_a_study_works_is_refused_and_kept(tmp_path):
     """A study writes into ``.<name>.unfinished`` beside ``--out`` and deletes what is
     there first: a folder of that name holding files no study wrote (no mark) is a

@@ -35,6 +35,7 @@ import os
 import queue
 import shutil
 import sys
+import tempfile
 from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import ThreadPoolExecutor, as_completed
 
@@ -368,14 +369,60 @@ def writes_folder(name: str, default: object):
                 os.makedirs(os.path.realpath(out), exist_ok=True)  # (a link: its target)
                 entries = sorted(set(os.listdir(work)) - {UNFINISHED_MARK})
                 check_moves(work, out, entries)
-                with deferred():  # every file moved, or (before the first) none
-                    for entry in entries:
-                        os.replace(os.path.join(work, entry), os.path.join(out, entry))
-                    os.remove(mark)
-                    os.rmdir(work)
+                move_into(work, out, entries)
             return {**result, "out": out}
         return run
     return wrap
+
+
+def one_file_system(a: str, b: str) -> bool:
+    """Whether folders ``a`` and ``b`` are on one file system (a rename between them
+    works)."""
+    return os.stat(a).st_dev == os.stat(b).st_dev
+
+
+def move_into(work: str, out: str, entries: Sequence[str]) -> None:
+    """Move ``entries`` of the unfinished folder ``work`` into ``out``, then remove
+    ``work``: one rename each, a Ctrl-C held until all are done
+    (:func:`jaxshield.interrupts.deferred`).
+
+    Where ``out`` is on another file system (a mount point: a rename onto it fails),
+    every entry is first copied into ``out`` under a hidden name; if a copy fails (a
+    full disk) or is interrupted, the copies are removed and ``out`` is as it was, the
+    files kept in ``work``. Then the copies are renamed, within ``out``.
+    """
+    staged: dict[str, str] = {}
+    if not one_file_system(work, out):
+        try:
+            for entry in entries:
+                staged[entry] = _copy_into(os.path.join(work, entry), out)
+        except BaseException:
+            for copy in staged.values():
+                (shutil.rmtree if os.path.isdir(copy) else os.remove)(copy)
+            raise
+    with deferred():  # every file moved, or (before the first) none
+        for entry in entries:
+            os.replace(staged.get(entry, os.path.join(work, entry)), os.path.join(out, entry))
+        shutil.rmtree(work)
+
+
+def _copy_into(src: str, out: str) -> str:
+    """A copy of the file or folder ``src`` in folder ``out``, under a fresh hidden name
+    (``.<name>.<random>.partial``, as :func:`jaxshield.files.write_atomic` names its
+    temporary files); returns its path."""
+    prefix = f".{os.path.basename(src)}."
+    if os.path.isdir(src):
+        copy = tempfile.mkdtemp(dir=out, prefix=prefix, suffix=".partial")
+        shutil.copytree(src, copy, dirs_exist_ok=True)
+        return copy
+    fd, copy = tempfile.mkstemp(dir=out, prefix=prefix, suffix=".partial")
+    os.close(fd)
+    try:
+        shutil.copyfile(src, copy)
+    except BaseException:
+        os.remove(copy)
+        raise
+    return copy
 
 
 def check_moves(work: str, out: str, entries: Sequence[str]) -> None:
