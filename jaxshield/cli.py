@@ -500,10 +500,13 @@ def cmd_bench(args) -> int:
         args.out = QUICK_OUT
         stem = os.path.splitext(args.out)[0]
     check_output_file(args.out, args.force, ours=is_report, what=report, example="bench.json")
-    if args.quick and not args.force and is_full_report(args.out):
-        raise UsageError(f"jaxshield: error: --out {args.out!r} holds a full bench report, "
-                         "which a quick bench would replace; give another path, or pass "
-                         "--force to replace it")
+    for kept, holds in ((args.out, "a full bench report"), (unfinished_report(args.out),
+                        "the sections a full bench did before it stopped")):
+        if args.quick and not args.force and is_full_report(kept):
+            where = f"--out {kept!r}" if kept == args.out else f"{kept!r} (beside --out)"
+            raise UsageError(f"jaxshield: error: {where} holds {holds}, which a "
+                             "quick bench would replace; give another path, or pass "
+                             "--force to replace it")
     md = stem + ".md"
     check_output_file(md, args.force, flag="the Markdown report beside --out",
                       ours=is_report, what=report)

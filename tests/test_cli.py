@@ -187,7 +187,8 @@ def test_a_quick_bench_never_writes_the_committed_record(tmp_path, monkeypatch):
 
 def test_a_quick_bench_never_replaces_a_full_report(tmp_path, monkeypatch, capsys):
     """A full report at any path is refused to a quick bench before it runs (unless
-    ``--force``); a quick one is replaced, and a full bench replaces either."""
+    ``--force``), and so are the sections a full bench kept beside it when it stopped; a
+    quick one is replaced, and a full bench replaces either."""
     import jaxshield.bench
 
     written = []
@@ -203,6 +204,15 @@ def test_a_quick_bench_never_replaces_a_full_report(tmp_path, monkeypatch, capsy
     assert main(["bench", "--quick", "--out", str(full), "--force"]) == 0
     assert main(["bench", "--out", str(quick)]) == 0
     assert written == [str(quick), str(full), str(quick)]
+    # The sections a full bench kept when it stopped, beside a quick bench's --out.
+    kept = tmp_path / "new.unfinished.json"
+    kept.write_text('{"lookahead": [], "quick": false}')
+    capsys.readouterr()
+    assert main(["bench", "--quick", "--out", str(tmp_path / "new.json")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and f"{str(kept)!r} (beside --out) holds the sections a full" in err[0]
+    assert kept.read_text() == '{"lookahead": [], "quick": false}' and len(written) == 3
+    assert main(["bench", "--out", str(tmp_path / "new.json")]) == 0  # a full one goes on
 
 
 @pytest.mark.parametrize("stop", [KeyboardInterrupt, OSError(28, "No space left on device")],
