@@ -572,7 +572,7 @@ def _kept(command: str | None, args) -> str:
     if any (empty for the other commands)."""
     if command != "bench" or args is None or not args.out:
         return ""
-    kept = unfinished_report(args.out)
+    kept = getattr(args, "kept", None) or unfinished_report(args.out)  # (or their rescue)
     return f" (the sections done are in {kept})" if os.path.exists(kept) else ""
 
 

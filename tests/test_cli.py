@@ -245,6 +245,45 @@ def test_a_bench_keeps_the_sections_done_when_a_later_one_stops(tmp_path, monkey
     assert json.loads(kept.read_text())["lookahead"] == [{"depth": 4}]
 
 
+def test_a_bench_keeps_its_sections_in_a_temporary_file_when_beside_out_is_full(
+        tmp_path, monkeypatch, capsys):
+    """A section that cannot be kept beside ``--out`` (a full disk) was lost with every
+    later one: it is kept in a temporary file instead, said in one line, the later
+    sections go on there, and the line of a later stop names that file."""
+    import jaxshield.bench
+    import jaxshield.outputs
+    from jaxshield.bench import lookahead, training
+
+    monkeypatch.setattr(jaxshield.bench, "machine", lambda: {"cpu_count": 2})
+    monkeypatch.setattr(lookahead, "lookahead_rows", lambda **kw: [{"depth": 4}])
+    monkeypatch.setattr(training, "training_report", lambda **kw: ("rows", "learn"))
+
+    def stopped(**kw):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(training, "bench_learners", stopped)
+    monkeypatch.setattr(tempfile, "tempdir", str(tmp_path / "tmp"))
+    os.mkdir(tmp_path / "tmp")
+    out, beside = tmp_path / "bench.json", str(tmp_path / "bench.unfinished.json")
+    real = jaxshield.outputs.write_atomic
+
+    def full_beside(path, content):
+        if os.fspath(path) == beside:
+            raise OSError(28, "No space left on device")
+        return real(path, content)
+
+    monkeypatch.setattr(jaxshield.outputs, "write_atomic", full_beside)
+    assert main(["bench", "--quick", "--out", str(out)]) == 130
+    err = capsys.readouterr().err.strip().splitlines()
+    (rescue,) = os.listdir(tmp_path / "tmp")
+    rescue = os.path.join(tmp_path / "tmp", rescue)
+    assert len(err) == 2 and f"it is saved in {rescue!r}" in err[0], err
+    assert f"the sections done are in {rescue}" in err[1], err
+    kept = json.loads(open(rescue).read())
+    assert kept["lookahead"] == [{"depth": 4}] and kept["training"] == "rows"
+    assert not os.path.exists(beside) and not out.exists()
+
+
 @pytest.mark.parametrize("chunk", [["--chunk", "20"], []], ids=["two chunks", "one chunk"])
 def test_results_that_cannot_be_written_anywhere_keep_the_checkpoint(tmp_path, capsys,
                                                                      monkeypatch, chunk):

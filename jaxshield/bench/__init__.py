@@ -42,7 +42,6 @@ import jax
 from jaxshield import rounding
 from jaxshield.args import UsageError
 from jaxshield.config import Config
-from jaxshield.files import write_json
 from jaxshield.outputs import check_output_file, write_or_rescue
 from jaxshield.results import run
 
@@ -389,7 +388,9 @@ def main(args) -> int:
     for what, section in sections:  # each section kept as it ends: none lost to a later
         print(f"{what} …", flush=True)
         report.update(section())
-        write_json(kept, report, indent=2, default=float)
+        # Beside --out, or where it could be written (said; the later sections follow it).
+        kept = args.kept = write_or_rescue(kept, json.dumps(report, indent=2, default=float),
+                                           ".unfinished.json")
     report["wall_s"] = time.perf_counter() - start
 
     m = report["machine"]
