@@ -39,7 +39,8 @@ with loading():
     from jaxshield.args import Parser, UsageError, path, positive_int, writable_folder
     from jaxshield.bench import processor_name
     from jaxshield.checkpoint import read_saved
-    from jaxshield.files import read_npz, write_atomic, write_json
+    from jaxshield.files import Busy, read_npz, sole_writer
+    from jaxshield.outputs import write_or_rescue
     from jaxshield.results import seed_keys
     from jaxshield.runner import STEP_FIELDS
     from jaxshield.studies.cases import another_record, output_folder
@@ -303,8 +304,10 @@ def main(argv: list[str] | None = None) -> int:
     loses none, and the report before stays whole until all are done. A run with
     other settings than :data:`DEFAULT` asked to write the committed record writes
     ``results/quick/reliability/`` instead; ``--only`` adds its check to a report of the
-    same settings. A report, or the checks an unfinished run left, of other settings is
-    refused unless ``--force`` (a report without settings has the defaults).
+    same settings (and to the checks an unfinished run of them kept). A report, or the
+    checks an unfinished run left, of other settings is refused unless ``--force`` (a
+    report without settings has the defaults). One run writes a folder at a time: a
+    second one meanwhile is refused before it runs (a lock in ``--out``).
     """
     p = Parser(prog="reliability", description=__doc__.split("\n\n")[0])
     p.add_argument("--seeds", type=positive_int, default=DEFAULT["seeds"],
@@ -332,14 +335,20 @@ def main(argv: list[str] | None = None) -> int:
             raise UsageError(f"reliability: error: --out {out!r} is {why}; give another "
                              "folder")
         writable_folder(out, "reliability")
-        report = _earlier_report(os.path.join(out, "reliability.json"), settings, args.only,
-                                 args.force)
-        _saved_settings(unfinished(out), settings, args.force)  # the run replaces it
     except UsageError as e:
         sys.stderr.write(f"{e}\n")
         return 2
     try:
-        _measure(report, args, settings, out)
+        with sole_writer(os.path.join(out, "reliability.lock"), repr(out)):
+            try:  # read under the lock: a run beside it would have lost this one's check
+                report = _report_to_extend(out, settings, args.only, args.force)
+            except UsageError as e:
+                sys.stderr.write(f"{e}\n")
+                return 2
+            written = _measure(report, args, settings, out)
+    except Busy as e:  # another run writes this report: nothing ran
+        sys.stderr.write(f"reliability: error: {e}\n")
+        return 2
     except KeyboardInterrupt:
         sys.stderr.write(f"reliability: interrupted; {_kept(out)}\n")
         return INTERRUPTED
@@ -347,7 +356,7 @@ def main(argv: list[str] | None = None) -> int:
         sys.stderr.write(f"reliability: error: {type(e).__name__}: {e}; {_kept(out)}\n")
         return 1
     print(_markdown(report))
-    return 0
+    return 0 if written else 1  # rescued elsewhere: said, and not 0
 
 
 def _kept(out: str) -> str:
@@ -356,6 +365,24 @@ def _kept(out: str) -> str:
         return (f"the checks done are in {unfinished(out)}, the report before in {out}/ "
                 "is as it was")
     return f"the report in {out}/ is as it was"
+
+
+def _report_to_extend(out: str, settings: dict, only: str | None, force: bool) -> dict:
+    """What the run starts from (:func:`_earlier_report`); with ``--only``, the checks an
+    unfinished run of the same settings kept (:func:`unfinished`) join it, newer than the
+    report's own: the one check written adds to them, and none is lost when the file
+    they waited in is removed. (Without ``--only`` the run makes every check again and
+    replaces that file.) A :class:`UsageError` for other settings there (unless
+    ``force``)."""
+    report = _earlier_report(os.path.join(out, "reliability.json"), settings, only, force)
+    kept = _saved_settings(unfinished(out), settings, force)
+    if only and kept is not None:
+        checks = {k: v for k, v in kept.items() if k not in ("settings", "machine")}
+        if checks:
+            print(f"reliability: with the checks an unfinished run kept in {unfinished(out)}",
+                  flush=True)
+        report.update(checks)
+    return report
 
 
 def _earlier_report(saved: str, settings: dict, only: str | None, force: bool) -> dict:
@@ -397,11 +424,14 @@ def unfinished(out: str) -> str:
     return os.path.join(out, "reliability.unfinished.json")
 
 
-def _measure(report: dict, args, settings: dict, out: str) -> None:
+def _measure(report: dict, args, settings: dict, out: str) -> bool:
     """Run the checks asked for into ``report``. With several, each one done is written
     to :func:`unfinished`, and ``reliability.json`` and ``summary.md`` only once all are:
     an interrupted or failed run leaves the report before it whole, and the checks it
-    did beside it."""
+    did beside it. A file that cannot be written there (a full disk) goes to the
+    temporary folder instead, said in one line
+    (:func:`jaxshield.outputs.write_or_rescue`). Returns whether the report was written
+    to ``out``."""
     quick = settings["quick"]
     cache = tempfile.mkdtemp(prefix="jaxshield-xla-cache-")  # compile once for all runs
     jax.config.update("jax_compilation_cache_dir", cache)
@@ -428,11 +458,13 @@ def _measure(report: dict, args, settings: dict, out: str) -> None:
             report[f"{check}_seconds"] = time.perf_counter() - t0
             print(f"{check}: {report[f'{check}_seconds']:.0f} s", flush=True)
             if check != todo[-1]:  # the report before stays whole until all are done
-                write_json(unfinished(out), report, indent=1)
-        write_json(os.path.join(out, "reliability.json"), report, indent=1)
-        write_atomic(os.path.join(out, "summary.md"), _markdown(report))
+                write_or_rescue(unfinished(out), json.dumps(report, indent=1), ".json")
+        paths = (os.path.join(out, "reliability.json"), os.path.join(out, "summary.md"))
+        saved = (write_or_rescue(paths[0], json.dumps(report, indent=1), ".json"),
+                 write_or_rescue(paths[1], _markdown(report), ".md"))
         if os.path.exists(unfinished(out)):
             os.remove(unfinished(out))
+        return saved == paths
     finally:
         shutil.rmtree(cache, ignore_errors=True)
 

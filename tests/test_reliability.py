@@ -160,3 +160,86 @@ def test_a_run_writes_where_its_settings_belong_and_keeps_each_check_it_made(
     err = capsys.readouterr().err.splitlines()
     assert "committed record of the paper study" in err[0] and "did not write" in err[1]
     assert paper.read_bytes() == before and (mine / "summary.md").read_text() == "my notes"
+
+
+def _stand_ins(monkeypatch, tmp_path):
+    """Every check a stand-in, in a fresh folder: ``--quick`` runs write
+    ``results/quick/reliability`` there."""
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.setattr(rel.jax.config, "update", lambda *args: None)  # this process's cache
+    monkeypatch.setattr(rel, "bad_inputs", lambda: "all refused")
+    monkeypatch.setattr(rel, "zero_violations", lambda *a, **k: [{"violations": 0}])
+    monkeypatch.setattr(rel, "kill_and_resume", lambda d: {"same": True})
+    monkeypatch.setattr(rel, "corruption", lambda n: {"wrong": 0})
+    monkeypatch.setattr(rel, "_markdown", lambda report: "summary")
+    return tmp_path / "results" / "quick" / "reliability"
+
+
+def test_one_check_added_keeps_the_checks_an_unfinished_run_kept(tmp_path, monkeypatch,
+                                                                 capsys):
+    """``--only`` after an interrupted run of the same settings: its report was written
+    from the report before alone, and the file holding the interrupted run's checks
+    removed, those checks lost (the violations check is minutes long). They join the
+    report; a run of other settings is still refused."""
+    quick = _stand_ins(monkeypatch, tmp_path)
+
+    def interrupted(d):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(rel, "kill_and_resume", interrupted)
+    assert rel.main(["--quick"]) == 130
+    kept = json.loads((quick / "reliability.unfinished.json").read_text())
+    assert kept["violations"] == [{"violations": 0}] and "kills" not in kept
+    assert not (quick / "reliability.json").exists()
+    assert rel.main(["--quick", "--only", "corruption"]) == 0
+    report = json.loads((quick / "reliability.json").read_text())
+    assert report["violations"] == [{"violations": 0}] and report["bad_inputs"] == "all refused"
+    assert report["corruption"] == {"wrong": 0} and "kills" not in report
+    assert not (quick / "reliability.unfinished.json").exists()
+    assert "with the checks an unfinished run kept" in capsys.readouterr().out
+
+
+def test_a_second_run_into_the_same_folder_is_refused_before_it_runs(tmp_path, monkeypatch,
+                                                                    capsys):
+    """Two ``--only`` runs into one folder at once: each read the report, added its
+    check and wrote it back, and one check was lost (both said they were done). The
+    second one is refused while the first runs, in one line."""
+    from jaxshield.files import sole_writer
+
+    quick = _stand_ins(monkeypatch, tmp_path)
+    quick.mkdir(parents=True)
+    with sole_writer(quick / "reliability.lock", "the first run"):
+        assert rel.main(["--quick", "--only", "corruption"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "being written by another run" in err[0], err
+    assert os.listdir(quick) == []
+    assert rel.main(["--quick", "--only", "corruption"]) == 0
+    assert sorted(os.listdir(quick)) == ["reliability.json", "summary.md"]
+
+
+def test_a_report_that_cannot_be_written_is_saved_elsewhere(tmp_path, monkeypatch, capsys):
+    """A full disk when the report is written lost the checks just made: the report goes
+    to the temporary folder instead, said, and the exit status is 1."""
+    import tempfile
+
+    import jaxshield.outputs
+
+    quick = _stand_ins(monkeypatch, tmp_path)
+    monkeypatch.setattr(tempfile, "tempdir", str(tmp_path / "tmp"))
+    os.mkdir(tmp_path / "tmp")
+    real = jaxshield.outputs.write_atomic
+
+    def full_in_out(path, content):
+        if os.fspath(path).startswith(os.path.join("results", "quick")):
+            raise OSError(28, "No space left on device")
+        return real(path, content)
+
+    monkeypatch.setattr(jaxshield.outputs, "write_atomic", full_in_out)
+    assert rel.main(["--quick", "--only", "corruption"]) == 1
+    err = capsys.readouterr().err
+    rescued = sorted(os.listdir(tmp_path / "tmp"))
+    assert len(rescued) == 2 and err.count("it is saved in") == 2, (rescued, err)
+    report = [n for n in rescued if n.endswith(".json")][0]
+    report = json.loads((tmp_path / "tmp" / report).read_text())
+    assert report["corruption"] == {"wrong": 0}
+    assert os.listdir(quick) == []
