@@ -167,8 +167,17 @@ def test_a_failure_or_an_interrupt_during_a_study_ends_in_one_line(capsys, monke
         assert main("compare_modes", ["--quick", "--out", os.fspath(out)]) == status
         err = capsys.readouterr().err
         assert err.count("\n") == 1 and f"{out}/ is as it was" in err, err
-        assert f"in {cases.unfinished_folder(os.fspath(out))}/" in err, err
+        assert "what was done" not in err, err  # nothing was: not said (it was)
         assert status == 130 or "No space left" in err
+        work = cases.unfinished_folder(os.fspath(out))
+        os.makedirs(work)
+        for name in (cases.UNFINISHED_MARK, "config.json", "seeds.csv"):
+            open(os.path.join(work, name), "w").close()
+        assert main("compare_modes", ["--quick", "--out", os.fspath(out)]) == status
+        assert f"what was done is in {work}/, {out}/ is as it was" in capsys.readouterr().err
+        os.remove(os.path.join(work, "seeds.csv"))  # the settings alone: no case done
+        assert main("compare_modes", ["--quick", "--out", os.fspath(out)]) == status
+        assert "what was done" not in capsys.readouterr().err
         new = tmp_path / f"new{status}" / "modes"  # as it was: not there (it was made)
         assert main("compare_modes", ["--quick", "--out", os.fspath(new)]) == status
         assert f"{new}/ is as it was" in capsys.readouterr().err
@@ -212,6 +221,37 @@ def test_an_interrupted_study_leaves_the_results_before_it_whole(monkeypatch, tm
                             for r in rows]
     assert untimed(read_csv(os.path.join(out, "seeds.csv"))) == untimed(
         read_csv(os.fspath(tmp_path / "first.csv")))
+
+
+def test_a_full_disk_keeps_every_case_in_a_temporary_folder(monkeypatch, tmp_path, capsys):
+    """A case whose rows cannot be written where the study works (a full disk) was lost,
+    and so were the cases running then, while the error said the work was kept there.
+    Its rows, and every later case's, go to a temporary folder, said at once; the study
+    then stops (before its tables) naming that folder, ``--out`` as it was."""
+    import tempfile
+
+    monkeypatch.setattr(tempfile, "tempdir", str(tmp_path / "tmp"))
+    os.mkdir(tmp_path / "tmp")
+    out = os.fspath(tmp_path / "modes")
+    work = cases.unfinished_folder(out)
+    real = cases.write_csv
+
+    def full_where_it_works(path, rows, fields):
+        if path.startswith(work):
+            raise OSError(28, "No space left on device")
+        return real(path, rows, fields)
+
+    monkeypatch.setattr(cases, "write_csv", full_where_it_works)
+    with pytest.raises(OSError, match="the cases done are saved in") as stop:
+        compare_modes.run(out, TWO_MODES, progress=False)
+    (rescue,) = os.listdir(tmp_path / "tmp")
+    rescue = os.path.join(tmp_path / "tmp", rescue)
+    assert f"{rescue}/" in str(stop.value)
+    assert [r["mode"] for r in read_csv(os.path.join(rescue, "seeds.csv"))] == ["none", "mask"]
+    assert sorted(os.listdir(rescue)) == ["episodes.csv", "seeds.csv"]
+    err = capsys.readouterr().err
+    assert err.count(f"the cases' files go to {rescue}/ instead") == 1, err
+    assert not os.path.exists(out)
 
 
 def test_a_folder_of_another_study_or_other_settings_is_refused(capsys, tmp_path):

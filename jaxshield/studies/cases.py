@@ -532,6 +532,45 @@ def run_each(named: Sequence[tuple[str, Config]], seeds: Sequence[int],
         raise failure
 
 
+class CaseFiles:
+    """Where a study keeps its cases' files as they end: the folder it works in, or,
+    once a file cannot be written there (a full disk), a fresh folder in the temporary
+    folder, said in one line on stderr; every later file goes there too, so that the
+    cases that end after it are kept as well. :meth:`check` then raises: the study
+    stops before its tables and figures, the files kept.
+
+    >>> import tempfile
+    >>> files = CaseFiles(tempfile.mkdtemp())
+    >>> files.write("a.txt", lambda path: open(path, "w").write("a"))
+    >>> files.rescue is None
+    True
+    """
+
+    def __init__(self, folder: str):
+        self.folder = folder
+        self.rescue: str | None = None
+
+    def write(self, name: str, write: Callable[[str], object]) -> None:
+        """``write(path)`` of the file ``name``, in the folder or the rescue."""
+        if self.rescue is None:
+            try:
+                write(os.path.join(self.folder, name))
+                return
+            except OSError as e:
+                self.rescue = tempfile.mkdtemp(prefix="jaxshield-rescued-")
+                self.error = e
+                sys.stderr.write(f"could not write {name} in {self.folder}/ "
+                                 f"({e.strerror or e}); the cases' files go to "
+                                 f"{self.rescue}/ instead\n")
+        write(os.path.join(self.rescue, name))
+
+    def check(self) -> None:
+        """An ``OSError`` if some file went to the rescue folder (naming it)."""
+        if self.rescue is not None:
+            raise OSError(self.error.errno, f"{self.error.strerror or self.error} in "
+                          f"{self.folder}/: the cases done are saved in {self.rescue}/")
+
+
 def keep_each(named: Sequence[tuple[str, Config]], seeds: Sequence[int],
               keep: Callable[[int, Results], None], progress: bool = True) -> None:
     """:func:`run_each`, handing each case to ``keep(index, results)`` (its files
@@ -562,7 +601,8 @@ def run_cases(out: str, settings: object, cases: list[Case], progress: bool = Tr
               steps_lost: bool = True) -> list[dict]:
     """Write ``config.json``, run every case on seeds ``0 … settings.seeds - 1``
     (:func:`keep_each`) and rewrite ``seeds.csv`` and ``episodes.csv`` as each ends,
-    their rows in the order of ``cases``.
+    their rows in the order of ``cases`` (elsewhere if they cannot be written in
+    ``out``, and then an ``OSError`` once every case has ended: :class:`CaseFiles`).
 
     Returns the rows of ``seeds.csv`` read back.
     """
@@ -572,6 +612,8 @@ def run_cases(out: str, settings: object, cases: list[Case], progress: bool = Tr
     per_seed: dict[int, list] = {}
     per_episode: dict[int, list] = {}
 
+    files = CaseFiles(out)
+
     def keep(i: int, res: Results) -> None:
         labels = cases[i][0]
         per_seed[i] = seed_rows(labels, res, steps_lost)
@@ -579,12 +621,13 @@ def run_cases(out: str, settings: object, cases: list[Case], progress: bool = Tr
         if progress:
             print(f"[{label(labels)}] {res.wall_time:.0f} s ({res.compile_time:.0f} s "
                   "compiling)", flush=True)
-        write_csv(os.path.join(out, "seeds.csv"), in_order(per_seed),
-                  label_fields + SEED_FIELDS)
-        write_csv(os.path.join(out, "episodes.csv"), in_order(per_episode),
-                  label_fields + EPISODE_COLUMNS)
+        files.write("seeds.csv", lambda path: write_csv(path, in_order(per_seed),
+                                                        label_fields + SEED_FIELDS))
+        files.write("episodes.csv", lambda path: write_csv(
+            path, in_order(per_episode), label_fields + EPISODE_COLUMNS))
 
     keep_each([(label(labels), cfg) for labels, cfg in cases], seeds, keep, progress)
+    files.check()
     return read_csv(os.path.join(out, "seeds.csv"))
 
 

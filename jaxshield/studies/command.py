@@ -51,6 +51,7 @@ from jaxshield.runner import check_memory
 from jaxshield.studies.cases import (
     FORCE,
     FORCE_OPTION,
+    UNFINISHED_MARK,
     check_output_folder,
     output_folder,
     unfinished_folder,
@@ -120,21 +121,31 @@ def main(study: Study, argv: list[str] | None = None, prog: str | None = None) -
         sys.stderr.write(f"{e}\n")
         return 2
     start = time.perf_counter()
-    kept = (f"what was done is in {unfinished_folder(out)}/, {out}/ is as it was")
     try:
         result = study.run(out, s, force=args.force)
     except Busy as e:  # another run writes --out: nothing ran
         sys.stderr.write(f"{prog}: error: {e}\n")
         return 2
     except KeyboardInterrupt:
-        sys.stderr.write(f"{prog}: interrupted; {kept}\n")
+        sys.stderr.write(f"{prog}: interrupted; {kept(out)}\n")
         return INTERRUPTED
     except (OSError, ValueError) as e:  # one line; the files written so far stay
-        sys.stderr.write(f"{prog}: error: {e}; {kept}\n")
+        sys.stderr.write(f"{prog}: error: {e}; {kept(out)}\n")
         return 1
     print(result["text"])
     print(f"wrote {result.get('out', out)}/ in {time.perf_counter() - start:.0f} s")
     return 0
+
+
+def kept(out: str) -> str:
+    """What a study that stopped left, in words: ``out`` as it was, and the files of
+    its cases where it worked (:func:`unfinished_folder`), if it wrote any there."""
+    work = unfinished_folder(out)
+    try:
+        written = set(os.listdir(work)) - {UNFINISHED_MARK, "config.json"}
+    except OSError:
+        written = set()
+    return (f"what was done is in {work}/, " if written else "") + f"{out}/ is as it was"
 
 
 def check_cases(cases: object, seeds: int) -> None:

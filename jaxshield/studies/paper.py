@@ -55,6 +55,7 @@ from jaxshield.envs import EnvSpec, spec
 from jaxshield.files import csv_text, write_atomic, write_json
 from jaxshield.results import EPISODE_COLUMNS, Results, load
 from jaxshield.studies.cases import (
+    CaseFiles,
     cases_at_once,
     in_order,
     keep_each,
@@ -408,16 +409,19 @@ def run(out: str, s: Settings = DEFAULT, progress: bool = True) -> dict:
     write_json(os.path.join(out, "config.json"), record, indent=2)
     names, done, rows = list(configs), {}, {}
 
+    files = CaseFiles(out)
+
     def keep(i: int, res: Results) -> None:
         case = names[i]
-        res.save(os.path.join(out, f"{file_stem(case)}.npz"))
+        files.write(f"{file_stem(case)}.npz", res.save)
         done[i], rows[i] = res, episode_rows(case, res)
         if progress:
             print(f"[{case}] {res.wall_time:.0f} s ({res.compile_time:.0f} s compiling)",
                   flush=True)
-        write_episodes_csv(os.path.join(out, "episodes.csv"), in_order(rows))
+        files.write("episodes.csv", lambda path: write_episodes_csv(path, in_order(rows)))
 
     keep_each(list(configs.items()), seeds, keep, progress)
+    files.check()
     record["wall_s"] = time.perf_counter() - start
     write_json(os.path.join(out, "config.json"), record, indent=2)
     results = {names[i]: done[i] for i in sorted(done)}
