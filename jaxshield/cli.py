@@ -290,11 +290,13 @@ def cmd_train(args) -> int:
     devices, process = start_jax(args)  # (a configuration does not start JAX's backend)
     cost = _cost_line(cfg, args.seeds, devices)  # a tree too large: refused, no folder made
     out = check_output_file(_per_process(args.out, process), args.force)
-    # No other run writes --out meanwhile, under any name (a link's lock is its target's).
-    with sole(out, os.path.realpath(out) + ".lock"):
+    # No other run writes --out meanwhile, under any name (a link's lock is its target's),
+    # nor its checkpoint (another run's --out may be named so).
+    ckpt = out + ".ckpt"
+    with sole(out, os.path.realpath(out) + ".lock"), sole(ckpt, os.path.realpath(ckpt) +
+                                                          ".lock"):
         drop_leftovers(out)
-        drop_leftovers(out + ".ckpt")
-        ckpt = out + ".ckpt"
+        drop_leftovers(ckpt)
         note = check_checkpoint(ckpt, args.resume, args.force, "--force",
                                 _resumable(cfg, args, devices))
         # Resuming this very run (its checkpoint checked above) finishes what was started;

@@ -608,6 +608,12 @@ def test_a_second_run_into_the_same_output_is_refused_while_the_first_runs(tmp_p
     with sole_writer(f"{out}.lock", "it"):
         assert main([*train[:-1], os.fspath(link)]) == 2
     assert "is being written by another run" in capsys.readouterr().err
+    # A run whose --out is r.npz.ckpt, the checkpoint of a run of r.npz: the first one's
+    # checkpoint was written over the second one's results, and then removed.
+    with sole_writer(f"{out}.ckpt.lock", "the run of r.npz.ckpt"):
+        assert main(train) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "r.npz.ckpt' is being written by another run" in err, err
 
 
 @pytest.mark.parametrize("prog", ["train", "sweep", "study"])
