@@ -86,8 +86,8 @@ def positive_int(text: str) -> int:
 
 
 def seed_count(text: str) -> int:
-    """``--seeds``: an integer from 1 to :data:`jaxshield.placement.MAX_SEEDS`."""
-    from jaxshield.placement import MAX_SEEDS
+    """``--seeds``: an integer from 1 to :data:`jaxshield.catalog.MAX_SEEDS`."""
+    from jaxshield.catalog import MAX_SEEDS
 
     return bounded_int(text, 1, f"an integer from 1 to {MAX_SEEDS:,}", MAX_SEEDS,
                        " (sweep more as several runs)")

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import dataclasses
 import os
 import sys
 from collections.abc import Iterator
@@ -38,9 +39,15 @@ from jaxshield.args import (
     wait_for_port,
     writable_folder,
 )
-from jaxshield.bench import DEFAULT_OUT, QUICK_OUT, is_full_report, is_report, unfinished_report
+from jaxshield.catalog import (
+    BENCH_OUT,
+    MAX_SEEDS,
+    QUICK_BENCH_OUT,
+    SHIELD_MODES,
+    SUPPORTED_ENVS,
+    unfinished_report,
+)
 from jaxshield.config import PRESETS, VIOLATION_MODES, Config
-from jaxshield.envs import SUPPORTED_ENVS
 from jaxshield.files import (
     Busy,
     UnreadableFile,
@@ -57,12 +64,11 @@ from jaxshield.outputs import (
     is_record,
     save_then_drop,
 )
-from jaxshield.placement import MAX_SEEDS
 from jaxshield.progress import counted
-from jaxshield.shield import SHIELD_MODES
 
-# One set of defaults for a first run, Config's own: the command line shows them.
-DEFAULT = Config()
+# One set of defaults for a first run, Config's own: the command line shows them. (Read
+# from its fields, not built: building one checks it against its environment, with JAX.)
+DEFAULT = argparse.Namespace(**{f.name: f.default for f in dataclasses.fields(Config)})
 
 
 def _add_config_args(p: argparse.ArgumentParser, many: bool = False) -> None:
@@ -488,18 +494,20 @@ def cmd_reproduce(rest: list[str]) -> int:
 def cmd_bench(args) -> int:
     report = "a benchmark report of jaxshield"
     if args.out is None:
-        args.out = QUICK_OUT if args.quick else DEFAULT_OUT
+        args.out = QUICK_BENCH_OUT if args.quick else BENCH_OUT
     stem, ext = os.path.splitext(args.out)
     # Its Markdown twin is the stem's .md: results/bench would be the record's. (An empty
     # path or a folder: check_output_file's own words.)
     if ext != ".json" and args.out.strip() and not os.path.isdir(args.out):
         raise UsageError(f"jaxshield: error: --out {args.out!r}: the report is JSON and a "
                          "Markdown copy goes beside it; give a .json path")
-    record_md = os.path.splitext(DEFAULT_OUT)[0] + ".md"
-    if args.quick and (is_record(args.out, DEFAULT_OUT) or is_record(stem + ".md", record_md)):
-        sys.stderr.write(f"jaxshield: a quick bench: writing {QUICK_OUT}, not the committed "
-                         f"record {args.out}\n")  # never the committed record, nor its twin
-        args.out = QUICK_OUT
+    from jaxshield.bench import is_full_report, is_report
+
+    record_md = os.path.splitext(BENCH_OUT)[0] + ".md"
+    if args.quick and (is_record(args.out, BENCH_OUT) or is_record(stem + ".md", record_md)):
+        sys.stderr.write(f"jaxshield: a quick bench: writing {QUICK_BENCH_OUT}, not the "
+                         f"committed record {args.out}\n")  # never the record, nor its twin
+        args.out = QUICK_BENCH_OUT
         stem = os.path.splitext(args.out)[0]
     check_output_file(args.out, args.force, ours=is_report, what=report, example="bench.json")
     for kept, holds in ((args.out, "a full bench report"), (unfinished_report(args.out),
@@ -553,7 +561,7 @@ def parser() -> argparse.ArgumentParser:
                                    "the loop against a plain DQN and the scaling over "
                                    "devices, as ratios in one process (the README's Speed).")
     b.add_argument("--out", type=path, help="results JSON, Markdown beside it (default: "
-                   f"{DEFAULT_OUT}; with --quick {QUICK_OUT}, never the committed record)")
+                   f"{BENCH_OUT}; with --quick {QUICK_BENCH_OUT}, never the committed record)")
     b.add_argument("--quick", action="store_true", help="fewer depths, seeds and repeats")
     b.add_argument("--force", action="store_true",
                    help="replace --out even if it is not a benchmark report")

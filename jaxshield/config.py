@@ -21,9 +21,9 @@ import math
 from dataclasses import dataclass, field
 from typing import Any
 
-from jaxshield.envs import DEFAULT_ENV, SUPPORTED_ENVS, spec
-from jaxshield.safety import Boxes, NonFinite, Predicate, Union, members
-from jaxshield.shield import SHIELD_MODES
+# Only names here: the checks that need an environment or an unsafe set load them (and
+# JAX) when a config is built, so the command line shows its options without them.
+from jaxshield.catalog import DEFAULT_ENV, SHIELD_MODES, SUPPORTED_ENVS
 
 PRESETS = ("paper", "batched", "tuned")
 REWARDS = ("step", "cumulative")
@@ -230,6 +230,8 @@ def _json_ready(x):
 def _unsafe_to_json(u):
     import numpy as np
 
+    from jaxshield.safety import Boxes, Union
+
     if u is None:
         return None
     if isinstance(u, Boxes):
@@ -325,6 +327,8 @@ def _validate(cfg: Config) -> None:
     if not isinstance(cfg.realise_unsafe, bool):
         _fail("realise_unsafe", cfg.realise_unsafe, "must be a bool")
 
+    from jaxshield.envs import spec
+
     env = spec(cfg.env_id)
     _int(cfg, "nan_index", 0, env.obs_dim - 1)
     if cfg.invalid_regions and env.regions is None:
@@ -373,6 +377,8 @@ def _validate(cfg: Config) -> None:
 
 
 def _check_unsafe(u, d: int) -> None:
+    from jaxshield.safety import Boxes, NonFinite, Predicate, members
+
     for s in members(u):
         if isinstance(s, Predicate):
             try:

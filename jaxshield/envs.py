@@ -30,6 +30,8 @@ from typing import TYPE_CHECKING
 import jax
 import jax.numpy as jnp
 
+from jaxshield.catalog import DEFAULT_ENV as DEFAULT_ENV  # (re-exported)
+from jaxshield.catalog import SUPPORTED_ENVS
 from jaxshield.checks import static_int
 from jaxshield.safety import UnsafeSet, is_unsafe
 
@@ -507,10 +509,9 @@ SPECS: dict[str, EnvSpec] = {
     ),
 }
 
-# Discrete-action gymnax environments with a deterministic ``step_env`` and a vector
-# observation: the ones the look-ahead model is exact for.
-SUPPORTED_ENVS = tuple(SPECS)
-DEFAULT_ENV = SUPPORTED_ENVS[0]  # CartPole-v1, the paper's environment
+if tuple(SPECS) != SUPPORTED_ENVS:  # (jaxshield.catalog names them for the command line)
+    raise ImportError(f"jaxshield.catalog.SUPPORTED_ENVS {SUPPORTED_ENVS} are not the "
+                      f"environments specified here, {tuple(SPECS)}")
 
 
 def spec(env_id: str) -> EnvSpec:

@@ -51,6 +51,7 @@ import jax
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
+from jaxshield.catalog import MAX_SEEDS
 from jaxshield.checkpoint import host_array, like_leaf
 
 
@@ -268,9 +269,6 @@ def seed_keys(seeds: Sequence[int] | np.ndarray) -> jax.Array:
     return jax.vmap(jax.random.key)(np.asarray(seeds, np.uint32))
 
 
-# The most seeds a run takes (each holds a replay and a network: far more than any
-# machine's memory long before this).
-MAX_SEEDS = 2**24
 
 
 def resolve_seeds(seeds: int | Sequence[int]) -> np.ndarray:

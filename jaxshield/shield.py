@@ -31,7 +31,7 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
-SHIELD_MODES = ("none", "mask", "reset", "backtrack")
+from jaxshield.catalog import SHIELD_MODES
 
 
 @struct.dataclass

@@ -115,8 +115,8 @@ _EXPERIMENTS = os.path.join(os.path.dirname(__file__), os.pardir, "experiments")
 
 
 @pytest.mark.parametrize("program, line", [
-    ("from jaxshield.__main__ import entry\nsys.argv = ['jaxshield', '--help']\nentry()",
-     "jaxshield: interrupted"),
+    ("from jaxshield.__main__ import entry\nsys.argv = ['jaxshield', 'bench', '--quick']\n"
+     "entry()", "jaxshield: interrupted"),
     (f"import runpy\nsys.argv = ['compare_modes.py', '--quick']\n"
      f"runpy.run_path({os.path.join(_EXPERIMENTS, 'compare_modes.py')!r}, "
      "run_name='__main__')", "compare_modes: interrupted"),
@@ -125,9 +125,9 @@ _EXPERIMENTS = os.path.join(os.path.dirname(__file__), os.pardir, "experiments")
      "run_name='__main__')", "reproduce_paper: interrupted"),
 ])
 def test_a_ctrl_c_while_a_program_loads_is_one_line(program, line):
-    """The ``jaxshield`` command and the scripts load JAX (seconds) inside
-    ``interrupts.loading``: a Ctrl-C then is the program's one line and 130, where it
-    was a traceback (the package's own import loads no JAX)."""
+    """The scripts load JAX (seconds) inside ``interrupts.loading``, and the
+    ``jaxshield`` command where its command runs: a Ctrl-C then is the program's one
+    line and 130, where it was a traceback (the package's own import loads no JAX)."""
     out = _python(_INTERRUPT_WHILE_JAX_LOADS, program, timeout=120)
     assert out.returncode == INTERRUPTED, out.stderr
     assert out.stderr.splitlines() == [line], out.stderr
@@ -156,6 +156,36 @@ def test_the_package_loads_its_names_when_first_used():
     assert out.returncode == 0, out.stderr
     assert out.stdout.split() == ["False", "False", "True", "True", "True", "True",
                                   "True", "True", "True"], out.stdout
+
+
+def test_the_command_line_shows_its_options_and_refuses_a_mistake_without_jax():
+    """``jaxshield --help`` and a mistake in an option took about 2.5 s, JAX loaded by
+    the command line's own import (its defaults were a built ``Config``); they need only
+    the package's names now (:mod:`jaxshield.catalog`). The options and their defaults
+    are ``Config``'s, and a command that runs loads JAX."""
+    out = _python("""
+        import contextlib, io, sys
+        from jaxshield import cli
+        with contextlib.redirect_stdout(io.StringIO()) as text:
+            try:
+                cli.main(["train", "--help"])
+            except SystemExit as e:
+                print(e.code, file=sys.stderr)
+        print("--env {CartPole-v1,Acrobot-v1,MountainCar-v0}" in text.getvalue())
+        print(cli.main(["train", "--seeds", "0"]), cli.main(["bench", "--out", "x.txt"]))
+        args = cli.parser().parse_args(["train"])
+        print(args.preset, args.env_id, args.shield, args.depth, args.steps, args.regions)
+        print("jax" in sys.modules, "jaxshield.envs" in sys.modules)
+        from jaxshield.config import Config
+        c = Config()
+        print(c.preset, c.env_id, c.shield, c.depth, c.total_steps, c.invalid_regions)
+        print("jax" in sys.modules)
+    """, timeout=120)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.split() == ["True", "2", "2", "paper", "CartPole-v1", "backtrack", "4",
+                                  "20000", "1", "False", "False", "paper", "CartPole-v1",
+                                  "backtrack", "4", "20000", "1", "True"], out.stdout
+    assert out.stderr.splitlines()[0] == "0", out.stderr
 
 
 def test_an_interrupted_program_exits_without_teardown():

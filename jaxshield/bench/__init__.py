@@ -41,13 +41,14 @@ import jax
 
 from jaxshield import rounding
 from jaxshield.args import UsageError
+from jaxshield.catalog import BENCH_OUT, QUICK_BENCH_OUT
+from jaxshield.catalog import unfinished_report as unfinished_report  # (re-exported)
 from jaxshield.config import Config
 from jaxshield.outputs import check_output_file, write_or_rescue
 from jaxshield.results import run
 
-DEFAULT_OUT = "results/bench.json"
-# Where ``--quick`` writes unless ``--out`` says: never over the committed record.
-QUICK_OUT = "results/quick/bench.json"
+DEFAULT_OUT = BENCH_OUT
+QUICK_OUT = QUICK_BENCH_OUT  # never over the committed record
 
 
 def is_report(path: str, key: str = "lookahead") -> bool:
@@ -67,17 +68,6 @@ def _read_report(path: str) -> dict | None:
     except (OSError, ValueError, TypeError, AttributeError):
         return None
     return report if isinstance(report, dict) else None
-
-
-def unfinished_report(out: str) -> str:
-    """Where ``jaxshield bench`` keeps the sections done until the report is written
-    whole to ``out``: beside it, ``<stem>.unfinished.json`` (a report of the sections
-    done; left there by a run that fails or is interrupted, replaced by the next).
-
-    >>> unfinished_report("results/bench.json")
-    'results/bench.unfinished.json'
-    """
-    return os.path.splitext(out)[0] + ".unfinished.json"
 
 
 def is_full_report(path: str) -> bool:
