@@ -548,7 +548,8 @@ class CaseFiles:
 
     def __init__(self, folder: str):
         self.folder = folder
-        self.rescue: str | None = None
+        self.rescue: str | None = None  # the temporary folder, once a write failed
+        self.error: OSError | None = None  # why
 
     def write(self, name: str, write: Callable[[str], object]) -> None:
         """``write(path)`` of the file ``name``, in the folder or the rescue."""
