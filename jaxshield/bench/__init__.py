@@ -41,14 +41,10 @@ import jax
 
 from jaxshield import rounding
 from jaxshield.args import UsageError
-from jaxshield.catalog import BENCH_OUT, QUICK_BENCH_OUT
-from jaxshield.catalog import unfinished_report as unfinished_report  # (re-exported)
+from jaxshield.catalog import unfinished_report
 from jaxshield.config import Config
 from jaxshield.outputs import check_output_file, write_or_rescue
 from jaxshield.results import run
-
-DEFAULT_OUT = BENCH_OUT
-QUICK_OUT = QUICK_BENCH_OUT  # never over the committed record
 
 
 def is_report(path: str, key: str = "lookahead") -> bool:
