@@ -76,14 +76,17 @@ class Hyper:
     # How one learning call runs (the published learner differs from a batch DQN here):
     gradient_steps: int = 1  # sequential gradient steps per call, each on its own batch
     sample_distinct: bool = False  # a call's batches hold distinct transitions
-    learn_on_terminal: bool = True  # learn on a decision whose real step ended the episode
+    # False: learn only on a decision whose real step did not end the episode (the
+    # published learner, per non-terminal environment step: a backtrack, which takes no
+    # step and stores a terminal penalty transition, does not learn either)
+    learn_on_terminal: bool = True
     kernel_init: str = "lecun_normal"  # "lecun_normal" (Flax) | "glorot_uniform" (Keras)
     optimizer: str = "adam"  # "adam" (optax) | "keras_adam" (ε added to √v, Keras's form)
     adam_eps: float = 1e-8
 
 
 PRESET_HYPER: dict[str, Hyper] = {
-    # The published code's learner, exactly (docs/design.md): per decision that did not
+    # The published code's learner, exactly (docs/design.md): per real step that did not
     # end the episode, 20 distinct transitions fitted one at a time, each one Adam step
     # of batch size 1 on Keras's MSE over both outputs; Keras initialisers and Adam.
     "paper": Hyper(

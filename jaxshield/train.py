@@ -360,8 +360,8 @@ def decision(loop: Loop, runner: Runner, clock: jax.Array | None,
         & (runner.t % h.train_every == 0)
         & active & ~halt
     )
-    if not h.learn_on_terminal:  # the published learner: none on the episode's last step
-        due = due & ~ends
+    if not h.learn_on_terminal:  # the published learner: per real step not ending the
+        due = due & stepped & ~ends  # episode (none on a backtrack, which takes no step)
     params, opt_state, loss = learn_when_due(
         loop, runner.replace(replay=moved.replay), due, k_learn, clock)
     new = moved.replace(

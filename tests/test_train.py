@@ -558,6 +558,25 @@ def test_published_epsilon_decays_once_per_learning_call(published_run):
     assert (m.epsilon[:20] == 1.0).all()  # nothing decays before 20 transitions
 
 
+
+def test_published_learner_learns_per_real_step_never_on_a_backtrack():
+    """The published code fits its 20 transitions after every environment step that did
+    not end the episode. A backtrack takes no step (it restores an earlier state and
+    stores a terminal penalty transition): no learning call there, and no ε decay."""
+    cfg = Config(preset="paper", shield="backtrack", depth=1, invalid_regions=1,
+                 total_steps=1500)
+    runner, m = jax.jit(jax.vmap(make_train(cfg)))(seed_keys(np.arange(8)))
+    runner, m = _host(runner), _host(m)
+    stepped = m.action >= 0
+    assert m.backtrack.sum() >= 5 and (m.action[m.backtrack] == -1).all()
+    learned = m.loss > 0
+    assert not learned[~stepped | m.done].any()  # never on a backtrack, a reset or an end
+    late = np.arange(cfg.total_steps) >= 100  # the replay holds 20 transitions by then
+    assert learned[stepped & ~m.done & late].all()
+    np.testing.assert_array_equal(runner.updates, learned.sum(1))
+    calls_before = np.concatenate([np.zeros((8, 1), int), np.cumsum(learned, 1)[:, :-1]], 1)
+    np.testing.assert_allclose(m.epsilon, np.maximum(0.01, 0.995 ** calls_before), rtol=1e-5)
+
 # The modern learner's schedules, short enough to see each turn: learning from the
 # 101st transition (decision 100) every 4th decision, the target copied every 50, ε
 # linear over 120.
