@@ -430,14 +430,16 @@ def _measure(report: dict, args, settings: dict, out: str) -> bool:
     an interrupted or failed run leaves the report before it whole, and the checks it
     did beside it. A file that cannot be written there (a full disk) goes to the
     temporary folder instead, said in one line
-    (:func:`jaxshield.outputs.write_or_rescue`). Returns whether the report was written
-    to ``out``."""
+    (:func:`jaxshield.outputs.write_or_rescue`), and the later checks' unfinished report
+    follows it there (one file, not one per check). Returns whether the report was
+    written to ``out``."""
     quick = settings["quick"]
     cache = tempfile.mkdtemp(prefix="jaxshield-xla-cache-")  # compile once for all runs
     jax.config.update("jax_compilation_cache_dir", cache)
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
     todo = [args.only] if args.only else ["bad-inputs", "violations", "kills", "corruption"]
     report["machine"] = f"{os.cpu_count()} CPUs ({processor_name()}), jax {jax.__version__}"
+    kept = unfinished(out)  # where the checks done so far are (a rescue, once rescued)
     try:
         for check in todo:
             t0 = time.perf_counter()
@@ -458,12 +460,14 @@ def _measure(report: dict, args, settings: dict, out: str) -> bool:
             report[f"{check}_seconds"] = time.perf_counter() - t0
             print(f"{check}: {report[f'{check}_seconds']:.0f} s", flush=True)
             if check != todo[-1]:  # the report before stays whole until all are done
-                write_or_rescue(unfinished(out), json.dumps(report, indent=1), ".json")
+                kept = write_or_rescue(kept, json.dumps(report, indent=1), ".json")
         paths = (os.path.join(out, "reliability.json"), os.path.join(out, "summary.md"))
         saved = (write_or_rescue(paths[0], json.dumps(report, indent=1), ".json"),
                  write_or_rescue(paths[1], _markdown(report), ".md"))
         if os.path.exists(unfinished(out)):
             os.remove(unfinished(out))
+        if saved == paths and kept != unfinished(out):  # the report holds what it kept
+            os.remove(kept)
         return saved == paths
     finally:
         shutil.rmtree(cache, ignore_errors=True)

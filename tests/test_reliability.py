@@ -243,3 +243,44 @@ def test_a_report_that_cannot_be_written_is_saved_elsewhere(tmp_path, monkeypatc
     report = json.loads((tmp_path / "tmp" / report).read_text())
     assert report["corruption"] == {"wrong": 0}
     assert os.listdir(quick) == []
+
+
+@pytest.mark.parametrize("full", ["unfinished", "everything"])
+def test_checks_done_on_a_full_disk_go_to_one_rescue_file(tmp_path, monkeypatch, capsys, full):
+    """Every check of a run whose folder cannot take its unfinished report: the first
+    check's report goes to the temporary folder and the later checks' follow it there,
+    one file (each used to make a fresh one). Once the whole report is written to the
+    folder, that file, which it holds, is removed."""
+    import tempfile
+
+    import jaxshield.outputs
+
+    quick = _stand_ins(monkeypatch, tmp_path)
+    monkeypatch.setattr(tempfile, "tempdir", str(tmp_path / "tmp"))
+    os.mkdir(tmp_path / "tmp")
+    real = jaxshield.outputs.write_atomic
+    blocked = "reliability.unfinished" if full == "unfinished" else os.path.join("results",
+                                                                                 "quick")
+
+    def no_space(path, content):
+        if blocked in os.fspath(path):
+            raise OSError(28, "No space left on device")
+        return real(path, content)
+
+    monkeypatch.setattr(jaxshield.outputs, "write_atomic", no_space)
+    assert rel.main(["--quick"]) == (0 if full == "unfinished" else 1)
+    err = capsys.readouterr().err
+    rescued = sorted(os.listdir(tmp_path / "tmp"))
+    if full == "unfinished":
+        assert err.count("it is saved in") == 1 and rescued == [], (rescued, err)
+        report = json.loads((quick / "reliability.json").read_text())
+    else:  # the checks' file, then the report and its summary
+        assert err.count("it is saved in") == 3 and len(rescued) == 3, (rescued, err)
+        last = err.strip().splitlines()[-2].rsplit("saved in ", 1)[1].strip("'\n")
+        report = json.loads(open(last).read())
+        checks = [n for n in rescued if os.path.join(tmp_path, "tmp", n) != last
+                  and n.endswith(".json")]
+        assert len(checks) == 1
+        kept = json.loads((tmp_path / "tmp" / checks[0]).read_text())
+        assert kept["kills"] == [{"same": True}]  # the third check's, in the first's file
+    assert report["corruption"] == {"wrong": 0} and report["kills"] == [{"same": True}]
