@@ -32,7 +32,8 @@ QUICK_BENCH_OUT = "results/quick/bench.json"
 def unfinished_report(out: str) -> str:
     """Where ``jaxshield bench`` keeps the sections done until the report is written
     whole to ``out``: beside it, ``<stem>.unfinished.json`` (a report of the sections
-    done; left there by a run that fails or is interrupted, replaced by the next).
+    done; left there by a run that fails or is interrupted, for ``--resume`` to go on
+    from; a full bench's is replaced only with ``--force``).
 
     >>> unfinished_report("results/bench.json")
     'results/bench.unfinished.json'

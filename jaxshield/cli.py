@@ -522,6 +522,11 @@ def cmd_bench(args) -> int:
                       ours=is_report, what=report)
     check_output_file(unfinished_report(args.out), args.force,
                       flag="the unfinished report beside --out", ours=is_report, what=report)
+    kept = unfinished_report(args.out)
+    if not args.quick and not args.resume and not args.force and is_full_report(kept):
+        raise UsageError(f"jaxshield: error: {kept!r} (beside --out) holds the sections a "
+                         "full bench did before it stopped; pass --resume to go on from "
+                         "them, or --force to measure them again")
     from jaxshield.bench import main as bench_main
 
     return bench_main(args)
@@ -564,7 +569,12 @@ def parser() -> argparse.ArgumentParser:
                    f"{BENCH_OUT}; with --quick {QUICK_BENCH_OUT}, never the committed record)")
     b.add_argument("--quick", action="store_true", help="fewer depths, seeds and repeats")
     b.add_argument("--force", action="store_true",
-                   help="replace --out even if it is not a benchmark report")
+                   help="replace --out even if it is not a benchmark report, and measure "
+                        "again the sections an interrupted full bench kept beside it")
+    b.add_argument("--resume", action="store_true",
+                   help="go on from the sections an interrupted bench of the same kind "
+                        "kept beside --out on this machine (<stem>.unfinished.json), "
+                        "measuring only the others")
     return p
 
 
@@ -583,7 +593,11 @@ def _kept(command: str | None, args) -> str:
     if command != "bench" or args is None or not args.out:
         return ""
     kept = getattr(args, "kept", None) or unfinished_report(args.out)  # (or their rescue)
-    return f" (the sections done are in {kept})" if os.path.exists(kept) else ""
+    if not os.path.exists(kept):
+        return ""
+    again = ("; the same command with --resume goes on from them"
+             if kept == unfinished_report(args.out) else "")  # (not from a rescue's)
+    return f" (the sections done are in {kept}{again})"
 
 
 def main(argv: list[str] | None = None) -> int:

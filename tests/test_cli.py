@@ -188,7 +188,8 @@ def test_a_quick_bench_never_writes_the_committed_record(tmp_path, monkeypatch):
 def test_a_quick_bench_never_replaces_a_full_report(tmp_path, monkeypatch, capsys):
     """A full report at any path is refused to a quick bench before it runs (unless
     ``--force``), and so are the sections a full bench kept beside it when it stopped; a
-    quick one is replaced, and a full bench replaces either."""
+    quick one is replaced. A full bench replaces a report, but the sections a full bench
+    kept only with ``--force`` (``--resume`` goes on from them)."""
     import jaxshield.bench
 
     written = []
@@ -212,7 +213,10 @@ def test_a_quick_bench_never_replaces_a_full_report(tmp_path, monkeypatch, capsy
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and f"{str(kept)!r} (beside --out) holds the sections a full" in err[0]
     assert kept.read_text() == '{"lookahead": [], "quick": false}' and len(written) == 3
-    assert main(["bench", "--out", str(tmp_path / "new.json")]) == 0  # a full one goes on
+    assert main(["bench", "--out", str(tmp_path / "new.json")]) == 2  # nor to a full one
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "--resume" in err[0] and "--force" in err[0], err
+    assert main(["bench", "--out", str(tmp_path / "new.json"), "--force"]) == 0
 
 
 @pytest.mark.parametrize("stop", [KeyboardInterrupt, OSError(28, "No space left on device")],
@@ -243,6 +247,87 @@ def test_a_bench_keeps_the_sections_done_when_a_later_one_stops(tmp_path, monkey
     assert json.loads(out.read_text())["lookahead"] == "the report before"
     assert main(["bench", "--quick", "--out", str(out)]) == status  # replaced, not refused
     assert json.loads(kept.read_text())["lookahead"] == [{"depth": 4}]
+
+
+def _stub_sections(monkeypatch, calls: list) -> None:
+    """Every section of ``jaxshield bench`` and its Markdown a stand-in; each section's
+    call is appended to ``calls``."""
+    import jaxshield.bench as bench
+    from jaxshield.bench import lookahead, training
+
+    def section(name, value):
+        return lambda *a, **k: calls.append(name) or value
+
+    monkeypatch.setattr(bench, "machine", lambda: {"cpu_count": 2, "processor": "a CPU",
+                                                   "jax": "0", "device": "cpu:0"})
+    monkeypatch.setattr(lookahead, "lookahead_rows", section("lookahead", [{"depth": 4}]))
+    monkeypatch.setattr(training, "training_report", section("training", ("rows", "learn")))
+    monkeypatch.setattr(training, "bench_learners", section("learners", []))
+    monkeypatch.setattr(training, "bench_plain", section("plain", []))
+    monkeypatch.setattr(bench, "seeds_per_minute", section("seeds", []))
+    monkeypatch.setattr(bench, "device_scaling", section("devices", []))
+    monkeypatch.setattr(bench, "core_comparison", section("cores", []))
+    for module, names in ((lookahead, ("markdown", "counts_markdown", "regrow_markdown",
+                                       "scan_markdown")),
+                          (training, ("markdown", "compile_markdown", "reuse_markdown",
+                                      "alone_markdown"))):
+        for name in names:
+            monkeypatch.setattr(module, name, lambda *a, **k: "a table")
+
+
+def test_an_interrupted_bench_goes_on_with_resume(tmp_path, monkeypatch, capsys):
+    """A full bench stopped after its first two sections (half an hour on this machine)
+    kept them, but the next run measured them again and replaced them. Now a bare rerun
+    is refused in one line, and ``--resume`` measures only the other sections, keeps the
+    earlier wall time and says in the report which sections the interrupted run
+    measured. A kept report of another machine or kind, or none, is refused."""
+    from jaxshield.bench import training
+
+    calls = []
+    _stub_sections(monkeypatch, calls)
+    out = tmp_path / "bench.json"
+    kept = tmp_path / "bench.unfinished.json"
+    real_learners = training.bench_learners
+
+    def stopped(**kw):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(training, "bench_learners", stopped)
+    assert main(["bench", "--out", str(out)]) == 130
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "the same command with --resume goes on from them" in err[0]
+    before = json.loads(kept.read_text())
+    assert calls == ["lookahead", "training"] and before["training"] == "rows"
+    monkeypatch.setattr(training, "bench_learners", real_learners)
+
+    assert main(["bench", "--out", str(out)]) == 2  # would measure them again
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "--resume" in err[0] and "--force" in err[0], err
+    assert json.loads(kept.read_text()) == before and calls == ["lookahead", "training"]
+
+    for wrong, words in (({**before, "machine": {"cpu_count": 3}}, "cpu_count"),
+                         ({**before, "quick": True}, "of a --quick bench")):
+        kept.write_text(json.dumps(wrong))
+        assert main(["bench", "--out", str(out), "--resume"]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and words in err[0], err
+    assert calls == ["lookahead", "training"] and not out.exists()
+
+    kept.write_text(json.dumps({**before, "wall_s": 1800.0}))
+    assert main(["bench", "--out", str(out), "--resume"]) == 0
+    assert calls == ["lookahead", "training", "learners", "plain", "seeds", "devices",
+                     "cores"]
+    report = json.loads(out.read_text())
+    assert report["lookahead"] == [{"depth": 4}] and report["learn"] == "learn"
+    assert report["resumed"] == ["look-ahead cost", "training speed"]
+    assert report["wall_s"] >= 1800 and not kept.exists()
+    md = (tmp_path / "bench.md").read_text()
+    assert "Resumed (`--resume`): look-ahead cost and training speed measured by" in md
+    assert "training speed: kept from the interrupted run" in capsys.readouterr().out
+
+    assert main(["bench", "--out", str(out), "--resume"]) == 2  # nothing kept now
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "there is no" in err[0], err
 
 
 def test_a_bench_keeps_its_sections_in_a_temporary_file_when_beside_out_is_full(

@@ -72,6 +72,37 @@ def is_full_report(path: str) -> bool:
     return report is not None and "lookahead" in report and not report.get("quick")
 
 
+def kept_sections(path: str, quick: bool) -> dict:
+    """The report at ``path`` of the sections an interrupted ``jaxshield bench`` kept
+    (its unfinished report, :func:`jaxshield.catalog.unfinished_report`), for a run that
+    goes on from it: a ``ValueError`` in one line unless it is a report of the same kind
+    (``quick`` or full) measured on this machine, with this jax (:func:`machine`)."""
+    if not os.path.exists(path):
+        raise ValueError(f"--resume: there is no {path!r}, where an interrupted bench keeps "
+                         "the sections it did; run without --resume")
+    report = _read_report(path)
+    if report is None or "lookahead" not in report:
+        raise ValueError(f"--resume: {path!r} holds no sections of an interrupted bench; "
+                         "run without --resume")
+    if bool(report.get("quick")) != quick:
+        kind, other = ("--quick", "full") if report.get("quick") else ("full", "--quick")
+        raise ValueError(f"--resume: {path!r} holds the sections of a {kind} bench, not "
+                         f"of a {other} one; resume it as it ran, or run without --resume")
+    here, there = machine(), report.get("machine")
+    if there != here:
+        differ = sorted(k for k in set(here) | set(there or {})
+                        if here.get(k) != (there or {}).get(k))
+        raise ValueError(f"--resume: the sections in {path!r} were measured elsewhere "
+                         f"({', '.join(differ)} not this machine's); run without --resume "
+                         "to measure every section here")
+    return report
+
+
+def _listed(names: list[str]) -> str:
+    """``["a", "b", "c"] -> "a, b and c"``."""
+    return names[0] if len(names) == 1 else ", ".join(names[:-1]) + " and " + names[-1]
+
+
 def compile_afresh() -> None:
     """Turn JAX's on-disk compilation cache off in this process (the bench's compile
     seconds time compilations, not loads of a cache the user's environment names); the
@@ -346,38 +377,50 @@ def main(args) -> int:
     quick = bool(getattr(args, "quick", False))
     compile_afresh()
     start = time.perf_counter()
-    report = {"machine": machine(), "quick": quick}
+    if getattr(args, "resume", False):
+        report = kept_sections(unfinished_report(args.out), quick)
+    else:
+        report = {"machine": machine(), "quick": quick}
+    spent = float(report.get("wall_s", 0.0))  # by the interrupted run resumed
     depths = (4, 8) if quick else (4, 8, 12)
     sweep_steps = 500 if quick else 2_000
     sections = [
-        ("look-ahead cost", lambda: {"lookahead": lookahead.lookahead_rows(
+        ("look-ahead cost", ("lookahead",), lambda: {"lookahead": lookahead.lookahead_rows(
             depths=(4, 8) if quick else (4, 6, 8, 10, 12, 14), repeats=5 if quick else 30)}),
-        ("training speed", lambda: dict(zip(("training", "learn"), training.training_report(
-            presets=("paper",) if quick else ("paper", "tuned"),
-            seeds=(1, 8) if quick else (1, 8, 32), steps=300 if quick else 1000,
-            depths=depths, repeats=1 if quick else 5), strict=True))),
-        ("learners", lambda: {"learners": training.bench_learners(
+        ("training speed", ("training", "learn"), lambda: dict(zip(
+            ("training", "learn"), training.training_report(
+                presets=("paper",) if quick else ("paper", "tuned"),
+                seeds=(1, 8) if quick else (1, 8, 32), steps=300 if quick else 1000,
+                depths=depths, repeats=1 if quick else 5), strict=True))),
+        ("learners", ("learners",), lambda: {"learners": training.bench_learners(
             seeds=(1, 8) if quick else (1, 8, 32), steps=200 if quick else 1000,
             repeats=1 if quick else 7)}),
-        ("the loop against a plain DQN", lambda: {"plain": training.bench_plain(
+        ("the loop against a plain DQN", ("plain",), lambda: {"plain": training.bench_plain(
             seeds=(1, 8) if quick else (1, 8, 32), steps=500 if quick else 2000,
             repeats=1 if quick else 11, warm=1000 if quick else 10_000)}),
-        ("seeds per minute", lambda: {"seeds_per_minute": seeds_per_minute(
+        ("seeds per minute", ("seeds_per_minute",), lambda: {"seeds_per_minute": seeds_per_minute(
             (1, 8) if quick else (1, 8, 32, 128), steps=sweep_steps)}),
-        ("device scaling", lambda: {"device_scaling": device_scaling(
+        ("device scaling", ("device_scaling",), lambda: {"device_scaling": device_scaling(
             (1, 2) if quick else (1, 2, 4), seeds=8 if quick else 32, steps=sweep_steps)}),
-        ("one core against all", lambda: {"cores": core_comparison(
+        ("one core against all", ("cores",), lambda: {"cores": core_comparison(
             (4, 8) if quick else (10, 12, 14), repeats=2 if quick else 8,
             rounds=1 if quick else 2)}),
     ]
     kept = unfinished_report(args.out)
-    for what, section in sections:  # each section kept as it ends: none lost to a later
+    earlier = [what for what, keys, _ in sections if all(k in report for k in keys)]
+    if earlier:
+        report["resumed"] = earlier  # measured by the interrupted run, in its process
+    for what, _, section in sections:  # each section kept as it ends: none lost to a
+        if what in earlier:  # later one
+            print(f"{what}: kept from the interrupted run", flush=True)
+            continue
         print(f"{what} …", flush=True)
         report.update(section())
+        report["wall_s"] = spent + time.perf_counter() - start
         # Beside --out, or where it could be written (said; the later sections follow it).
         kept = args.kept = write_or_rescue(kept, json.dumps(report, indent=2, default=float),
                                            ".unfinished.json")
-    report["wall_s"] = time.perf_counter() - start
+    report["wall_s"] = spent + time.perf_counter() - start
 
     m = report["machine"]
     fma = ("" if "fused_multiply_add" not in m else
@@ -389,7 +432,10 @@ def main(args) -> int:
           "the mean of the two reference runs just before and after it, the median over the "
           "repeats with its quartiles; the other ratios pair runs that alternate."
           + (" A quick bench (`--quick`): fewer depths, seeds and repeats than the full one, "
-             "which alone writes the record." if quick else ""), "",
+             "which alone writes the record." if quick else "")
+          + (f" Resumed (`--resume`): {_listed(report['resumed'])} measured by an "
+             "interrupted run on this machine, the rest by the run that went on from it."
+             if report.get("resumed") else ""), "",
           "Look-ahead decision (µs) against the raw cost of its 2^(n+1) − 2 model steps:", "",
           lookahead.markdown(report["lookahead"]),
           "", "What those compiled decisions run, whatever the machine's speed: the "
