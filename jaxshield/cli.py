@@ -510,8 +510,9 @@ def cmd_bench(args) -> int:
         args.out = QUICK_BENCH_OUT
         stem = os.path.splitext(args.out)[0]
     check_output_file(args.out, args.force, ours=is_report, what=report, example="bench.json")
-    for kept, holds in ((args.out, "a full bench report"), (unfinished_report(args.out),
-                        "the sections a full bench did before it stopped")):
+    unfinished = unfinished_report(args.out)
+    for kept, holds in ((args.out, "a full bench report"),
+                        (unfinished, "the sections a full bench did before it stopped")):
         if args.quick and not args.force and is_full_report(kept):
             where = f"--out {kept!r}" if kept == args.out else f"{kept!r} (beside --out)"
             raise UsageError(f"jaxshield: error: {where} holds {holds}, which a "
@@ -520,11 +521,10 @@ def cmd_bench(args) -> int:
     md = stem + ".md"
     check_output_file(md, args.force, flag="the Markdown report beside --out",
                       ours=is_report, what=report)
-    check_output_file(unfinished_report(args.out), args.force,
+    check_output_file(unfinished, args.force,
                       flag="the unfinished report beside --out", ours=is_report, what=report)
-    kept = unfinished_report(args.out)
-    if not args.quick and not args.resume and not args.force and is_full_report(kept):
-        raise UsageError(f"jaxshield: error: {kept!r} (beside --out) holds the sections a "
+    if not args.quick and not args.resume and not args.force and is_full_report(unfinished):
+        raise UsageError(f"jaxshield: error: {unfinished!r} (beside --out) holds the sections a "
                          "full bench did before it stopped; pass --resume to go on from "
                          "them, or --force to measure them again")
     from jaxshield.bench import main as bench_main

@@ -269,8 +269,6 @@ def seed_keys(seeds: Sequence[int] | np.ndarray) -> jax.Array:
     return jax.vmap(jax.random.key)(np.asarray(seeds, np.uint32))
 
 
-
-
 def resolve_seeds(seeds: int | Sequence[int]) -> np.ndarray:
     """``n -> [0 … n-1]`` (at most :data:`MAX_SEEDS`); a sequence is taken as given
     (distinct ints in ``[0, 2**32)``)."""

@@ -88,10 +88,9 @@ def kept_sections(path: str, quick: bool) -> dict:
         kind, other = ("--quick", "full") if report.get("quick") else ("full", "--quick")
         raise ValueError(f"--resume: {path!r} holds the sections of a {kind} bench, not "
                          f"of a {other} one; resume it as it ran, or run without --resume")
-    here, there = machine(), report.get("machine")
+    here, there = machine(), report.get("machine") or {}
     if there != here:
-        differ = sorted(k for k in set(here) | set(there or {})
-                        if here.get(k) != (there or {}).get(k))
+        differ = sorted(k for k in set(here) | set(there) if here.get(k) != there.get(k))
         raise ValueError(f"--resume: the sections in {path!r} were measured elsewhere "
                          f"({', '.join(differ)} not this machine's); run without --resume "
                          "to measure every section here")
