@@ -5,6 +5,8 @@ benchmark report) goes through :func:`write_atomic`: the content is written to a
 temporary file in the destination's folder, flushed to disk, then renamed over the
 destination. A run killed at any moment leaves the old file or the new one, never a
 partial file under the final name, and concurrent writers never share a temporary name.
+Asked not to replace a file (``overwrite=False``), it links the finished file to its name
+instead of renaming it, which fails if a file took the name meanwhile.
 
 >>> import os, tempfile
 >>> path = os.path.join(tempfile.mkdtemp(), "note.txt")
@@ -17,6 +19,7 @@ from __future__ import annotations
 
 import contextlib
 import csv
+import errno
 import io
 import json
 import os
@@ -38,7 +41,7 @@ def folder_of(path: str | os.PathLike) -> str:
     return os.path.dirname(os.fspath(path)) or os.curdir
 
 
-def write_atomic(path: str | os.PathLike, content: Content) -> None:
+def write_atomic(path: str | os.PathLike, content: Content, overwrite: bool = True) -> None:
     """Write ``content`` to ``path`` atomically (module doc).
 
     Args:
@@ -46,8 +49,16 @@ def write_atomic(path: str | os.PathLike, content: Content) -> None:
         written through: the file it points to is replaced, the link kept.
       content: text (written as UTF-8), bytes, or a function that writes to the binary
         file object it is given (e.g. ``lambda f: np.savez(f, **arrays)``).
+      overwrite: with ``False``, a file already at ``path`` is never replaced, not even
+        one that appeared while the content was written: the finished file is linked
+        to its name, which fails if the name is taken (:func:`publish`).
+
+    Raises:
+      FileExistsError: ``overwrite`` is ``False`` and a file is at ``path``.
     """
     path = os.fspath(path)
+    if not overwrite and os.path.exists(path):  # before any work
+        raise _taken(path)
     if os.path.islink(path):  # the user's link stays; its target gets the content
         path = os.path.realpath(path)
     folder = folder_of(path)
@@ -63,11 +74,41 @@ def write_atomic(path: str | os.PathLike, content: Content) -> None:
             f.flush()
             os.fsync(f.fileno())
         os.chmod(tmp, 0o666 & ~_umask())  # as open() would make it (mkstemp makes 0600)
-        os.replace(tmp, path)
+        if overwrite:
+            os.replace(tmp, path)
+        else:
+            publish(tmp, path)
     except BaseException:
         if os.path.exists(tmp):
             os.remove(tmp)
         raise
+
+
+def _taken(path: str) -> FileExistsError:
+    return FileExistsError(errno.EEXIST, f"{path!r} exists and would be replaced; pass "
+                           "overwrite=True to replace it, or choose another path", path)
+
+
+def publish(tmp: str, path: str) -> None:
+    """Give the finished file ``tmp`` the name ``path``, never replacing a file there.
+
+    A hard link fails when the name is taken, in one step; the temporary name is then
+    removed. On a file system without hard links, the name is checked just before a
+    rename instead (a file appearing in between would be replaced).
+
+    Raises:
+      FileExistsError: a file is at ``path``.
+    """
+    try:
+        os.link(tmp, path)
+    except FileExistsError:
+        raise _taken(path) from None
+    except OSError:  # no hard links here
+        if os.path.lexists(path):
+            raise _taken(path) from None
+        os.replace(tmp, path)
+    else:
+        os.remove(tmp)
 
 
 # How much longer than a file's name its temporary file's is (:func:`write_atomic`):

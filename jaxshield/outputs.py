@@ -130,16 +130,17 @@ def check_checkpoint(path: str, resume: bool, force: bool, start_over: str,
 
 
 def save_or_rescue(res, path: str) -> str:
-    """``res.save(path)``; if that fails now, save to a fresh file in the temporary
-    folder instead and say where, so that nothing computed is lost."""
+    """``res.save(path)`` (the path checked before the run, a file there replaced); if
+    that fails now, save to a fresh file in the temporary folder instead and say where,
+    so that nothing computed is lost."""
     try:
-        res.save(path)
+        res.save(path, overwrite=True)
         return path
     except (OSError, ValueError) as e:  # (ValueError: a folder made there meanwhile)
         fd, rescue = tempfile.mkstemp(prefix="jaxshield-rescued-", suffix=".npz")
         os.close(fd)
         try:
-            res.save(rescue)
+            res.save(rescue, overwrite=True)  # the empty file mkstemp made
         except OSError:
             os.remove(rescue)  # an empty file, not the results
             raise

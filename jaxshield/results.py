@@ -131,12 +131,16 @@ class Results:
     def num_seeds(self) -> int:
         return int(self.seeds.shape[0])
 
-    def save(self, path: str | os.PathLike) -> None:
+    def save(self, path: str | os.PathLike, overwrite: bool = False) -> None:
         """Write an ``.npz`` atomically (a temporary file, then a rename).
+
+        Unless ``overwrite``, a file at ``path`` is never replaced, not even one that
+        appears while the results are written (:func:`jaxshield.files.write_atomic`).
 
         Raises:
           ValueError: ``path`` is not a path, names no file (empty, a folder's name
             ending in a separator) or is an existing folder, in one line.
+          FileExistsError: a file is at ``path`` and ``overwrite`` is ``False``.
         """
         try:
             path = os.fspath(path)
@@ -154,7 +158,8 @@ class Results:
         scalars = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)
                    if isinstance(getattr(self, f.name), float)}
         meta = json.dumps({"config": self.config, "scalars": scalars})
-        write_atomic(path, lambda f: np.savez(f, __meta__=np.array(meta), **arrays))
+        write_atomic(path, lambda f: np.savez(f, __meta__=np.array(meta), **arrays),
+                     overwrite=overwrite)
 
     def episodes_table(self) -> list[dict]:
         """Tidy rows ``{seed, episode, score, length, violations, …}`` for a CSV."""

@@ -86,7 +86,7 @@ def test_a_failed_save_leaves_no_partial_file(two_seeds, tmp_path, monkeypatch):
 
     monkeypatch.setattr(np, "savez", savez_then_fail)
     with pytest.raises(OSError, match="disk full"):
-        res.save(good)
+        res.save(good, overwrite=True)
     with pytest.raises(OSError, match="disk full"):
         res.save(fresh)
     monkeypatch.undo()
@@ -94,6 +94,34 @@ def test_a_failed_save_leaves_no_partial_file(two_seeds, tmp_path, monkeypatch):
     _assert_results_equal(load(good), res)
     assert not fresh.exists()
     assert sorted(os.listdir(tmp_path)) == ["good.npz"]  # temporaries removed
+
+
+def test_a_save_never_replaces_a_file_unless_asked(two_seeds, tmp_path, monkeypatch):
+    """Not a file that was there before, nor one that appears while the results are
+    written (a check before the rename would replace that one); ``overwrite=True``
+    replaces."""
+    res, _ = two_seeds
+    mine = tmp_path / "run.npz"
+    mine.write_bytes(b"my notes")
+    with pytest.raises(FileExistsError, match=r"run\.npz.*overwrite=True"):
+        res.save(mine)
+    assert mine.read_bytes() == b"my notes"
+    res.save(mine, overwrite=True)
+    _assert_results_equal(load(mine), res)
+
+    late = tmp_path / "late.npz"
+    savez = np.savez
+
+    def savez_while_a_file_appears(file, *args, **kwargs):
+        late.write_bytes(b"written meanwhile")
+        savez(file, *args, **kwargs)
+
+    monkeypatch.setattr(np, "savez", savez_while_a_file_appears)
+    with pytest.raises(FileExistsError, match="late.npz"):
+        res.save(late)
+    monkeypatch.undo()
+    assert late.read_bytes() == b"written meanwhile"
+    assert sorted(os.listdir(tmp_path)) == ["late.npz", "run.npz"]  # no temporary left
 
 
 def test_a_save_through_a_link_writes_the_file_it_points_to(two_seeds, tmp_path):
@@ -105,7 +133,10 @@ def test_a_save_through_a_link_writes_the_file_it_points_to(two_seeds, tmp_path)
     (store / "run.npz").write_bytes(b"an older file")
     link = tmp_path / "run.npz"
     link.symlink_to(store / "run.npz")
-    res.save(link)
+    with pytest.raises(FileExistsError, match="overwrite=True"):
+        res.save(link)  # the file it points to is there
+    assert (store / "run.npz").read_bytes() == b"an older file"
+    res.save(link, overwrite=True)
     assert link.is_symlink() and os.readlink(link) == os.fspath(store / "run.npz")
     _assert_results_equal(load(store / "run.npz"), res)
     assert sorted(os.listdir(store)) == ["run.npz"] and sorted(os.listdir(tmp_path)) == [
