@@ -121,6 +121,8 @@ class Saved:
     leaves: list  # the runner's leaves (real seeds only)
     steps: dict  # per-decision outputs so far, [n_real, done] per field
     run_seconds: float | None = None  # seconds those decisions ran (None: not recorded)
+    wall_seconds: float | None = None  # the calls' seconds, compile included (None: idem)
+    compile_seconds: float | None = None  # their seconds compiling (None: not recorded)
 
 
 def config_difference(have: dict, want: dict) -> str | None:
@@ -167,17 +169,20 @@ def read_saved(path: str, identity: dict, template, total: int, n_real: int,
         if v is None or v.shape != (n_real, done) or v.dtype != np.dtype(dt):
             raise ValueError(f"checkpoint {path!r} is corrupt: its outputs {k!r} do not "
                              f"cover {done} decisions of {n_real} seeds")
-    return Saved(path, done, leaves, {k: steps[k] for k in fields}, seconds_ran(meta))
+    return Saved(path, done, leaves, {k: steps[k] for k in fields}, seconds_ran(meta),
+                 seconds_ran(meta, "wall_seconds"), seconds_ran(meta, "compile_seconds"))
 
 
-def seconds_ran(meta: dict) -> float | None:
-    """The seconds a checkpoint's decisions ran, compile excluded (its ``run_seconds``;
-    None where it records none, as a checkpoint of an earlier version does).
+def seconds_ran(meta: dict, key: str = "run_seconds") -> float | None:
+    """Seconds a checkpoint records for the calls that made its decisions: by default
+    ``run_seconds``, the decisions' own (compile excluded); ``wall_seconds`` and
+    ``compile_seconds``, the calls' whole time and its compiling. None where it records
+    none (a checkpoint of an earlier version) or no valid number.
 
     >>> seconds_ran({"run_seconds": 2.5}), seconds_ran({}), seconds_ran({"run_seconds": -1})
     (2.5, None, None)
     """
-    seconds = meta.get("run_seconds")
+    seconds = meta.get(key)
     ok = isinstance(seconds, int | float) and not isinstance(seconds, bool)
     return float(seconds) if ok and 0 <= seconds < float("inf") else None
 

@@ -86,7 +86,8 @@ class Results:
         environments).
       episodes, env_steps: int ``[S]``, finished episodes and real environment steps.
       wall_time, compile_time: float seconds, the whole run (compile included) and
-        its compiling; a resumed run's, those of the call that finished it.
+        its compiling; a resumed run's summed over its calls (those of the call that
+        finished it alone, from a checkpoint of an earlier version, which records none).
       steps_per_second: float, decisions per second over all seeds, compile excluded;
         a resumed run's over all its parts (:func:`decision_rate`).
 
@@ -327,10 +328,12 @@ def _train(blocks: placement.BlockPool, fns: tuple, total: int, chunk: int, cloc
     before = clock.compile
     runner, decided, pieces = _start(blocks, init_fn, clock), 0, []
     compile_done(bar, clock.compile - before, clock.compile)
-    earlier = 0.0  # seconds the decisions before this call ran (None: not recorded)
+    # Seconds the calls before this one ran: their decisions, their whole time, their
+    # compiling (None: not recorded).
+    earlier = {"run_seconds": 0.0, "wall_seconds": 0.0, "compile_seconds": 0.0}
     if saved is not None:
         runner, decided, pieces = _resume(blocks, runner, saved), saved.done, [saved.steps]
-        earlier = saved.run_seconds
+        earlier = {k: getattr(saved, k) for k in earlier}
     compiled: dict[int, list] = {}
     first = True
     while decided < total:
@@ -350,8 +353,10 @@ def _train(blocks: placement.BlockPool, fns: tuple, total: int, chunk: int, cloc
             pieces = [_join(pieces, n_real, total)]
             state = jax.tree.map(lambda x: x[:n_real], blocks.gather(runner))
             meta = {"identity": _jsonable(identity), "done_steps": decided}
-            if earlier is not None:
-                meta["run_seconds"] = earlier + clock.run
+            now = {"run_seconds": clock.run, "compile_seconds": clock.compile,
+                   "wall_seconds": time.perf_counter() - clock.start}
+            meta.update({k: past + now[k] for k, past in earlier.items()
+                         if past is not None})
             try:
                 ckpt.save(checkpoint, state, pieces[0], meta)
             except OSError as e:
@@ -474,8 +479,11 @@ def run(
         pieces = _train(blocks, (init_fn, chunk_fn), cfg.total_steps, chunk, clock, bar,
                         saved, path, identity, keep_last=keep_checkpoint)
     per_decision = _join(pieces, n_real, total)
+    past_wall, past_compile = ((saved.wall_seconds or 0.0, saved.compile_seconds or 0.0)
+                               if saved else (0.0, 0.0))
     results = summarise(cfg.to_dict(), lay.local_seeds, per_decision,
-                        time.perf_counter() - clock.start, clock.compile,
+                        past_wall + time.perf_counter() - clock.start,
+                        past_compile + clock.compile,
                         decision_rate(total, n_real, clock.run, saved))
     if path is not None and os.path.exists(path) and not keep_checkpoint:
         os.remove(path)

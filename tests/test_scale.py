@@ -319,7 +319,7 @@ def test_chunked_checkpointed_run_equals_plain_run(tmp_path):
     assert np.array_equal(plain.backtracks, chunked.backtracks)
 
 
-def test_a_resumed_runs_rate_covers_every_part(tmp_path):
+def test_a_resumed_runs_rate_and_times_cover_every_part(tmp_path):
     # The checkpoint records the seconds its decisions ran, so a run resumed from it
     # reports the rate of the whole run, not of the part after the resume (nothing, when
     # the checkpoint was complete: a rate of 0 before).
@@ -330,11 +330,18 @@ def test_a_resumed_runs_rate_covers_every_part(tmp_path):
     meta, leaves, steps = js.checkpoint.read(ck)
     assert meta["run_seconds"] > 0
     assert first.steps_per_second == 2 * 200 / meta["run_seconds"]
+    # The calls' whole time and compiling too: the first call's, then each resume's added.
+    assert first.wall_time >= meta["wall_seconds"] > meta["compile_seconds"] > 0
+    assert first.compile_time == meta["compile_seconds"]
     again = js.run(cfg, 2, progress=False, checkpoint=ck, resume=True, keep_checkpoint=True)
     assert again.steps_per_second == first.steps_per_second
+    assert again.compile_time > meta["compile_seconds"]  # its own initialisation added
+    assert again.wall_time > meta["wall_seconds"] + (again.compile_time
+                                                    - meta["compile_seconds"])
     # A checkpoint that records no time (an earlier version's): no rate, not 0.
-    js.checkpoint.save(ck, leaves, steps, {k: v for k, v in meta.items()
-                                           if k != "run_seconds"})
+    js.checkpoint.save(ck, leaves, steps, {k: v for k, v in meta.items() if k not in (
+        "run_seconds", "wall_seconds", "compile_seconds")})
     unknown = js.run(cfg, 2, progress=False, checkpoint=ck, resume=True)
     assert np.isnan(unknown.steps_per_second)
+    assert unknown.wall_time < meta["wall_seconds"]  # this call's alone
     assert np.array_equal(unknown.episode_returns, first.episode_returns, equal_nan=True)
