@@ -383,7 +383,7 @@ def test_results_that_cannot_be_written_anywhere_keep_the_checkpoint(tmp_path, c
     monkeypatch.setattr(tempfile, "tempdir", str(tmp_path / "tmp"))
     os.mkdir(tmp_path / "tmp")
 
-    def full_disk(self, path):
+    def full_disk(self, path, overwrite=False):
         raise OSError(28, "No space left on device")
 
     monkeypatch.setattr(js.Results, "save", full_disk)
@@ -446,10 +446,10 @@ def test_a_sweep_point_saved_elsewhere_fails_the_sweep(tmp_path, capsys, monkeyp
     out = tmp_path / "sweep"
     save = js.Results.save
 
-    def not_there(self, path):
+    def not_there(self, path, overwrite=False):
         if os.path.basename(path) == "backtrack-depth1-regions0.npz":
             raise OSError(28, "No space left on device")
-        save(self, path)
+        save(self, path, overwrite)
 
     monkeypatch.setattr(js.Results, "save", not_there)
     monkeypatch.setattr(tempfile, "tempdir", str(tmp_path))

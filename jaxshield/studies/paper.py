@@ -413,7 +413,7 @@ def run(out: str, s: Settings = DEFAULT, progress: bool = True) -> dict:
 
     def keep(i: int, res: Results) -> None:
         case = names[i]
-        files.write(f"{file_stem(case)}.npz", res.save)
+        files.write(f"{file_stem(case)}.npz", lambda path: res.save(path, overwrite=True))
         done[i], rows[i] = res, episode_rows(case, res)
         if progress:
             print(f"[{case}] {res.wall_time:.0f} s ({res.compile_time:.0f} s compiling)",
