@@ -16,7 +16,7 @@ import pytest
 
 from jaxshield import Config, run
 from jaxshield.bench import processor_name
-from jaxshield.studies import STUDIES, cases, compare_modes, main
+from jaxshield.studies import STUDIES, backtrack_timeline, cases, compare_modes, main
 from jaxshield.studies.backtrack_timeline import backtrack_events, pick_episode, timeline_case
 from jaxshield.studies.tables import column, read_csv, select
 
@@ -251,6 +251,38 @@ def test_a_full_disk_keeps_every_case_in_a_temporary_folder(monkeypatch, tmp_pat
     assert sorted(os.listdir(rescue)) == ["episodes.csv", "seeds.csv"]
     err = capsys.readouterr().err
     assert err.count(f"the cases' files go to {rescue}/ instead") == 1, err
+    assert not os.path.exists(out)
+
+
+def test_a_full_disk_keeps_the_backtrack_timeline_in_a_temporary_folder(monkeypatch, tmp_path,
+                                                                          capsys):
+    """The trace, once made, is kept: its CSV, figure and summary go to a temporary
+    folder when the study's cannot take them, and the study stops naming it."""
+    import tempfile
+
+    monkeypatch.setattr(tempfile, "tempdir", str(tmp_path / "tmp"))
+    os.mkdir(tmp_path / "tmp")
+    out = os.fspath(tmp_path / "timeline")
+    work = cases.unfinished_folder(out)
+    real = backtrack_timeline.write_csv
+
+    def full_where_it_works(path, rows, fields):
+        if path.startswith(work):
+            raise OSError(28, "No space left on device")
+        return real(path, rows, fields)
+
+    monkeypatch.setattr(backtrack_timeline, "write_csv", full_where_it_works)
+    timeline = STUDIES["backtrack_timeline"]
+    with pytest.raises(OSError, match="the cases done are saved in") as stop:
+        timeline.run(out, timeline.quick, progress=False)
+    (rescue,) = os.listdir(tmp_path / "tmp")
+    rescue = os.path.join(tmp_path / "tmp", rescue)
+    assert f"{rescue}/" in str(stop.value)
+    assert sorted(os.listdir(rescue)) == ["backtrack_timeline.png", "summary.md",
+                                          "timeline.csv"]
+    rows = read_csv(os.path.join(rescue, "timeline.csv"))
+    assert any(r["backtrack"] for r in rows)
+    assert "No space left" in capsys.readouterr().err
     assert not os.path.exists(out)
 
 

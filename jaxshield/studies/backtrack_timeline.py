@@ -13,7 +13,6 @@ row per decision of that episode, and the figure and ``summary.md`` are drawn fr
 
 from __future__ import annotations
 
-import os
 import time
 from dataclasses import dataclass
 
@@ -28,6 +27,7 @@ from jaxshield.studies import figures
 from jaxshield.studies.cases import (
     PRESET,
     Case,
+    CaseFiles,
     base_config,
     write_config,
     writes_folder,
@@ -230,15 +230,18 @@ def run(out: str, s: Settings = DEFAULT, progress: bool = True) -> dict:
         print(f"  traced in {time.perf_counter() - t0:.1f} s", flush=True)
     i, a, b = choose(rec, s)
     events = backtrack_events(rec, i, a, b, s.memory)
-    path = os.path.join(out, "timeline.csv")
-    write_csv(path, timeline_rows(rec, seeds[i], i, a, b, events, env), timeline_fields(env))
-    rows = read_csv(path)
+    # A file that cannot be written here (a full disk) goes, with the others after it,
+    # to a temporary folder, and the study then stops naming it: the trace is kept.
+    files = CaseFiles(out)
+    rows = read_csv(files.write("timeline.csv", lambda path: write_csv(
+        path, timeline_rows(rec, seeds[i], i, a, b, events, env), timeline_fields(env))))
     ep = Episode(seed=seeds[i], first=a, last=b, score=float(rec["episode_return"][i, b]),
                  real_steps=int(rec["episode_length"][i, b]), low=np.asarray(unsafe.low[i]),
                  high=np.asarray(unsafe.high[i]), events=events)
-    draw(os.path.join(out, "backtrack_timeline.png"), rows, ep, s, env)
+    files.write("backtrack_timeline.png", lambda path: draw(path, rows, ep, s, env))
     text = summary(rows, ep, s, env)
-    write_atomic(os.path.join(out, "summary.md"), text)
+    files.write("summary.md", lambda path: write_atomic(path, text))
+    files.check()
     return {"rows": rows, "events": events, "seed": ep.seed, "text": text, "out": out}
 
 

@@ -551,19 +551,23 @@ class CaseFiles:
         self.rescue: str | None = None  # the temporary folder, once a write failed
         self.error: OSError | None = None  # why
 
-    def write(self, name: str, write: Callable[[str], object]) -> None:
-        """``write(path)`` of the file ``name``, in the folder or the rescue."""
+    def write(self, name: str, write: Callable[[str], object]) -> str:
+        """``write(path)`` of the file ``name``, in the folder or the rescue; returns the
+        path it wrote."""
         if self.rescue is None:
+            path = os.path.join(self.folder, name)
             try:
-                write(os.path.join(self.folder, name))
-                return
+                write(path)
+                return path
             except OSError as e:
                 self.rescue = tempfile.mkdtemp(prefix="jaxshield-rescued-")
                 self.error = e
                 sys.stderr.write(f"could not write {name} in {self.folder}/ "
                                  f"({e.strerror or e}); the cases' files go to "
                                  f"{self.rescue}/ instead\n")
-        write(os.path.join(self.rescue, name))
+        path = os.path.join(self.rescue, name)
+        write(path)
+        return path
 
     def check(self) -> None:
         """An ``OSError`` if some file went to the rescue folder (naming it)."""
