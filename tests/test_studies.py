@@ -223,29 +223,37 @@ def test_an_interrupted_study_leaves_the_results_before_it_whole(monkeypatch, tm
         read_csv(os.fspath(tmp_path / "first.csv")))
 
 
-def test_a_full_disk_keeps_every_case_in_a_temporary_folder(monkeypatch, tmp_path, capsys):
-    """A case whose rows cannot be written where the study works (a full disk) was lost,
-    and so were the cases running then, while the error said the work was kept there.
-    Its rows, and every later case's, go to a temporary folder, said at once; the study
-    then stops (before its tables) naming that folder, ``--out`` as it was."""
+def _full_where_it_works(monkeypatch, tmp_path, module, name: str) -> tuple[str, str]:
+    """``module.write_csv`` fails (a full disk) in the folder a study of ``--out``
+    ``tmp_path/name`` works in, and the temporary folder is ``tmp_path/tmp``: ``(out,
+    the temporary folder)``."""
     import tempfile
 
     monkeypatch.setattr(tempfile, "tempdir", str(tmp_path / "tmp"))
     os.mkdir(tmp_path / "tmp")
-    out = os.fspath(tmp_path / "modes")
+    out = os.fspath(tmp_path / name)
     work = cases.unfinished_folder(out)
-    real = cases.write_csv
+    real = module.write_csv
 
     def full_where_it_works(path, rows, fields):
         if path.startswith(work):
             raise OSError(28, "No space left on device")
         return real(path, rows, fields)
 
-    monkeypatch.setattr(cases, "write_csv", full_where_it_works)
+    monkeypatch.setattr(module, "write_csv", full_where_it_works)
+    return out, os.fspath(tmp_path / "tmp")
+
+
+def test_a_full_disk_keeps_every_case_in_a_temporary_folder(monkeypatch, tmp_path, capsys):
+    """A case whose rows cannot be written where the study works (a full disk) was lost,
+    and so were the cases running then, while the error said the work was kept there.
+    Its rows, and every later case's, go to a temporary folder, said at once; the study
+    then stops (before its tables) naming that folder, ``--out`` as it was."""
+    out, tmp = _full_where_it_works(monkeypatch, tmp_path, cases, "modes")
     with pytest.raises(OSError, match="the cases done are saved in") as stop:
         compare_modes.run(out, TWO_MODES, progress=False)
-    (rescue,) = os.listdir(tmp_path / "tmp")
-    rescue = os.path.join(tmp_path / "tmp", rescue)
+    (rescue,) = os.listdir(tmp)
+    rescue = os.path.join(tmp, rescue)
     assert f"{rescue}/" in str(stop.value)
     assert [r["mode"] for r in read_csv(os.path.join(rescue, "seeds.csv"))] == ["none", "mask"]
     assert sorted(os.listdir(rescue)) == ["episodes.csv", "seeds.csv"]
@@ -258,25 +266,12 @@ def test_a_full_disk_keeps_the_backtrack_timeline_in_a_temporary_folder(monkeypa
                                                                           capsys):
     """The trace, once made, is kept: its CSV, figure and summary go to a temporary
     folder when the study's cannot take them, and the study stops naming it."""
-    import tempfile
-
-    monkeypatch.setattr(tempfile, "tempdir", str(tmp_path / "tmp"))
-    os.mkdir(tmp_path / "tmp")
-    out = os.fspath(tmp_path / "timeline")
-    work = cases.unfinished_folder(out)
-    real = backtrack_timeline.write_csv
-
-    def full_where_it_works(path, rows, fields):
-        if path.startswith(work):
-            raise OSError(28, "No space left on device")
-        return real(path, rows, fields)
-
-    monkeypatch.setattr(backtrack_timeline, "write_csv", full_where_it_works)
+    out, tmp = _full_where_it_works(monkeypatch, tmp_path, backtrack_timeline, "timeline")
     timeline = STUDIES["backtrack_timeline"]
     with pytest.raises(OSError, match="the cases done are saved in") as stop:
         timeline.run(out, timeline.quick, progress=False)
-    (rescue,) = os.listdir(tmp_path / "tmp")
-    rescue = os.path.join(tmp_path / "tmp", rescue)
+    (rescue,) = os.listdir(tmp)
+    rescue = os.path.join(tmp, rescue)
     assert f"{rescue}/" in str(stop.value)
     assert sorted(os.listdir(rescue)) == ["backtrack_timeline.png", "summary.md",
                                           "timeline.csv"]
