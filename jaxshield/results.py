@@ -140,9 +140,12 @@ class Results:
 
         Raises:
           ValueError: ``path`` is not a path, names no file (empty, a folder's name
-            ending in a separator) or is an existing folder, in one line.
+            ending in a separator) or is an existing folder, or ``overwrite`` is not a
+            bool, in one line.
           FileExistsError: a file is at ``path`` and ``overwrite`` is ``False``.
         """
+        if not isinstance(overwrite, bool | np.bool_):
+            raise ValueError(f"overwrite={overwrite!r} is invalid: must be True or False")
         try:
             path = os.fspath(path)
         except TypeError:
