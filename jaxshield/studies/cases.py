@@ -541,7 +541,8 @@ class CaseFiles:
 
     >>> import tempfile
     >>> files = CaseFiles(tempfile.mkdtemp())
-    >>> files.write("a.txt", lambda path: open(path, "w").write("a"))
+    >>> os.path.basename(files.write("a.txt", lambda path: open(path, "w").write("a")))
+    'a.txt'
     >>> files.rescue is None
     True
     """
