@@ -298,7 +298,7 @@ def cmd_train(args) -> int:
     out = check_output_file(_per_process(args.out, process), args.force)
     # No other run writes --out meanwhile, under any name (a link's lock is its target's),
     # nor its checkpoint (another run's --out may be named so).
-    ckpt = out + ".ckpt"
+    ckpt = args.checkpoints = out + ".ckpt"  # (args.checkpoints: what Ctrl-C kept)
     with sole(out, os.path.realpath(out) + ".lock"), sole(ckpt, os.path.realpath(ckpt) +
                                                           ".lock"):
         drop_leftovers(out)
@@ -415,7 +415,7 @@ def cmd_sweep(args) -> int:
     if not seeds:  # they fill other processes' devices: no folder, no file
         print(_summary_line(_per_process(args.out, process, folder=True), None))
         return 0
-    out = writable_folder(_per_process(args.out, process, folder=True))
+    out = args.checkpoints = writable_folder(_per_process(args.out, process, folder=True))
     with sole(out, os.path.join(out, ".sweep.lock")):  # no other sweep writes it meanwhile
         return _sweep_into(out, args, configs, costs, devices, seeds)
 
@@ -600,6 +600,19 @@ def _kept(command: str | None, args) -> str:
     return f" (the sections done are in {kept}{again})"
 
 
+def _checkpointed(where: str | None) -> str:
+    """What an interrupted ``train`` or ``sweep`` kept, in words: ``where`` is the
+    run's checkpoint, or the sweep's folder (its points' checkpoints and results), None
+    before the run knew it."""
+    if where is not None and os.path.isdir(where):
+        kept = any(f.endswith(".npz") for f in os.listdir(where))
+    else:
+        kept = where is not None and os.path.exists(where)
+    if not kept:
+        return " (before any chunk was done: nothing was kept)"
+    return " (completed chunks are checkpointed: run it again with --resume)"
+
+
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     command, args = (argv[0] if argv else None), None
@@ -619,7 +632,7 @@ def main(argv: list[str] | None = None) -> int:
         sys.stderr.write(f"jaxshield: error: {e.strerror or e}{where}{_kept(command, args)}\n")
         return 1
     except KeyboardInterrupt:
-        again = (" (completed chunks are checkpointed: run it again with --resume)"
+        again = (_checkpointed(getattr(args, "checkpoints", None))
                  if command in ("train", "sweep") else _kept(command, args))
         sys.stderr.write(f"jaxshield: interrupted{again}\n")
         return INTERRUPTED

@@ -482,6 +482,30 @@ def test_a_sweep_point_is_saved_before_its_line_is_printed(tmp_path, monkeypatch
     assert js.load(out / "none-depth0-regions0.npz").num_seeds == 1
 
 
+@pytest.mark.parametrize("command", ["train", "sweep"])
+def test_ctrl_c_says_whether_a_checkpoint_was_kept(tmp_path, capsys, monkeypatch, command):
+    """Ctrl-C before a run's first chunk is done says that nothing was kept (no
+    checkpoint to resume from); once a checkpoint is written, that ``--resume`` goes on."""
+    import jaxshield.results
+    from jaxshield.interrupts import INTERRUPTED
+
+    def stopped(*args, checkpoint, write, **kw):
+        if write:
+            open(checkpoint, "wb").close()
+        raise KeyboardInterrupt
+
+    for write in (False, True):
+        monkeypatch.setattr(jaxshield.results, "run",
+                            lambda *a, write=write, **k: stopped(*a, write=write, **k))
+        out = tmp_path / f"{command}-{write}" / ("run.npz" if command == "train" else "")
+        argv = [command, "--preset", "batched", "--depth", "1", "--seeds", "1", "--steps",
+                "40", "--quiet", "--out", str(out)]
+        assert main(argv) == INTERRUPTED
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and err[0].startswith("jaxshield: interrupted"), err
+        assert ("--resume" in err[0]) == write and ("nothing was kept" in err[0]) != write
+
+
 def test_train_does_not_replace_another_runs_results(tmp_path, capsys):
     """``--out`` holding the results of another run (another configuration, other seeds)
     or a checkpoint is refused before anything runs, unless ``--force``; the same run's
