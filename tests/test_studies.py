@@ -184,6 +184,27 @@ def test_a_failure_or_an_interrupt_during_a_study_ends_in_one_line(capsys, monke
         assert os.listdir(new.parent) == []
 
 
+def test_a_fault_after_the_cases_ran_says_where_they_are(capsys, monkeypatch, tmp_path):
+    """A bug in a study (an exception neither a usage error nor the machine's) after its
+    cases were written: its traceback, then the one line that says where they are."""
+    def faulty(out, s, force):
+        work = cases.unfinished_folder(out)
+        os.makedirs(work)
+        for name in (cases.UNFINISHED_MARK, "config.json", "seeds.csv"):
+            open(os.path.join(work, name), "w").close()
+        raise RuntimeError("the figure failed")
+
+    monkeypatch.setitem(STUDIES, "compare_modes", dataclasses.replace(
+        STUDIES["compare_modes"], run=faulty))
+    out = tmp_path / "modes"
+    assert main("compare_modes", ["--quick", "--out", os.fspath(out)]) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert "Traceback" in err[0], err
+    work = cases.unfinished_folder(os.fspath(out))
+    assert err[-1] == (f"compare_modes: error: RuntimeError: the figure failed; what was "
+                       f"done is in {work}/, {out}/ is as it was"), err
+
+
 TWO_MODES = compare_modes.Settings(seeds=1, steps=200, modes=("none", "mask"))
 
 

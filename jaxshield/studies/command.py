@@ -31,6 +31,7 @@ import dataclasses
 import os
 import sys
 import time
+import traceback
 from typing import TYPE_CHECKING
 
 from jaxshield.args import (
@@ -97,7 +98,8 @@ def main(study: Study, argv: list[str] | None = None, prog: str | None = None) -
     """Run ``study`` as its command line says; print its summary. Exit status 0; 2 for a
     usage error (one line, before any run); 1 for an error during the runs and
     :data:`~jaxshield.interrupts.INTERRUPTED` for Ctrl-C (one line: the output folder is as
-    it was, what was done beside it)."""
+    it was, what was done beside it). A fault of the program itself (any other
+    exception: a bug) prints its traceback, then that line."""
     prog = prog or study.name
     try:
         args = parser(study, prog).parse_args(argv)
@@ -131,6 +133,10 @@ def main(study: Study, argv: list[str] | None = None, prog: str | None = None) -
         return INTERRUPTED
     except (OSError, ValueError) as e:  # one line; the files written so far stay
         sys.stderr.write(f"{prog}: error: {e}; {kept(out)}\n")
+        return 1
+    except Exception as e:  # a fault of the program: its traceback, then where the work is
+        traceback.print_exc()
+        sys.stderr.write(f"{prog}: error: {type(e).__name__}: {e}; {kept(out)}\n")
         return 1
     print(result["text"])
     print(f"wrote {result.get('out', out)}/ in {time.perf_counter() - start:.0f} s")
