@@ -380,13 +380,15 @@ def _sweep_row(name: str, cfg: Config, res) -> dict:
             "halted": int(res.halted.sum()), "decisions_per_second": res.steps_per_second}
 
 
-def _earlier_points(out: str, configs: dict, args, seeds) -> list[dict]:
+def _earlier_points(out: str, configs: dict, args, seeds) -> tuple[list[dict], list[str]]:
     """The table rows of points in ``out`` outside this sweep's grid that an earlier
     sweep with the same settings and seeds stored (another depth, shield or region
-    count), in name order: a sweep that adds depths to a folder extends its table."""
+    count), in name order: a sweep that adds depths to a folder extends its table. And
+    the names of the points there that it leaves out (other settings or seeds: a table
+    of one sweep's settings), for the sweep to say."""
     from jaxshield.results import load
 
-    rows = []
+    rows, other = [], []
     for file in sorted(os.listdir(out)):
         name = file[:-len(".npz")]
         if not file.endswith(".npz") or file.endswith(".ckpt.npz") or name in configs:
@@ -397,10 +399,13 @@ def _earlier_points(out: str, configs: dict, args, seeds) -> list[dict]:
             cfg = _config(args, there["shield"], there["depth"], there["invalid_regions"])
         except (UnreadableFile, UsageError, KeyError, TypeError, OSError):
             continue
-        if sweep_name(cfg.shield, cfg.depth, cfg.invalid_regions) == name and \
-                stored_difference(res, cfg, seeds) is None:
+        if sweep_name(cfg.shield, cfg.depth, cfg.invalid_regions) != name:
+            continue  # not a sweep point's results
+        if stored_difference(res, cfg, seeds) is None:
             rows.append(_sweep_row(name, cfg, res))
-    return rows
+        else:
+            other.append(name)
+    return rows, other
 
 
 def cmd_sweep(args) -> int:
@@ -474,9 +479,12 @@ def _sweep_into(out: str, args, configs: dict, costs: dict, devices, seeds) -> i
                 elsewhere.append(name)  # not in the folder: not in its table
                 continue
         rows.append(_sweep_row(name, cfg, res))
-    rows += _earlier_points(out, configs, args, seeds)
-    write_atomic(table, csv_text(rows, SWEEP_FIELDS))
+    earlier, other = _earlier_points(out, configs, args, seeds)
+    write_atomic(table, csv_text(rows + earlier, SWEEP_FIELDS))
     print(f"wrote {table}")
+    if other:
+        print(f"(it leaves out {len(other)} point{'s' * (len(other) > 1)} in {out} stored "
+              f"with other settings or seeds: {', '.join(other)})")
     if elsewhere:
         sys.stderr.write(f"jaxshield: the results of {', '.join(elsewhere)} could not be "
                          f"written in {out!r} (saved where said above); they are not in its "

@@ -548,7 +548,7 @@ def test_train_does_not_replace_another_runs_results(tmp_path, capsys):
 def test_a_sweep_adding_depths_extends_the_folders_table(tmp_path, capsys):
     """A second sweep into a folder with other depths lists the earlier points too (same
     settings and seeds, their results kept); a sweep with other settings lists only its
-    own points, and the earlier ones stay on disk."""
+    own points, says which it leaves out, and the earlier ones stay on disk."""
     import csv
 
     out = tmp_path / "sw"
@@ -563,8 +563,13 @@ def test_a_sweep_adding_depths_extends_the_folders_table(tmp_path, capsys):
     assert main([*base, "--depth", "2,3", "--steps", "40"]) == 0
     assert names() == ["backtrack-depth2-regions1", "backtrack-depth3-regions1",
                        "backtrack-depth1-regions1"]
+    assert "leaves out" not in capsys.readouterr().out
     assert main([*base, "--depth", "4", "--steps", "60"]) == 0  # other --steps
     assert names() == ["backtrack-depth4-regions1"]
+    said = capsys.readouterr().out  # the points it leaves out of the table, said
+    assert (f"(it leaves out 3 points in {out} stored with other settings or seeds: "
+            "backtrack-depth1-regions1, backtrack-depth2-regions1, "
+            "backtrack-depth3-regions1)") in said, said
     assert {p.name for p in out.glob("*.npz")} == {
         f"backtrack-depth{d}-regions1.npz" for d in (1, 2, 3, 4)}
 
