@@ -837,12 +837,12 @@ def test_a_users_folder_where_a_study_works_is_refused_and_kept(tmp_path):
     assert (out / "a.md").read_text() == "newer a" and not work.exists()
 
 
-def test_an_unfinished_run_of_other_settings_is_kept_unless_forced(tmp_path):
+def test_an_unfinished_run_of_other_settings_is_kept_unless_forced(tmp_path, capsys):
     """What an interrupted run left in ``.<name>.unfinished`` (its config and the cases
     it finished) is deleted by the next run into the same ``--out`` only if that run has
-    the same settings (it computes them again, the same bits) or ``force``: a run of
-    other settings, or of another study, is refused before anything runs, and the
-    folder kept."""
+    the same settings (it computes them again, the same bits) or ``force``, which say
+    so: a run of other settings, or of another study, is refused before anything runs,
+    and the folder kept."""
     import dataclasses
 
     from jaxshield.studies import cases, sweep_depth
@@ -877,9 +877,13 @@ def test_an_unfinished_run_of_other_settings_is_kept_unless_forced(tmp_path):
         _moving_study({"a.md": "new a"})(str(out))
     assert (work / "seeds.csv").read_text() == "a finished case"
 
-    leave(cm.QUICK)  # the same settings: the next run takes the folder
+    leave(cm.QUICK)  # the same settings: the next run takes the folder, and says so
+    capsys.readouterr()
     _moving_study({"a.md": "new a"})(str(out))
     assert (out / "a.md").read_text() == "new a" and not work.exists()
+    assert capsys.readouterr().err == (f"compare_modes: deleting {work}/, what an "
+                                       "unfinished run left (seeds.csv): its cases are "
+                                       "computed again\n")
     leave(other)
     cases.writes_folder("compare_modes", cm.DEFAULT)(  # forced: taken
         lambda w, s, p: {"text": ""})(str(out), cm.QUICK, progress=False, force=True)

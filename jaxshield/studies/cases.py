@@ -343,7 +343,7 @@ def writes_folder(name: str, default: object):
     file goes refused before the first, :func:`check_moves`). A run that fails or is
     interrupted leaves ``out`` as it was (the record of the run before stays whole) and
     what it had done in the unfinished folder, which the next run of the same settings
-    replaces (a folder there that holds files and not the study's mark,
+    replaces, saying so on stderr (a folder there that holds files and not the study's mark,
     :data:`UNFINISHED_MARK`, is a user's, and one of another study or of other settings
     holds cases no run would compute again: refused unless ``force``,
     :func:`check_unfinished_folder`). While it
@@ -361,6 +361,11 @@ def writes_folder(name: str, default: object):
                 check_unfinished_folder(out, name, s, force)  # (again: it may have
                 # changed meanwhile)
                 if os.path.isdir(work):
+                    left = sorted(set(os.listdir(work)) - {UNFINISHED_MARK, "config.json"})
+                    if left:  # said: the cases an unfinished run finished, not kept
+                        sys.stderr.write(f"{name}: deleting {work}/, what an unfinished "
+                                         f"run left ({', '.join(left)}): its cases are "
+                                         "computed again\n")
                     shutil.rmtree(work)
                 os.makedirs(work)
                 mark = os.path.join(work, UNFINISHED_MARK)
