@@ -263,6 +263,10 @@ def _int(cfg, name, lo=None, hi=None, allowed=None):
         _fail(name, v, allowed or f"must be <= {INT32_MAX} (an int32)")
 
 
+# The largest float32: a real field beyond it would be infinite in the run.
+FLOAT32_MAX = 3.4028234663852886e38
+
+
 def _real(cfg, name, lo=-math.inf, hi=math.inf, allow_inf=False):
     v = getattr(cfg, name)
     if isinstance(v, bool) or not isinstance(v, (int, float)):
@@ -273,6 +277,8 @@ def _real(cfg, name, lo=-math.inf, hi=math.inf, allow_inf=False):
         _fail(name, v, "must be finite")
     if math.isnan(x) or (math.isinf(x) and not allow_inf):
         _fail(name, v, "must be finite")
+    if math.isfinite(x) and abs(x) > FLOAT32_MAX:  # the run computes in float32
+        _fail(name, v, f"must be finite in float32 (at most {FLOAT32_MAX:.7g} in size)")
     if not lo <= x <= hi:
         _fail(name, v, f"must be in [{lo}, {hi}]")
 

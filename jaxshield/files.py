@@ -292,6 +292,8 @@ def read_npz(path: str | os.PathLike, what: str, arrays: bool = True) -> tuple[d
 
     if os.path.isdir(path):
         raise unreadable("it is a folder")
+    if not os.path.isfile(path):  # a pipe would wait for a writer, forever
+        raise unreadable("it is not a regular file")
     try:
         with open(path, "rb") as f:
             head = f.read(4)

@@ -156,6 +156,8 @@ TABLE: list[Bad] = [
         files={"folder": "folder"}),
     cli("output is a user's text file", ["train", "--out", "{tmp}/notes.txt"],
         "not a results file", files={"notes.txt": "notes"}),
+    cli("output is a named pipe", ["train", "--out", "{tmp}/p.npz"], "not a results file",
+        files={"p.npz": "fifo"}),
     cli("output is empty", ["train", "--out", ""], "empty"),
     cli("output ends in a slash", ["train", "--out", "{tmp}/new/"], "--out '"),
     cli("output ends in ..", ["train", "--out", "{tmp}/new/.."], "is a folder"),
@@ -313,6 +315,8 @@ TABLE: list[Bad] = [
         "Config.max_grad_norm=0.0"),
     api("a learning rate beyond any float", lambda tmp: js.Config(lr=10**400), ValueError,
         "finite"),
+    api("a failure reward beyond float32", lambda tmp: js.Config(fail_reward=1e39),
+        ValueError, "Config.fail_reward=1e+39 is invalid: must be finite in float32"),
     api("gradient steps as text", lambda tmp: js.Config(preset="paper", gradient_steps="3"),
         ValueError, "Config.gradient_steps='3'"),
     api("a history beyond int32", lambda tmp: js.Config(memory=3_000_000_000), ValueError,
@@ -406,6 +410,8 @@ TABLE: list[Bad] = [
         "not an .npz", files={"notes.txt": "notes"}),
     api("load: a folder", lambda tmp: js.load(tmp / "folder"), ValueError, "is a folder",
         files={"folder": "folder"}),
+    api("load: a named pipe", lambda tmp: js.load(tmp / "p.npz"), ValueError,
+        "not a regular file", files={"p.npz": "fifo"}),
     api("load: no file", lambda tmp: js.load(tmp / "missing.npz"), FileNotFoundError,
         "does not exist"),
     api("load: not a path", lambda tmp: js.load(None), TypeError, "give a file path"),
@@ -566,6 +572,8 @@ def place(entry: Bad, tmp: Path, sources: dict[str, Path]) -> None:
         dest.parent.mkdir(parents=True, exist_ok=True)
         if kind == "folder":
             dest.mkdir()
+        elif kind == "fifo":  # a named pipe: opened, it would wait for a writer
+            os.mkfifo(dest)
         elif kind == "dangling-link":
             dest.symlink_to(tmp / "nowhere")
         else:
