@@ -310,14 +310,20 @@ def gather_processes(address: str, others: int, timeout: float,
             came += 1
 
 
+# The longest wait a timeout may ask for: JAX's distributed client takes whole seconds
+# as an int32.
+MAX_SECONDS = 2**31 - 1
+
+
 def positive_seconds(text: str) -> float:
-    """A number of seconds ``> 0``."""
+    """A number of seconds ``> 0``, at most :data:`MAX_SECONDS`."""
     try:
         v = float(text)
     except ValueError:
         v = float("nan")
-    if not v > 0 or v == float("inf"):
-        raise argparse.ArgumentTypeError(f"expected a number of seconds > 0, got {text!r}")
+    if not 0 < v <= MAX_SECONDS:
+        raise argparse.ArgumentTypeError(f"expected a number of seconds > 0 and at most "
+                                         f"{MAX_SECONDS}, got {text!r}")
     return v
 
 

@@ -52,6 +52,11 @@ def is_one_key(key) -> bool:
 
 
 def short(value, limit: int = 60) -> str:
-    """``repr(value)`` cut to ``limit`` characters, for an error message."""
-    text = repr(value)
+    """``repr(value)`` on one line (an array's rows joined), cut to ``limit`` characters,
+    for an error message.
+
+    >>> short(np.zeros((2, 2)))
+    'array([[0., 0.], [0., 0.]])'
+    """
+    text = " ".join(repr(value).split())
     return text if len(text) <= limit else text[: limit - 3] + "..."

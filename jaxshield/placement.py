@@ -53,6 +53,7 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from jaxshield.catalog import MAX_SEEDS
 from jaxshield.checkpoint import host_array, like_leaf
+from jaxshield.checks import short
 
 
 def seed_mesh(devices: Sequence[jax.Device] | None = None) -> Mesh:
@@ -283,10 +284,20 @@ def resolve_seeds(seeds: int | Sequence[int]) -> np.ndarray:
         arr = np.asarray(list(seeds))
     except TypeError:  # not iterable: a float, a bool, None
         arr = np.asarray([], float)
+    said = f"seeds={short(seeds)} is invalid"
     if arr.ndim != 1 or arr.size == 0 or not np.issubdtype(arr.dtype, np.integer):
-        raise ValueError(f"seeds={seeds!r} is invalid: give a count or a list of ints")
-    if (arr < 0).any() or (arr >= 2**32).any() or len(set(arr.tolist())) != arr.size:
-        raise ValueError(
-            f"seeds={seeds!r} is invalid: seeds must be distinct and in [0, 2**32)"
-        )
+        raise ValueError(f"{said}: give a count or a list of ints")
+    if arr.size > MAX_SEEDS:
+        raise ValueError(f"{said}: at most {MAX_SEEDS:,} seeds in a run ({arr.size:,} "
+                         "given); sweep more as several runs of seed lists")
+    outside = arr[(arr < 0) | (arr >= 2**32)]
+    if outside.size:
+        raise ValueError(f"{said}: seeds must be distinct and in [0, 2**32) (seed "
+                         f"{outside[0]} is not)")
+    values, counts = np.unique(arr, return_counts=True)
+    if (counts > 1).any():
+        twice, others = values[counts > 1], int((counts > 1).sum()) - 1
+        more = f", and {others} other seed{'s' * (others > 1)} too" if others else ""
+        raise ValueError(f"{said}: seeds must be distinct and in [0, 2**32) (seed "
+                         f"{twice[0]} is given {counts[counts > 1][0]} times{more})")
     return arr

@@ -31,7 +31,7 @@ import numpy as np
 from jaxshield import checkpoint as ckpt
 from jaxshield import metrics as M
 from jaxshield import placement, rounding
-from jaxshield.checks import static_int
+from jaxshield.checks import short, static_int
 from jaxshield.config import Config, NotAConfig
 from jaxshield.envs import SolveRules, spec
 from jaxshield.files import UnreadableFile, read_npz, write_atomic
@@ -441,6 +441,9 @@ def run(
                        ("restart", restart)):
         if not isinstance(flag, bool | np.bool_):
             raise ValueError(f"{name}={flag!r} is invalid: must be True or False")
+    if label is not None and not isinstance(label, str):
+        raise ValueError(f"label={short(label)} is invalid: the progress bar's label is a "
+                         "string or None")
     seed_arr = resolve_seeds(seeds)
     total = cfg.total_steps
     if checkpoint is not None and not isinstance(checkpoint, str | os.PathLike):

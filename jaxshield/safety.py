@@ -177,7 +177,8 @@ class Boxes:
 
     @classmethod
     def empty(cls, obs_dim: int) -> Boxes:
-        """The empty set: no box at all (``K = 0``)."""
+        """The empty set: no box at all (``K = 0``) in ``obs_dim >= 1`` dimensions."""
+        obs_dim = static_int("Boxes.empty: obs_dim", obs_dim, 1)
         return cls(low=jnp.zeros((0, obs_dim)), high=jnp.zeros((0, obs_dim)))
 
 
@@ -350,7 +351,7 @@ def is_unsafe(unsafe: UnsafeSet | None, obs: jax.Array) -> jax.Array:
     """
     if unsafe is None:
         return jnp.zeros((), bool)
-    return unsafe.contains(obs)
+    return unsafe.contains(jnp.asarray(obs))
 
 
 def random_boxes(
@@ -403,7 +404,25 @@ def random_boxes(
     arrays = dict(zip(names, (_vector(v, n) for n, v in zip(names, given, strict=True)),
                       strict=True))
     _check_ranges(arrays)
+    _check_boxes_fit(int(k), arrays["obs_low"].shape[0])
     return _draw_boxes(key, int(k), *arrays.values())
+
+
+# The ``[k, obs_dim]`` arrays :func:`_draw_boxes` holds at once, at most (bounds, widths,
+# draws and their selects), each of 4-byte elements.
+_DRAW_ARRAYS = 12
+
+
+def _check_boxes_fit(k: int, obs_dim: int) -> None:
+    """Refuse ``k`` boxes whose drawing would not fit in memory (a failed allocation
+    ends the process), as the look-ahead's trees are refused."""
+    from jaxshield.lookahead import gibibytes, memory_limit  # (it imports this module)
+
+    need, limit = k * obs_dim * 4 * _DRAW_ARRAYS, memory_limit()
+    if need > limit:
+        raise ValueError(f"random_boxes: k={k} is invalid: drawing {k} boxes of {obs_dim} "
+                         f"dimensions needs {gibibytes(need)}, more than the "
+                         f"{limit / 2**30:.1f} GiB available")
 
 
 def _check_key(key) -> None:

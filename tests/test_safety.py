@@ -158,6 +158,8 @@ def test_nonfinite():
     assert _contains(nf, [0.0, -np.inf])
     rows = jnp.array([[0.0, 1.0, 2.0], [np.nan, 0.0, 0.0], [0.0, 0.0, np.inf], [3.0, 1e38, -2.0]])
     assert jax.vmap(nf.contains)(rows).tolist() == [False, True, True, False]
+    # is_unsafe takes an observation as a list too, as Boxes do
+    assert bool(is_unsafe(nf, [0.0, np.nan])) and not bool(is_unsafe(nf, [0.0, 1.0]))
 
 
 def test_predicate():
