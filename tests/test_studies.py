@@ -211,8 +211,9 @@ TWO_MODES = compare_modes.Settings(seeds=1, steps=200, modes=("none", "mask"))
 def test_an_interrupted_study_leaves_the_results_before_it_whole(monkeypatch, tmp_path):
     """A study writes into a folder beside ``--out`` and moves its files in only when all
     are written: interrupted after its first case, ``--out`` keeps the earlier run's
-    files byte for byte, and the first case's rows wait beside it; the next run that
-    finishes replaces both."""
+    files byte for byte, and the first case's rows wait beside it; the next run goes on
+    from that case (it runs only the second) and, once it finishes, replaces both, with
+    the rows of a run never interrupted."""
     out = os.fspath(tmp_path / "modes")
     compare_modes.run(out, TWO_MODES, progress=False)
     before = {n: (tmp_path / "modes" / n).read_bytes() for n in os.listdir(out)}
@@ -233,15 +234,36 @@ def test_an_interrupted_study_leaves_the_results_before_it_whole(monkeypatch, tm
         compare_modes.run(out, TWO_MODES, progress=False)
     assert {n: (tmp_path / "modes" / n).read_bytes() for n in os.listdir(out)} == before
     waiting = cases.unfinished_folder(out)
-    assert [r["mode"] for r in read_csv(os.path.join(waiting, "seeds.csv"))] == ["none"]
-    monkeypatch.setattr(cases, "run", real)
+    kept = read_csv(os.path.join(waiting, "seeds.csv"))
+    assert [r["mode"] for r in kept] == ["none"]
+    calls.clear()
+    monkeypatch.setattr(cases, "run", lambda *a, **k: calls.append(a[0]) or real(*a, **k))
     again = compare_modes.run(out, TWO_MODES, progress=False)
     assert again["out"] == out and not os.path.exists(waiting)
+    assert [cfg.shield for cfg in calls] == ["mask"]  # the first case: kept, not run
+    assert read_csv(os.path.join(out, "seeds.csv"))[0] == kept[0]  # its own times too
+    assert not os.path.exists(os.path.join(out, cases.FINISHED))
     timings = ("us_per_decision", "wall_time_s", "compile_time_s")
     untimed = lambda rows: [{k: v for k, v in r.items() if k not in timings}  # noqa: E731
                             for r in rows]
     assert untimed(read_csv(os.path.join(out, "seeds.csv"))) == untimed(
         read_csv(os.fspath(tmp_path / "first.csv")))
+
+
+def test_a_stored_case_is_kept_only_for_its_own_configuration_and_seeds(tmp_path):
+    """What :func:`cases.keep_each` stored of a finished case goes on only into the same
+    case: another configuration or other seeds at that place, or an unreadable file,
+    is run again."""
+    cfg = cases.base_config(40, shield="none", invalid_regions=0)
+    res = run(cfg, [0], progress=False)
+    cases._store_finished(os.fspath(tmp_path), 0, res)
+    cases._store_finished(os.fspath(tmp_path), 1, res)
+    (tmp_path / cases.FINISHED / "2.npz").write_bytes(b"not results")
+    named = [("a", cfg), ("b", cfg.replace(total_steps=60)), ("c", cfg)]
+    assert list(cases.finished_cases(os.fspath(tmp_path), named, [0])) == [0]
+    assert cases.finished_cases(os.fspath(tmp_path), named, [1]) == {}
+    kept = cases.finished_cases(os.fspath(tmp_path), named, [0])[0]
+    np.testing.assert_array_equal(kept.episode_returns, res.episode_returns)
 
 
 def _full_where_it_works(monkeypatch, tmp_path, module, name: str) -> tuple[str, str]:

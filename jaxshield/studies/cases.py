@@ -5,7 +5,9 @@ A study is a list of *cases*, ``(labels, Config)`` pairs whose labels (e.g.
 writes ``config.json``, runs every case through :func:`jaxshield.run` on the same seeds
 (so a seed's random regions are the same in every case) and rewrites ``seeds.csv``
 (:func:`seed_rows`) and ``episodes.csv`` (:func:`episode_rows`) as each case ends, so a
-later failure loses nothing already computed. :func:`aggregate` adds up the rows of
+later failure loses nothing already computed, and stores each case's results beside
+them, so that the next run of the same settings goes on from the cases finished
+(:func:`keep_each`). :func:`aggregate` adds up the rows of
 one case, read back from ``seeds.csv``, to the numbers its table row shows.
 
 With several devices (the study command splits the CPU into one device per core),
@@ -271,6 +273,10 @@ def study_output(name: str, out: str, settings: object, default: object,
 # The file a study writes first into its unfinished folder: what holds it is a study's
 # own, which the next run into the same ``--out`` may delete (never moved into ``out``).
 UNFINISHED_MARK = ".written-by-a-study"
+# The folder in the unfinished folder where each finished case's results are stored as
+# it ends (:func:`keep_each`): a run of the same settings goes on from them. Never moved
+# into ``out``.
+FINISHED = ".finished-cases"
 
 
 def check_unfinished_folder(out: str, name: str | None = None, settings: object = None,
@@ -280,7 +286,8 @@ def check_unfinished_folder(out: str, name: str | None = None, settings: object 
     a folder that holds files and not :data:`UNFINISHED_MARK` (a user's), and, for study
     ``name`` unless ``force``, what an interrupted or failed run of another study, or of
     this one with other ``settings``, left there (the cases it finished): the same
-    study's with the same settings is computed again, the same bits. A ``ValueError``
+    study's with the same settings goes on from its finished cases (:func:`keep_each`).
+    A ``ValueError``
     naming it; nothing there, an empty folder or a study's of the same run, None."""
     unfinished = unfinished_folder(out)
     if not os.path.lexists(unfinished):
@@ -342,11 +349,13 @@ def writes_folder(name: str, default: object):
     after the last, :func:`jaxshield.interrupts.deferred`; a folder in ``out`` where a
     file goes refused before the first, :func:`check_moves`). A run that fails or is
     interrupted leaves ``out`` as it was (the record of the run before stays whole) and
-    what it had done in the unfinished folder, which the next run of the same settings
-    replaces, saying so on stderr (a folder there that holds files and not the study's mark,
-    :data:`UNFINISHED_MARK`, is a user's, and one of another study or of other settings
-    holds cases no run would compute again: refused unless ``force``,
-    :func:`check_unfinished_folder`). While it
+    what it had done in the unfinished folder. The next run of the same settings goes
+    on from the cases it finished, stored there in :data:`FINISHED` by a body that runs
+    its cases through :func:`keep_each` with that folder, and replaces its other files;
+    either is said on stderr (:func:`_take_unfinished`). A folder there that holds
+    files and not the study's mark, :data:`UNFINISHED_MARK`, is a user's, and one of
+    another study or of other settings holds cases this run would delete: refused
+    unless ``force`` (:func:`check_unfinished_folder`). While it
     runs it holds a lock beside them (:func:`jaxshield.files.sole_writer`): a second run
     into ``out`` meanwhile is refused (:class:`~jaxshield.files.Busy`, a ``ValueError``)
     before it runs anything. The result's ``"out"`` is ``out``.
@@ -361,23 +370,44 @@ def writes_folder(name: str, default: object):
                 check_unfinished_folder(out, name, s, force)  # (again: it may have
                 # changed meanwhile)
                 if os.path.isdir(work):
-                    left = sorted(set(os.listdir(work)) - {UNFINISHED_MARK, "config.json"})
-                    if left:  # said: the cases an unfinished run finished, not kept
-                        sys.stderr.write(f"{name}: deleting {work}/, what an unfinished "
-                                         f"run left ({', '.join(left)}): its cases are "
-                                         "computed again\n")
-                    shutil.rmtree(work)
-                os.makedirs(work)
+                    _take_unfinished(work, name, s)
+                os.makedirs(work, exist_ok=True)
                 mark = os.path.join(work, UNFINISHED_MARK)
                 write_json(mark, {"out": out})
                 result = body(work, s, progress)
                 os.makedirs(os.path.realpath(out), exist_ok=True)  # (a link: its target)
-                entries = sorted(set(os.listdir(work)) - {UNFINISHED_MARK})
+                entries = sorted(set(os.listdir(work)) - {UNFINISHED_MARK, FINISHED})
                 check_moves(work, out, entries)
                 move_into(work, out, entries)
             return {**result, "out": out}
         return run
     return wrap
+
+
+def _take_unfinished(work: str, name: str, settings: object) -> None:
+    """Make the unfinished folder ``work`` (checked: the study's own) ready for a run of
+    study ``name`` with ``settings``: the finished cases that a run of the same settings
+    stored in :data:`FINISHED` stay, for the run to go on from (:func:`keep_each`);
+    every other file goes, so that only this run's files move into ``--out``. Either
+    way said on stderr when something was there."""
+    record = folder_record(work)
+    same = (record is not None and study_named(record["settings"]) == name
+            and settings_difference(record["settings"], settings) is None)
+    finished = os.path.join(work, FINISHED)
+    kept = sorted(os.listdir(finished)) if same and os.path.isdir(finished) else []
+    left = sorted(set(os.listdir(work)) - {UNFINISHED_MARK, "config.json", FINISHED})
+    for entry in os.listdir(work):
+        if not (kept and entry == FINISHED):
+            path = os.path.join(work, entry)
+            (shutil.rmtree if os.path.isdir(path) and not os.path.islink(path)
+             else os.remove)(path)
+    if kept:
+        count = "1 case" if len(kept) == 1 else f"{len(kept)} cases"
+        sys.stderr.write(f"{name}: going on from what an unfinished run of these settings "
+                         f"left in {work}/: the {count} it finished, kept\n")
+    elif left:
+        sys.stderr.write(f"{name}: deleting {work}/, what an unfinished run left "
+                         f"({', '.join(left)}): its cases are computed again\n")
 
 
 def one_file_system(a: str, b: str) -> bool:
@@ -582,28 +612,74 @@ class CaseFiles:
                           f"{self.folder}/: the cases done are saved in {self.rescue}/")
 
 
+def finished_cases(folder: str, named: Sequence[tuple[str, Config]],
+                   seeds: Sequence[int]) -> dict[int, Results]:
+    """The cases of ``named`` whose results an earlier run stored in ``folder``'s
+    :data:`FINISHED` (:func:`keep_each`), by index: each with exactly its configuration
+    and ``seeds`` (a file that cannot be read, or of another case, is not one)."""
+    from jaxshield.checkpoint import config_difference
+    from jaxshield.results import load
+
+    found = {}
+    for i, (_, cfg) in enumerate(named):
+        try:
+            res = load(os.path.join(folder, FINISHED, f"{i}.npz"))
+        except (OSError, ValueError):  # none, or unreadable: run it
+            continue
+        if (config_difference(res.config, cfg.to_dict()) is None
+                and res.seeds.tolist() == list(seeds)):
+            found[i] = res
+    return found
+
+
+def _store_finished(folder: str, i: int, res: Results) -> None:
+    """Case ``i``'s results in ``folder``'s :data:`FINISHED`, for a run that goes on
+    after this one stops; a file that cannot be written only means the case would be
+    run again (a full disk is said by the study's own files)."""
+    try:
+        os.makedirs(os.path.join(folder, FINISHED), exist_ok=True)
+        res.save(os.path.join(folder, FINISHED, f"{i}.npz"), overwrite=True)
+    except OSError:
+        pass
+
+
 def keep_each(named: Sequence[tuple[str, Config]], seeds: Sequence[int],
-              keep: Callable[[int, Results], None], progress: bool = True) -> None:
+              keep: Callable[[int, Results], None], progress: bool = True,
+              folder: str | None = None) -> None:
     """:func:`run_each`, handing each case to ``keep(index, results)`` (its files
     written) as it ends, a Ctrl-C meanwhile held until ``keep`` returns and then
     handled as one while :func:`run_each` waits: the cases running then are waited for
     and kept too, before it is raised.
 
+    With ``folder`` (the study's unfinished folder), each case's results are stored in
+    its :data:`FINISHED` as the case ends, and the cases an earlier run of the same
+    settings stored there (:func:`finished_cases`) are handed to ``keep`` first, in
+    order, and not run again: a study stopped by Ctrl-C or a failure goes on from them.
+
     A loop over :func:`run_each` that writes each case lost them: an interrupt raised in
     the loop's body never reaches the generator, which closes, and the cases running
     then are dropped.
     """
-    ended = run_each(named, seeds, progress)
+    before = {} if folder is None else finished_cases(folder, named, seeds)
+    for i in sorted(before):
+        if progress:
+            print(f"[{named[i][0]}] finished by the run before: kept", flush=True)
+        with deferred():
+            keep(i, before[i])
+    todo = [i for i in range(len(named)) if i not in before]
+    ended = run_each([named[i] for i in todo], seeds, progress)
     interrupt: KeyboardInterrupt | None = None
     while True:
         try:  # an interrupt goes to where run_each waits for the others
-            i, res = next(ended) if interrupt is None else ended.throw(interrupt)
+            j, res = next(ended) if interrupt is None else ended.throw(interrupt)
         except StopIteration:
             return
         interrupt = None
         try:
             with deferred():  # the case's files all written, or (before it) none
-                keep(i, res)
+                if folder is not None:
+                    _store_finished(folder, todo[j], res)
+                keep(todo[j], res)
         except KeyboardInterrupt as e:
             interrupt = e
 
@@ -637,7 +713,8 @@ def run_cases(out: str, settings: object, cases: list[Case], progress: bool = Tr
         files.write("episodes.csv", lambda path: write_csv(
             path, in_order(per_episode), label_fields + EPISODE_COLUMNS))
 
-    keep_each([(label(labels), cfg) for labels, cfg in cases], seeds, keep, progress)
+    keep_each([(label(labels), cfg) for labels, cfg in cases], seeds, keep, progress,
+              folder=out)
     files.check()
     return read_csv(os.path.join(out, "seeds.csv"))
 

@@ -420,7 +420,7 @@ def run(out: str, s: Settings = DEFAULT, progress: bool = True) -> dict:
                   flush=True)
         files.write("episodes.csv", lambda path: write_episodes_csv(path, in_order(rows)))
 
-    keep_each(list(configs.items()), seeds, keep, progress)
+    keep_each(list(configs.items()), seeds, keep, progress, folder=out)
     files.check()
     record["wall_s"] = time.perf_counter() - start
     write_json(os.path.join(out, "config.json"), record, indent=2)
