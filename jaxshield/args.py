@@ -120,6 +120,24 @@ def int_list(text: str) -> list[int]:
             f"expected comma-separated integers, got {text!r}") from None
 
 
+class OneList(argparse.Action):
+    """The action of an option that takes a comma-separated list: given twice, it is
+    refused (argparse would keep the last list, and drop the values of the first
+    without a word)."""
+
+    def __call__(self, parser, namespace, values, option_string=None):
+        given = getattr(parser, "_lists_given", None)
+        if given is None or given[0] is not namespace:  # a fresh parse
+            given = (namespace, set())
+            parser._lists_given = given
+        if self.dest in given[1]:
+            both = ",".join(map(str, [*getattr(namespace, self.dest), *values]))
+            parser.error(f"argument {option_string}: given twice; give all its values in "
+                         f"one, comma-separated ({option_string} {both})")
+        given[1].add(self.dest)
+        setattr(namespace, self.dest, values)
+
+
 def str_list(choices: Sequence[str]) -> Callable[[str], list[str]]:
     """A parser of comma-separated names, each one of ``choices``."""
     def parse(text: str) -> list[str]:

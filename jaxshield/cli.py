@@ -22,6 +22,7 @@ from collections.abc import Iterator
 import numpy as np
 
 from jaxshield.args import (
+    OneList,
     Parser,
     UsageError,
     cpu_device_count,
@@ -53,6 +54,7 @@ from jaxshield.files import (
     UnreadableFile,
     csv_text,
     drop_leftovers,
+    name_too_long,
     read_npz,
     sole_writer,
     write_atomic,
@@ -79,10 +81,12 @@ def _add_config_args(p: argparse.ArgumentParser, many: bool = False) -> None:
                    help="the environment")
     if many:
         p.add_argument("--shield", type=str_list(SHIELD_MODES), default=["none", "backtrack"],
+                       action=OneList,
                        help=f"comma-separated shield modes ({', '.join(SHIELD_MODES)})")
-        p.add_argument("--depth", type=int_list, default=[DEFAULT.depth],
+        p.add_argument("--depth", type=int_list, default=[DEFAULT.depth], action=OneList,
                        help="comma-separated look-ahead depths")
         p.add_argument("--regions", type=int_list, default=[DEFAULT.invalid_regions],
+                       action=OneList,
                        help="comma-separated numbers of random invalid regions per seed")
     else:
         p.add_argument("--shield", choices=SHIELD_MODES, default=DEFAULT.shield,
@@ -295,7 +299,12 @@ def cmd_train(args) -> int:
     cfg = _config(args, args.shield, args.depth, args.regions)  # checked before joining
     devices, process = start_jax(args)  # (a configuration does not start JAX's backend)
     cost = _cost_line(cfg, args.seeds, devices)  # a tree too large: refused, no folder made
-    out = check_output_file(_per_process(args.out, process), args.force)
+    out = _per_process(args.out, process)
+    why = None if name_too_long(out) else name_too_long(out + ".ckpt")  # (--out's: below)
+    if why is not None:  # refused before --out's folder is made
+        raise UsageError(f"jaxshield: error: the checkpoint path {out + '.ckpt'!r} is "
+                         f"invalid: {why}; choose a shorter --out")
+    out = check_output_file(out, args.force)
     # No other run writes --out meanwhile, under any name (a link's lock is its target's),
     # nor its checkpoint (another run's --out may be named so).
     ckpt = args.checkpoints = out + ".ckpt"  # (args.checkpoints: what Ctrl-C kept)

@@ -118,15 +118,22 @@ TEMPORARY_EXTRA = len("..") + 8 + len(".partial")
 
 def name_too_long(path: str | os.PathLike) -> str | None:
     """Why :func:`write_atomic` cannot write ``path`` for the length of its name (None:
-    it can, or the folder's file system does not say): its temporary file's name,
+    it can, or the folder's file system does not say; a folder not made yet, that of
+    the nearest one above it that is): its temporary file's name,
     :data:`TEMPORARY_EXTRA` bytes longer, must fit the file system's limit.
 
     >>> name_too_long("run.npz") is None
     True
     """
     name = os.fsencode(os.path.basename(os.fspath(path)))
+    folder = folder_of(path)
+    while not os.path.isdir(folder):  # not made yet: the file system it will be on
+        above = os.path.dirname(folder) or os.curdir
+        if above == folder:
+            break
+        folder = above
     try:
-        limit = os.pathconf(folder_of(path), "PC_NAME_MAX")
+        limit = os.pathconf(folder, "PC_NAME_MAX")
     except (OSError, ValueError):
         return None
     most = limit - TEMPORARY_EXTRA

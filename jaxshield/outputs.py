@@ -69,11 +69,11 @@ def check_output_file(path: str, force: bool, flag: str = "--out", ours=written_
     if os.path.exists(path) and not force and not ours(path):
         raise UsageError(f"jaxshield: error: {flag} {path!r} exists and is not {what}; "
                          f"choose another path or pass {force_flag} to replace it")
-    writable_folder(folder_of(path))
-    why = name_too_long(path)
+    why = name_too_long(path)  # before its folder is made: refused, nothing is left
     if why is not None:
         raise UsageError(f"jaxshield: error: {flag} {path!r} is invalid: {why}; choose a "
                          "shorter name")
+    writable_folder(folder_of(path))
     return path
 
 

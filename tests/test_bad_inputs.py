@@ -137,6 +137,11 @@ TABLE: list[Bad] = [
     cli("sweep: empty item in a list", ["sweep", "--depth", "2,,4"], "--depth"),
     cli("sweep: a word in a list", ["sweep", "--depth", "2,x"], "--depth"),
     cli("sweep: empty list", ["sweep", "--depth", ""], "--depth"),
+    cli("sweep: a list given twice", ["sweep", "--depth", "1", "--depth", "2,3"],
+        "argument --depth: given twice; give all its values in one, comma-separated "
+        "(--depth 1,2,3)"),
+    cli("sweep: shields given twice", ["sweep", "--shield", "none", "--shield", "mask"],
+        "(--shield none,mask)"),
     cli("sweep: unknown shield in a list", ["sweep", "--shield", "none,nope"], "nope"),
     cli("sweep: empty shield list", ["sweep", "--shield", ""], "--shield"),
     cli("sweep: empty shield in a list", ["sweep", "--shield", "none,,backtrack"], "--shield"),

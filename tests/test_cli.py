@@ -584,6 +584,19 @@ def test_a_tree_that_cannot_fit_leaves_no_folder_behind(tmp_path, capsys, comman
     assert not (tmp_path / "new").exists()
 
 
+@pytest.mark.parametrize("length, named", [(240, "--out"), (233, "the checkpoint path")])
+def test_a_name_too_long_leaves_no_folder_behind(tmp_path, capsys, length, named):
+    """``--out`` whose name, or its checkpoint's (``.ckpt`` longer), is too long for the
+    file system is refused before its folders are made (the limit read from the nearest
+    folder that exists)."""
+    out = tmp_path / "new" / "deeper" / ("m" * length + ".npz")
+    assert main(["train", "--quiet", "--out", str(out)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith(f"jaxshield: error: {named} ") and \
+        "bytes long" in err[0], err
+    assert not (tmp_path / "new").exists()
+
+
 def test_an_out_path_under_a_quoted_tilde_goes_home(tmp_path, monkeypatch):
     """``--out '~/x.npz'`` (the shell left ``~`` as it is) writes in the home folder, as
     an unquoted one would; no folder named ``~`` appears where the command ran."""
