@@ -196,6 +196,8 @@ class Config:
     def __post_init__(self):
         for f in dataclasses.fields(self):  # NumPy scalars as Python ones (JSON-ready)
             object.__setattr__(self, f.name, _plain(getattr(self, f.name)))
+        if isinstance(self.hidden, list):  # as a tuple: a config is hashable, one value
+            object.__setattr__(self, "hidden", tuple(self.hidden))
         _validate(self)
 
     def hyper(self) -> Hyper:
@@ -284,12 +286,18 @@ def _real(cfg, name, lo=-math.inf, hi=math.inf, allow_inf=False):
 
 
 def _plain(v):
-    """A NumPy scalar as the Python number or bool it holds, in a tuple or list too
-    (``hidden``); anything else as it is."""
+    """A NumPy scalar, or a JAX array of no dimension that is not traced, as the Python
+    number or bool it holds, in a tuple or list too (``hidden``); anything else as it
+    is (a traced value is refused by the checks: a configuration is static)."""
     import numpy as np
 
     if isinstance(v, tuple | list):
         return type(v)(_plain(x) for x in v)
+    if type(v).__module__.startswith("jax") and getattr(v, "shape", None) == ():
+        import jax
+
+        if isinstance(v, jax.Array) and not isinstance(v, jax.core.Tracer):
+            v = np.asarray(v)[()]
     if isinstance(v, np.bool_):
         return bool(v)
     if isinstance(v, np.integer):

@@ -717,6 +717,11 @@ def test_numpy_scalars_are_the_numbers_they_hold():
     # Every other size too: a network's widths, a capacity, a count, a chunk, a depth.
     hidden = js.Config(hidden=(np.int64(64), 32))
     assert hidden == js.Config(hidden=(64, 32)) and all(type(w) is int for w in hidden.hidden)
+    # A list of widths is the tuple (a config is hashable), a JAX scalar the number.
+    listed = js.Config(hidden=[64, 32])
+    assert listed == hidden and listed.hidden == (64, 32) and hash(listed) == hash(hidden)
+    from_jax = js.Config(depth=jnp.int32(3), lr=jnp.float32(0.5), double=jnp.bool_(True))
+    assert from_jax == cfg and type(from_jax.depth) is int and type(from_jax.lr) is float
     assert js.ring.init(jnp.zeros(2), np.int64(8)).capacity == 8
     assert js.ring.distinct_indices(KEY, 5, np.int64(3)).shape == (3,)
     assert js.tree_steps(2, np.int64(3)) == 14
