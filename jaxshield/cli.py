@@ -64,6 +64,7 @@ from jaxshield.outputs import (
     check_checkpoint,
     check_output_file,
     is_record,
+    record_holding,
     save_then_drop,
 )
 from jaxshield.progress import counted
@@ -293,6 +294,14 @@ def sole(what: str, lock: str) -> Iterator[None]:
         yield
 
 
+def _refuse_a_record(out: str) -> None:
+    """A :class:`UsageError` for an ``--out`` in a committed record folder."""
+    record = record_holding(out)
+    if record is not None:
+        raise UsageError(f"jaxshield: error: --out {out!r} is in {record}/, a committed "
+                         "record, which only its own command writes; choose another path")
+
+
 def cmd_train(args) -> int:
     from jaxshield.results import run
 
@@ -300,6 +309,7 @@ def cmd_train(args) -> int:
     devices, process = start_jax(args)  # (a configuration does not start JAX's backend)
     cost = _cost_line(cfg, args.seeds, devices)  # a tree too large: refused, no folder made
     out = _per_process(args.out, process)
+    _refuse_a_record(out)
     why = None if name_too_long(out) else name_too_long(out + ".ckpt")  # (--out's: below)
     if why is not None:  # refused before --out's folder is made
         raise UsageError(f"jaxshield: error: the checkpoint path {out + '.ckpt'!r} is "
@@ -421,6 +431,7 @@ def cmd_sweep(args) -> int:
     if not args.out.strip():  # (a blank one would be a folder named so)
         raise UsageError("jaxshield: error: --out is empty; give a folder path such as "
                          "results/sweep")
+    _refuse_a_record(args.out)
     configs = _sweep_grid(args)  # checked before joining other processes
     devices, process = start_jax(args)  # (a configuration does not start JAX's backend)
     # Every point's tree and replay checked against memory before the folder is made.

@@ -51,6 +51,30 @@ def is_record(path: str, record: str) -> bool:
         return False
 
 
+# The folders of results/ that hold a committed record: each study's and the
+# reliability checks' (tests keep it equal to the studies' names).
+RECORD_FOLDERS = ("backtrack_timeline", "compare_modes", "many_regions", "other_envs",
+                  "paper", "reliability", "sweep_depth")
+
+
+def record_holding(path: str) -> str | None:
+    """The committed record folder (``results/<study>`` of this checkout,
+    :data:`RECORD_FOLDERS`) that ``path`` is in or is, from the working folder or from
+    the checkout (None: none). Only its own command writes a record: a run's results or
+    a sweep there would mix with it.
+
+    >>> record_holding("results/paper/run.npz"), record_holding("results/train.npz")
+    ('results/paper', None)
+    """
+    real = os.path.realpath(path)
+    for name in RECORD_FOLDERS:
+        record = os.path.join("results", name)
+        for folder in {os.path.realpath(record), in_checkout(record)}:
+            if real == folder or real.startswith(folder + os.sep):
+                return record
+    return None
+
+
 def check_output_file(path: str, force: bool, flag: str = "--out", ours=written_by_us,
                       what: str = "a results file of jaxshield",
                       force_flag: str = "--force", example: str = "run.npz") -> str:

@@ -923,3 +923,12 @@ def test_an_out_too_long_for_the_files_beside_it_is_refused_before_any_run(tmp_p
         cases.check_output_folder(str(out), "compare_modes")
     cases.check_output_folder(str(tmp_path / ("m" * 200)), "compare_modes")
     assert not out.exists()
+
+
+def test_the_record_folders_are_the_studies_and_the_reliability_checks():
+    """``train`` and ``sweep`` refuse an ``--out`` in any of them: the list names every
+    study's record (and the reliability checks'), and nothing else."""
+    from jaxshield.outputs import RECORD_FOLDERS, in_checkout
+
+    assert sorted(RECORD_FOLDERS) == sorted([*STUDIES, "reliability"])
+    assert all(os.path.isdir(in_checkout(f"results/{name}")) for name in RECORD_FOLDERS)
