@@ -505,6 +505,11 @@ def leaf_actions(num_actions: int, depth: int) -> jax.Array:
     num_actions, depth = static_int("num_actions", num_actions, 1), static_int("depth", depth, 0)
     if depth == 0:
         return jnp.zeros((1, 0), jnp.int32)
+    need, limit = num_actions**depth * (depth + 2) * 4, memory_limit()  # rows and indices
+    if need > limit:
+        raise ValueError(f"depth={depth} is invalid: the {num_actions}**{depth} leaf paths' "
+                         f"actions need {gibibytes(need)}, more than the "
+                         f"{limit / 2**30:.1f} GiB available")
     idx = jnp.arange(num_actions**depth)
     return jnp.stack([(idx // num_actions**j) % num_actions for j in range(depth)], axis=-1)
 

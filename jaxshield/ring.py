@@ -23,6 +23,7 @@ inlined into an enclosing ``jit``/``scan``/``vmap``.
 from __future__ import annotations
 
 import functools
+import math
 from typing import Any
 
 import chex
@@ -49,10 +50,25 @@ class Ring:
 def init(example: Any, capacity: int) -> Ring:
     """An empty buffer for items shaped like ``example`` (a pytree of arrays)."""
     capacity = static_int("capacity", capacity, 1)
+    _check_fits(example, capacity)
     data = jax.tree.map(
         lambda x: jnp.zeros((capacity, *jnp.shape(x)), jnp.asarray(x).dtype), example
     )
     return Ring(data=data, pos=jnp.zeros((), jnp.int32), size=jnp.zeros((), jnp.int32))
+
+
+def _check_fits(example: Any, capacity: int) -> None:
+    """Refuse, before anything is allocated, a buffer that does not fit in memory (a
+    failed allocation is JAX's ``RESOURCE_EXHAUSTED``, or ends the process)."""
+    from jaxshield.lookahead import gibibytes, memory_limit  # (it imports this module)
+
+    row = sum(math.prod(jnp.shape(x)) * jnp.result_type(x).itemsize
+              for x in jax.tree.leaves(example))
+    limit = memory_limit()
+    if capacity * row > limit:
+        raise ValueError(f"capacity={capacity} is invalid: a buffer of {capacity} items of "
+                         f"{row} bytes needs {gibibytes(capacity * row)}, more than the "
+                         f"{limit / 2**30:.1f} GiB available")
 
 
 @jax.jit

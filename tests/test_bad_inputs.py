@@ -518,6 +518,11 @@ TABLE: list[Bad] = [
         js.invalid_observation(jnp.zeros(4), js.NonFinite(), 4), ValueError, "index=4"),
     api("tree_steps: a negative depth", lambda tmp: js.tree_steps(2, -3), ValueError,
         "depth=-3"),
+    api("ring: more capacity than memory holds",
+        lambda tmp: js.ring.init(jnp.zeros(2), 10**12), ValueError,
+        "capacity=1000000000000 is invalid"),
+    api("leaf actions of a tree beyond memory", lambda tmp: js.leaf_actions(2, 40),
+        ValueError, "depth=40 is invalid"),
     api("ring: a bool capacity", lambda tmp: js.ring.init(jnp.zeros(2), True), ValueError,
         "capacity=True"),
     api("backtrack: a threshold of 0", lambda tmp: js.backtrack(
