@@ -266,6 +266,60 @@ def test_a_stored_case_is_kept_only_for_its_own_configuration_and_seeds(tmp_path
     np.testing.assert_array_equal(kept.episode_returns, res.episode_returns)
 
 
+def test_the_stored_cases_are_the_studys_own_and_said(monkeypatch, tmp_path, capsys):
+    """What a run stores of its finished cases: a user's file put among them is refused
+    (not deleted with them); a rerun says how many it goes on from and which stored
+    files it could not use; a case whose file cannot be stored (a folder in its place)
+    is kept in the study's files all the same, and the run finishes."""
+    out = os.fspath(tmp_path / "modes")
+    work = cases.unfinished_folder(out)
+    finished = os.path.join(work, cases.FINISHED)
+    real, calls = cases.run, []
+
+    def interrupted_second(*args, **kw):
+        calls.append(args[0].shield)
+        if len(calls) == 2:
+            raise KeyboardInterrupt
+        return real(*args, **kw)
+
+    monkeypatch.setattr(cases, "run", interrupted_second)
+    with pytest.raises(KeyboardInterrupt):
+        compare_modes.run(out, TWO_MODES, progress=False)
+    assert os.listdir(finished) == ["0.npz"]
+    with open(os.path.join(finished, "notes.txt"), "w") as f:
+        f.write("mine")
+    with pytest.raises(ValueError, match=r"holds files no study wrote in "
+                                         r"\.finished-cases/"):
+        compare_modes.run(out, TWO_MODES, progress=False)
+    assert open(os.path.join(finished, "notes.txt")).read() == "mine"
+    os.remove(os.path.join(finished, "notes.txt"))
+
+    with open(os.path.join(finished, "1.npz"), "wb") as f:  # cut short: not used
+        f.write(b"PK")
+    calls.clear()
+    monkeypatch.setattr(cases, "run", lambda *a, **k: calls.append(a[0].shield) or real(*a, **k))
+    monkeypatch.setattr(cases, "_store_finished", _storing_into_a_folder(cases._store_finished))
+    capsys.readouterr()
+    compare_modes.run(out, TWO_MODES, progress=False)
+    assert calls == ["mask"]
+    assert capsys.readouterr().err == (
+        f"going on from the 1 case of 2 that the run before finished (stored in "
+        f"{work}/{cases.FINISHED}/); not used: 1.npz\n")
+    assert [r["mode"] for r in read_csv(os.path.join(out, "seeds.csv"))] == ["none", "mask"]
+
+
+def _storing_into_a_folder(store):
+    """``cases._store_finished`` with a folder where case 1's file goes (its save then
+    raises ``ValueError``)."""
+    def stored(folder, i, res):
+        if i == 1:
+            path = os.path.join(folder, cases.FINISHED, "1.npz")
+            os.remove(path)
+            os.mkdir(path)
+        return store(folder, i, res)
+    return stored
+
+
 def _full_where_it_works(monkeypatch, tmp_path, module, name: str) -> tuple[str, str]:
     """``module.write_csv`` fails (a full disk) in the folder a study of ``--out``
     ``tmp_path/name`` works in, and the temporary folder is ``tmp_path/tmp``: ``(out,

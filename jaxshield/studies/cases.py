@@ -35,6 +35,7 @@ import json
 import math
 import os
 import queue
+import re
 import shutil
 import sys
 import tempfile
@@ -301,6 +302,12 @@ def check_unfinished_folder(out: str, name: str | None = None, settings: object 
     if held and UNFINISHED_MARK not in held:
         raise ValueError(f"{where} holds files no study wrote, which the run would "
                          "delete; move it away")
+    finished = os.path.join(unfinished, FINISHED)
+    if os.path.lexists(finished) and (os.path.islink(finished) or not os.path.isdir(finished)
+                                      or not all(_ours_finished(e)
+                                                 for e in os.listdir(finished))):
+        raise ValueError(f"{where} holds files no study wrote in {FINISHED}/, which the "
+                         "run would delete; move them away")
     record = folder_record(unfinished)
     if name is None or force or record is None:
         return
@@ -393,21 +400,22 @@ def _take_unfinished(work: str, name: str, settings: object) -> None:
     record = folder_record(work)
     same = (record is not None and study_named(record["settings"]) == name
             and settings_difference(record["settings"], settings) is None)
-    finished = os.path.join(work, FINISHED)
-    kept = sorted(os.listdir(finished)) if same and os.path.isdir(finished) else []
-    left = sorted(set(os.listdir(work)) - {UNFINISHED_MARK, "config.json", FINISHED})
+    keep = same and os.path.isdir(os.path.join(work, FINISHED))  # (keep_each says so)
+    left = sorted(set(os.listdir(work)) - {UNFINISHED_MARK, "config.json"})
     for entry in os.listdir(work):
-        if not (kept and entry == FINISHED):
+        if not (keep and entry == FINISHED):
             path = os.path.join(work, entry)
             (shutil.rmtree if os.path.isdir(path) and not os.path.islink(path)
              else os.remove)(path)
-    if kept:
-        count = "1 case" if len(kept) == 1 else f"{len(kept)} cases"
-        sys.stderr.write(f"{name}: going on from what an unfinished run of these settings "
-                         f"left in {work}/: the {count} it finished, kept\n")
-    elif left:
+    if left and not keep:
         sys.stderr.write(f"{name}: deleting {work}/, what an unfinished run left "
                          f"({', '.join(left)}): its cases are computed again\n")
+
+
+def _ours_finished(entry: str) -> bool:
+    """Whether ``entry`` of :data:`FINISHED` is a file :func:`keep_each` writes there: a
+    case's ``<i>.npz``, or the temporary file of one being written."""
+    return re.fullmatch(r"\d+\.npz|\.\d+\.npz\..+\.partial", entry) is not None
 
 
 def one_file_system(a: str, b: str) -> bool:
@@ -639,7 +647,7 @@ def _store_finished(folder: str, i: int, res: Results) -> None:
     try:
         os.makedirs(os.path.join(folder, FINISHED), exist_ok=True)
         res.save(os.path.join(folder, FINISHED, f"{i}.npz"), overwrite=True)
-    except OSError:
+    except (OSError, ValueError):  # (a folder where the file goes is a ValueError)
         pass
 
 
@@ -661,6 +669,14 @@ def keep_each(named: Sequence[tuple[str, Config]], seeds: Sequence[int],
     then are dropped.
     """
     before = {} if folder is None else finished_cases(folder, named, seeds)
+    stored = (sorted(os.listdir(os.path.join(folder, FINISHED)))
+              if folder is not None and os.path.isdir(os.path.join(folder, FINISHED)) else [])
+    if stored:  # an earlier run's: said, with what of it could not be used
+        unused = sorted(set(stored) - {f"{i}.npz" for i in before})
+        count = "1 case" if len(before) == 1 else f"{len(before)} cases"
+        sys.stderr.write(f"going on from the {count} of {len(named)} that the run before "
+                         f"finished (stored in {folder}/{FINISHED}/)" + (
+                             f"; not used: {', '.join(unused)}" if unused else "") + "\n")
     for i in sorted(before):
         if progress:
             print(f"[{named[i][0]}] finished by the run before: kept", flush=True)
