@@ -52,6 +52,7 @@ _HOMES = {
     "Results": "results",
     "load": "results",
     "run": "results",
+    "results": "results",
     "make_train": "train",
     "metrics": "metrics",
     "SHIELD_MODES": "shield",
@@ -87,6 +88,7 @@ __all__ = [
     "Results",
     "load",
     "run",
+    "results",
     "make_train",
     "metrics",
     "SHIELD_MODES",
@@ -135,7 +137,7 @@ def __dir__() -> list[str]:
 
 
 if TYPE_CHECKING:  # the names as a type checker sees them
-    from jaxshield import canopy, metrics, ring
+    from jaxshield import canopy, metrics, results, ring
     from jaxshield.config import Config, Hyper
     from jaxshield.envs import SUPPORTED_ENVS, invalid_observation, make_env
     from jaxshield.lookahead import Tree, admissible, expand, leaf_actions, tree_steps

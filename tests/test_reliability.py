@@ -6,6 +6,7 @@ the README's figures (``results/reliability/``)."""
 import importlib.util
 import json
 import os
+import re
 
 import pytest
 
@@ -90,6 +91,14 @@ def test_readme_quotes_the_measured_figures():
     kills = sum(len(k["kills"]) for k in report["kills"])
     assert f"{kills} SIGKILLs" in section
     assert all(not k["differs"] for k in report["kills"])
+    # The bad inputs as measured: their count, and how many ended as they must.
+    total, cli, python, ended = map(int, re.fullmatch(
+        r"(\d+) bad inputs \((\d+) on the command line, (\d+) from Python\): (\d+) end "
+        r"in a one-line error", report["bad_inputs"]).groups())
+    assert ended == total and f"holds {total} bad inputs: {cli} command lines" in section
+    assert f"{python} Python calls" in section and f"All {total} end in" in section
+    minutes = sum(v for k, v in report.items() if k.endswith("_seconds")) / 60
+    assert f"These checks took about {minutes:.0f} minutes in all here" in section
 
 
 def test_a_run_writes_where_its_settings_belong_and_keeps_each_check_it_made(

@@ -203,3 +203,16 @@ def test_cartpole_solve_rules_apply_to_cartpole_only():
     assert cart.solved_at.tolist() == [2.0]
     assert np.isnan(acro.solved_at).all() and np.isnan(acro.solved_at_mean195).all()
     assert acro.episode_returns.tolist() == cart.episode_returns.tolist() == [[200.0] * 3]
+
+
+def test_the_estimate_is_reached_from_the_package_alone(subprocess_env):
+    """``jaxshield.results.estimate(cfg, seeds)``, as the README gives it, after only
+    ``import jaxshield`` (a fresh process: no other import has loaded the module)."""
+    import subprocess
+    import sys
+
+    code = ("import jaxshield as js; "
+            "print(js.results.estimate(js.Config(total_steps=100), 2).describe())")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         timeout=120, env=subprocess_env())
+    assert out.returncode == 0 and out.stdout.startswith("look-ahead depth 4"), out.stderr
