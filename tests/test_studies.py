@@ -208,6 +208,26 @@ def test_a_fault_after_the_cases_ran_says_where_they_are(capsys, monkeypatch, tm
 TWO_MODES = compare_modes.Settings(seeds=1, steps=200, modes=("none", "mask"))
 
 
+def _interrupted_at_the_second_case(monkeypatch, out: str) -> list[str]:
+    """Run ``TWO_MODES`` into ``out``, interrupted as its second case starts; then
+    ``cases.run`` goes on running every case, and the list returned names the shield of
+    each case it runs from then on."""
+    real, calls = cases.run, []
+
+    def interrupted_second(*args, **kw):
+        calls.append(args[0].shield)
+        if len(calls) == 2:
+            raise KeyboardInterrupt
+        return real(*args, **kw)
+
+    monkeypatch.setattr(cases, "run", interrupted_second)
+    with pytest.raises(KeyboardInterrupt):
+        compare_modes.run(out, TWO_MODES, progress=False)
+    calls.clear()
+    monkeypatch.setattr(cases, "run", lambda *a, **k: calls.append(a[0].shield) or real(*a, **k))
+    return calls
+
+
 def test_an_interrupted_study_leaves_the_results_before_it_whole(monkeypatch, tmp_path):
     """A study writes into a folder beside ``--out`` and moves its files in only when all
     are written: interrupted after its first case, ``--out`` keeps the earlier run's
@@ -221,26 +241,14 @@ def test_an_interrupted_study_leaves_the_results_before_it_whole(monkeypatch, tm
                               "seeds.csv", "summary.md"]
     assert not os.path.exists(cases.unfinished_folder(out))
     (tmp_path / "first.csv").write_bytes(before["seeds.csv"])
-    real, calls = cases.run, []
-
-    def interrupted_second(*args, **kw):
-        calls.append(args[0])
-        if len(calls) == 2:
-            raise KeyboardInterrupt
-        return real(*args, **kw)
-
-    monkeypatch.setattr(cases, "run", interrupted_second)
-    with pytest.raises(KeyboardInterrupt):
-        compare_modes.run(out, TWO_MODES, progress=False)
+    calls = _interrupted_at_the_second_case(monkeypatch, out)
     assert {n: (tmp_path / "modes" / n).read_bytes() for n in os.listdir(out)} == before
     waiting = cases.unfinished_folder(out)
     kept = read_csv(os.path.join(waiting, "seeds.csv"))
     assert [r["mode"] for r in kept] == ["none"]
-    calls.clear()
-    monkeypatch.setattr(cases, "run", lambda *a, **k: calls.append(a[0]) or real(*a, **k))
     again = compare_modes.run(out, TWO_MODES, progress=False)
     assert again["out"] == out and not os.path.exists(waiting)
-    assert [cfg.shield for cfg in calls] == ["mask"]  # the first case: kept, not run
+    assert calls == ["mask"]  # the first case: kept, not run
     assert read_csv(os.path.join(out, "seeds.csv"))[0] == kept[0]  # its own times too
     assert not os.path.exists(os.path.join(out, cases.FINISHED))
     timings = ("us_per_decision", "wall_time_s", "compile_time_s")
@@ -274,17 +282,7 @@ def test_the_stored_cases_are_the_studys_own_and_said(monkeypatch, tmp_path, cap
     out = os.fspath(tmp_path / "modes")
     work = cases.unfinished_folder(out)
     finished = os.path.join(work, cases.FINISHED)
-    real, calls = cases.run, []
-
-    def interrupted_second(*args, **kw):
-        calls.append(args[0].shield)
-        if len(calls) == 2:
-            raise KeyboardInterrupt
-        return real(*args, **kw)
-
-    monkeypatch.setattr(cases, "run", interrupted_second)
-    with pytest.raises(KeyboardInterrupt):
-        compare_modes.run(out, TWO_MODES, progress=False)
+    calls = _interrupted_at_the_second_case(monkeypatch, out)
     assert os.listdir(finished) == ["0.npz"]
     with open(os.path.join(finished, "notes.txt"), "w") as f:
         f.write("mine")
@@ -296,8 +294,6 @@ def test_the_stored_cases_are_the_studys_own_and_said(monkeypatch, tmp_path, cap
 
     with open(os.path.join(finished, "1.npz"), "wb") as f:  # cut short: not used
         f.write(b"PK")
-    calls.clear()
-    monkeypatch.setattr(cases, "run", lambda *a, **k: calls.append(a[0].shield) or real(*a, **k))
     monkeypatch.setattr(cases, "_store_finished", _storing_into_a_folder(cases._store_finished))
     capsys.readouterr()
     compare_modes.run(out, TWO_MODES, progress=False)
