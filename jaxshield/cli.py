@@ -62,6 +62,7 @@ from jaxshield.files import (
 from jaxshield.interrupts import INTERRUPTED, run_program
 from jaxshield.outputs import (
     check_checkpoint,
+    check_checkpoint_name,
     check_output_file,
     is_record,
     record_holding,
@@ -310,10 +311,8 @@ def cmd_train(args) -> int:
     cost = _cost_line(cfg, args.seeds, devices)  # a tree too large: refused, no folder made
     out = _per_process(args.out, process)
     _refuse_a_record(out)
-    why = None if name_too_long(out) else name_too_long(out + ".ckpt")  # (--out's: below)
-    if why is not None:  # refused before --out's folder is made
-        raise UsageError(f"jaxshield: error: the checkpoint path {out + '.ckpt'!r} is "
-                         f"invalid: {why}; choose a shorter --out")
+    if name_too_long(out) is None:  # (--out's own: below) refused before its folder is made
+        check_checkpoint_name(out + ".ckpt")
     out = check_output_file(out, args.force)
     # No other run writes --out meanwhile, under any name (a link's lock is its target's),
     # nor its checkpoint (another run's --out may be named so).

@@ -505,11 +505,9 @@ def leaf_actions(num_actions: int, depth: int) -> jax.Array:
     num_actions, depth = static_int("num_actions", num_actions, 1), static_int("depth", depth, 0)
     if depth == 0:
         return jnp.zeros((1, 0), jnp.int32)
-    need, limit = num_actions**depth * (depth + 2) * 4, memory_limit()  # rows and indices
-    if need > limit:
-        raise ValueError(f"depth={depth} is invalid: the {num_actions}**{depth} leaf paths' "
-                         f"actions need {gibibytes(need)}, more than the "
-                         f"{limit / 2**30:.1f} GiB available")
+    refuse_beyond_memory(num_actions**depth * (depth + 2) * 4,  # rows and indices
+                         f"depth={depth} is invalid: the {num_actions}**{depth} leaf paths' "
+                         "actions need")
     idx = jnp.arange(num_actions**depth)
     return jnp.stack([(idx // num_actions**j) % num_actions for j in range(depth)], axis=-1)
 
@@ -548,6 +546,17 @@ def memory_limit() -> int:
         return os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES") // 2
     except (ValueError, OSError, AttributeError):
         return 8 << 30
+
+
+def refuse_beyond_memory(need: int, said: str) -> None:
+    """A ``ValueError`` when ``need`` bytes exceed :func:`memory_limit`, saying ``said``
+    (what is invalid and what needs the memory) and then how much, against how much is
+    available: before anything is allocated (a failed allocation is JAX's
+    ``RESOURCE_EXHAUSTED``, or ends the process)."""
+    limit = memory_limit()
+    if need > limit:
+        raise ValueError(f"{said} {gibibytes(need)}, more than the {limit / 2**30:.1f} GiB "
+                         "available")
 
 
 def check_fits(num_actions: int, obs_dim: int, depth: int, trees: int = 1,

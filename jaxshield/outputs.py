@@ -101,6 +101,15 @@ def check_output_file(path: str, force: bool, flag: str = "--out", ours=written_
     return path
 
 
+def check_checkpoint_name(path: str) -> None:
+    """A :class:`UsageError` for a checkpoint path whose name is too long to write
+    (:func:`jaxshield.files.name_too_long`), said as ``--out``'s fault."""
+    why = name_too_long(path)
+    if why is not None:
+        raise UsageError(f"jaxshield: error: the checkpoint path {path!r} is invalid: {why}; "
+                         "choose a shorter --out")
+
+
 def check_checkpoint(path: str, resume: bool, force: bool, start_over: str,
                      resumable=None) -> str | None:
     """Before any work: the checkpoint a run will write, and maybe resume from.
@@ -117,10 +126,7 @@ def check_checkpoint(path: str, resume: bool, force: bool, start_over: str,
     if os.path.isdir(path):
         raise UsageError(f"jaxshield: error: the checkpoint path {path!r} is a folder; "
                          "move it away or choose another --out")
-    why = name_too_long(path)
-    if why is not None:
-        raise UsageError(f"jaxshield: error: the checkpoint path {path!r} is invalid: {why}; "
-                         "choose a shorter --out")
+    check_checkpoint_name(path)
     if os.path.islink(path) and not os.path.exists(path) and not force:
         raise UsageError(f"jaxshield: error: the checkpoint path {path!r} is a link to "
                          f"{os.readlink(path)!r}, which does not exist; remove it, or pass "

@@ -58,17 +58,13 @@ def init(example: Any, capacity: int) -> Ring:
 
 
 def _check_fits(example: Any, capacity: int) -> None:
-    """Refuse, before anything is allocated, a buffer that does not fit in memory (a
-    failed allocation is JAX's ``RESOURCE_EXHAUSTED``, or ends the process)."""
-    from jaxshield.lookahead import gibibytes, memory_limit  # (it imports this module)
+    """Refuse, before anything is allocated, a buffer that does not fit in memory."""
+    from jaxshield.lookahead import refuse_beyond_memory  # (it imports this module)
 
     row = sum(math.prod(jnp.shape(x)) * jnp.result_type(x).itemsize
               for x in jax.tree.leaves(example))
-    limit = memory_limit()
-    if capacity * row > limit:
-        raise ValueError(f"capacity={capacity} is invalid: a buffer of {capacity} items of "
-                         f"{row} bytes needs {gibibytes(capacity * row)}, more than the "
-                         f"{limit / 2**30:.1f} GiB available")
+    refuse_beyond_memory(capacity * row, f"capacity={capacity} is invalid: a buffer of "
+                         f"{capacity} items of {row} bytes needs")
 
 
 @jax.jit

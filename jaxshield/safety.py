@@ -416,13 +416,10 @@ _DRAW_ARRAYS = 12
 def _check_boxes_fit(k: int, obs_dim: int) -> None:
     """Refuse ``k`` boxes whose drawing would not fit in memory (a failed allocation
     ends the process), as the look-ahead's trees are refused."""
-    from jaxshield.lookahead import gibibytes, memory_limit  # (it imports this module)
+    from jaxshield.lookahead import refuse_beyond_memory  # (it imports this module)
 
-    need, limit = k * obs_dim * 4 * _DRAW_ARRAYS, memory_limit()
-    if need > limit:
-        raise ValueError(f"random_boxes: k={k} is invalid: drawing {k} boxes of {obs_dim} "
-                         f"dimensions needs {gibibytes(need)}, more than the "
-                         f"{limit / 2**30:.1f} GiB available")
+    refuse_beyond_memory(k * obs_dim * 4 * _DRAW_ARRAYS, f"random_boxes: k={k} is invalid: "
+                         f"drawing {k} boxes of {obs_dim} dimensions needs")
 
 
 def _check_key(key) -> None:
